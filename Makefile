@@ -1,0 +1,61 @@
+# DREAM entry points. `make demo` and `make test` work on a fresh machine: they install what is
+# missing (Debian packages, a cached MinIO binary, the Python venv) and reuse it afterwards.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+EXTRAS ?= api,worker,dev
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha256sum | cut -c1-12)-$(subst $(comma),_,$(EXTRAS))
+comma := ,
+SERVICES_DIR ?= /tmp/dream-services
+DEMO_DIR ?= build/demo
+PYTEST_ARGS ?=
+
+.PHONY: help setup deps venv services services-stop test unit demo bench lint clean
+
+help:
+	@echo "make demo      run a whole job embedded on the bundled synthetic capture"
+	@echo "make test      install + start Postgres/Redis/MinIO on loopback, run the suite"
+	@echo "make services  start the servers for manual use: eval \"\$$(make -s services)\""
+	@echo "make bench     run the benchmarks in bench/ (JSON under build/bench/)"
+	@echo "make lint      ruff"
+
+setup: deps venv
+
+deps:
+	@deploy/scripts/install-deps.sh
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV) >&2
+	@$(PY) -m pip install -q --upgrade pip >&2
+	@$(PY) -m pip install -q -e '.[$(EXTRAS)]' >&2
+	@rm -f $(VENV)/.installed-* && touch $@
+
+services: setup
+	@deploy/scripts/services.sh start $(SERVICES_DIR)
+	@set -a; source $(SERVICES_DIR)/env; set +a; $(VENV)/bin/dream db upgrade
+
+services-stop:
+	@deploy/scripts/services.sh stop $(SERVICES_DIR)
+
+test: setup
+	@deploy/scripts/run-tests.sh $(PYTEST_ARGS)
+
+unit: venv
+	@$(PY) -m pytest tests/unit -q $(PYTEST_ARGS)
+
+demo: setup
+	@$(PY) examples/demo/make_capture.py $(DEMO_DIR)/capture.mp4 >&2
+	@$(VENV)/bin/dream run $(DEMO_DIR)/capture.mp4 --manifest examples/demo/manifest.json \
+		--workdir $(DEMO_DIR)/run
+
+bench: setup
+	@deploy/scripts/run-with-services.sh $(PY) bench/backbone.py --out build/bench/backbone.json
+
+lint: venv
+	@$(VENV)/bin/ruff check services tests bench migrations
+
+clean:
+	rm -rf build .dream dream-run

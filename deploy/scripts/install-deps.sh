@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Installs what `make test` / `make services` need and is missing: Debian packages and a
+# cached MinIO server binary. Idempotent: a second run only checks.
+set -euo pipefail
+
+MINIO_VERSION="${MINIO_VERSION:-v0.0.0-20260212201848-7aac2a2c5b7c}"
+CACHE_DIR="${DREAM_CACHE_DIR:-$HOME/.cache/dream}"
+MINIO_BIN="$CACHE_DIR/bin/minio-$MINIO_VERSION"
+
+need_pkgs=()
+command -v redis-server >/dev/null 2>&1 || need_pkgs+=(redis-server)
+[ -x /usr/lib/postgresql/15/bin/initdb ] || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || need_pkgs+=(postgresql)
+command -v ffmpeg >/dev/null 2>&1 || need_pkgs+=(ffmpeg)
+ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0" || need_pkgs+=(libusb-1.0-0)
+command -v docker-compose >/dev/null 2>&1 || need_pkgs+=(docker-compose)
+
+if [ ${#need_pkgs[@]} -gt 0 ]; then
+  echo "install-deps: apt-get install ${need_pkgs[*]}" >&2
+  SUDO=""
+  [ "$(id -u)" = 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq >&2
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need_pkgs[@]}" >&2
+fi
+
+if [ ! -x "$MINIO_BIN" ]; then
+  echo "install-deps: building MinIO $MINIO_VERSION from the Go module proxy (about 5 min, cached in $CACHE_DIR)" >&2
+  mkdir -p "$CACHE_DIR/bin" "$CACHE_DIR/gobuild"
+  GOBIN="$CACHE_DIR/gobuild" go install "github.com/minio/minio@$MINIO_VERSION" >&2
+  mv "$CACHE_DIR/gobuild/minio" "$MINIO_BIN"
+fi
+echo "install-deps: ok" >&2

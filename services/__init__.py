@@ -1,0 +1,1 @@
+"""DREAM: a workspace video and one instruction in, a LeRobot dataset out."""

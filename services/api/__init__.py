@@ -1,0 +1,1 @@
+"""The HTTP API (FastAPI): uploads, job status, artifacts, health, metrics."""

@@ -1,0 +1,63 @@
+"""Dependencies of the routes, as Annotated aliases: settings, runtime, session, tenant."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, status
+from sqlalchemy.orm import Session
+
+from services.settings import Settings
+from services.store import repo
+from services.store.db import get_sessionmaker, session_scope
+from services.store.models import Tenant
+from services.workers.runner import Runtime
+
+
+def get_runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+def get_app_settings(rt: RuntimeDep) -> Settings:
+    return rt.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_app_settings)]
+
+
+def get_session(settings: SettingsDep) -> Iterator[Session]:
+    session = get_sessionmaker(settings.database_url)()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def get_tenant(request: Request, settings: SettingsDep) -> Tenant:
+    """The caller's tenant from `Authorization: Bearer KEY`, looked up in a short session (an
+    upload can take minutes; it must not hold a database connection meanwhile)."""
+    header = request.headers.get("authorization", "")
+    scheme, _, key = header.partition(" ")
+    if scheme.lower() != "bearer" or not key.strip():
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing API key (Authorization: Bearer KEY)",
+                            headers={"WWW-Authenticate": "Bearer"})
+    with session_scope(settings.database_url) as session:
+        tenant = repo.tenant_for_api_key(session, key=key.strip())
+    if tenant is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid API key",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return tenant
+
+
+TenantDep = Annotated[Tenant, Depends(get_tenant)]

@@ -1,0 +1,164 @@
+"""/v1/jobs: submit (multipart video + manifest), list, inspect, cancel, retry, artifacts."""
+
+from __future__ import annotations
+
+import logging
+from datetime import UTC, datetime, timedelta
+from typing import Annotated
+
+from fastapi import APIRouter, Header, HTTPException, Query, Request, Response, status
+from starlette.concurrency import run_in_threadpool
+
+from services.api.deps import RuntimeDep, SessionDep, TenantDep
+from services.api.metrics import JOBS_SUBMITTED, UPLOAD_BYTES
+from services.api.schemas import (
+    ArtifactListPublic,
+    ArtifactPublic,
+    JobListPublic,
+    JobPublic,
+    job_public,
+    job_summary,
+)
+from services.api.uploads import parse_job_upload
+from services.core.dag import JobState
+from services.core.manifest import parse_manifest
+from services.store import repo
+from services.store.models import Job
+from services.workers import orchestrator
+from services.workers.celery_app import enqueue, ping_broker
+from services.workers.submission import BrokerUnavailable, UploadedVideo, submit_job
+
+log = logging.getLogger(__name__)
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+_MULTIPART_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {
+            "type": "object", "required": ["video", "manifest"],
+            "properties": {
+                "video": {"type": "string", "format": "binary",
+                          "description": "the workspace capture (mp4, mov, mkv, webm, avi)"},
+                "manifest": {"type": "string",
+                             "description": "workspace manifest JSON (/v1/schemas/manifest)"},
+            },
+        }}},
+    }
+}
+
+
+def _enqueue_strict(refs) -> None:
+    for ref in refs:
+        enqueue(ref)
+
+
+def _own_job(session, tenant_id: str, job_id: str) -> Job:
+    job = repo.get_job(session, tenant_id=tenant_id, job_id=job_id)
+    if job is None:  # another tenant's job is indistinguishable from a missing one
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job_id} not found")
+    return job
+
+
+@router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic,
+             openapi_extra=_MULTIPART_BODY,
+             responses={413: {"description": "upload too large"},
+                        422: {"description": "not a video / invalid manifest"},
+                        503: {"description": "database, broker or store unavailable"}})
+async def create_job(
+    request: Request, response: Response, tenant: TenantDep, rt: RuntimeDep,
+    idempotency_key: Annotated[str | None, Header(max_length=256)] = None,
+) -> JobPublic:
+    try:
+        await run_in_threadpool(ping_broker)
+    except Exception as exc:
+        raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
+    settings = rt.settings
+    upload = await parse_job_upload(
+        request.headers.get("content-type", ""), request.headers.get("content-length"),
+        request.stream(), max_video_bytes=settings.max_upload_bytes,
+        max_manifest_bytes=settings.max_manifest_bytes, tmp_dir=settings.upload_tmp_dir,
+    )
+    try:
+        manifest = parse_manifest(upload.manifest)
+        result = await run_in_threadpool(
+            submit_job, rt, tenant_id=tenant.id, manifest=manifest,
+            video=UploadedVideo(upload.video_path, upload.filename, upload.size, upload.sha256),
+            idempotency_key=idempotency_key, enqueue=_enqueue_strict,
+        )
+    finally:
+        upload.video_path.unlink(missing_ok=True)
+    if result.created:
+        JOBS_SUBMITTED.inc()
+        UPLOAD_BYTES.inc(upload.size)
+    else:
+        response.headers["Idempotent-Replayed"] = "true"
+    response.headers["Location"] = f"/v1/jobs/{result.job_id}"
+    return await run_in_threadpool(_load_public, rt, tenant.id, result.job_id)
+
+
+def _load_public(rt, tenant_id: str, job_id: str) -> JobPublic:
+    with rt.session() as s:
+        job = _own_job(s, tenant_id, job_id)
+        return job_public(job, repo.list_costs(s, job_id=job.id))
+
+
+@router.get("", response_model=JobListPublic)
+def list_jobs(
+    session: SessionDep, tenant: TenantDep, rt: RuntimeDep,
+    status_filter: Annotated[JobState | None, Query(alias="status")] = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> JobListPublic:
+    page = repo.list_jobs(session, tenant_id=tenant.id,
+                          status=status_filter.value if status_filter else None,
+                          limit=limit, offset=offset)
+    next_offset = offset + limit if offset + limit < page.total else None
+    return JobListPublic(items=[job_summary(j) for j in page.items], total=page.total,
+                         limit=limit, offset=offset, next_offset=next_offset)
+
+
+@router.get("/{job_id}", response_model=JobPublic)
+def get_job(job_id: str, session: SessionDep, tenant: TenantDep) -> JobPublic:
+    job = _own_job(session, tenant.id, job_id)
+    return job_public(job, repo.list_costs(session, job_id=job.id))
+
+
+@router.post("/{job_id}/cancel", response_model=JobPublic)
+def cancel_job(job_id: str, session: SessionDep, tenant: TenantDep) -> JobPublic:
+    job = _own_job(session, tenant.id, job_id)
+    orchestrator.cancel_job(session, job=job)
+    session.flush()
+    session.refresh(job)
+    return job_public(job, repo.list_costs(session, job_id=job.id))
+
+
+@router.post("/{job_id}/retry", response_model=JobPublic)
+def retry_job(job_id: str, rt: RuntimeDep, tenant: TenantDep) -> JobPublic:
+    with rt.session() as s:
+        job = _own_job(s, tenant.id, job_id)
+        if job.status not in (JobState.FAILED, JobState.CANCELLED):
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                f"job is {job.status}; only failed or cancelled jobs can be retried")
+        ready = orchestrator.retry_job(s, job=job, available=rt.available)
+    for ref in ready:  # QUEUED in the database already: a failed send is resent by the reconciler
+        try:
+            enqueue(ref)
+        except Exception as exc:
+            log.warning("enqueue after retry failed, reconciler will resend: %s", exc)
+    return _load_public(rt, tenant.id, job_id)
+
+
+@router.get("/{job_id}/artifacts", response_model=ArtifactListPublic)
+def list_artifacts(
+    job_id: str, session: SessionDep, tenant: TenantDep, rt: RuntimeDep,
+    stage: Annotated[str | None, Query(max_length=64)] = None,
+) -> ArtifactListPublic:
+    job = _own_job(session, tenant.id, job_id)
+    expiry = rt.settings.presign_expiry_s
+    expires_at = datetime.now(UTC) + timedelta(seconds=expiry)
+    items = [
+        ArtifactPublic(key=a.key, stage=a.stage, shard=a.shard, size=a.size, sha256=a.sha256,
+                       url=rt.store.presigned_url(a.key, expiry), expires_at=expires_at)
+        for a in repo.list_artifacts(session, job_id=job.id, stage=stage)
+    ]
+    return ArtifactListPublic(items=items)

@@ -1,0 +1,253 @@
+"""The `dream` command: serve the API, run workers and beat, administer tenants and keys,
+submit and watch jobs, and run a whole job embedded (no servers)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.settings import get_settings
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__,
+                  pretty_exceptions_enable=False)
+admin = typer.Typer(no_args_is_help=True, help="Tenants and API keys.")
+db = typer.Typer(no_args_is_help=True, help="Database migrations.")
+app.add_typer(admin, name="admin")
+app.add_typer(db, name="db")
+
+TERMINAL = {"succeeded", "failed", "cancelled"}
+
+
+def _setup_logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+@app.command()
+def serve(host: str = "127.0.0.1", port: int = 8000, workers: int = 1,
+          log_level: str = "info") -> None:
+    """Run the HTTP API (uvicorn)."""
+    import uvicorn
+
+    _setup_logging(log_level.upper())
+    uvicorn.run("services.api.main:app", host=host, port=port, workers=workers,
+                log_level=log_level, access_log=False)
+
+
+@app.command()
+def worker(
+    queues: Annotated[str, typer.Option(help="comma-separated queues to consume")] = "ingest",
+    concurrency: int = 1,
+    pool: Annotated[str, typer.Option(help="prefork | solo | threads")] = "prefork",
+    name: Annotated[str | None, typer.Option(help="worker node name")] = None,
+    log_level: str = "info",
+) -> None:
+    """Run a Celery worker on the given queues."""
+    from services.core.dag import Queue
+    from services.workers.celery_app import get_celery
+
+    wanted = [q.strip() for q in queues.split(",") if q.strip()]
+    unknown = [q for q in wanted if q not in {x.value for x in Queue}]
+    if unknown:
+        raise typer.BadParameter(f"unknown queues {unknown}; known: {[q.value for q in Queue]}")
+    argv = ["worker", "-Q", ",".join(wanted), "--concurrency", str(concurrency),
+            "--pool", pool, "--loglevel", log_level, "--without-gossip", "--without-mingle"]
+    if name:
+        argv += ["-n", name]
+    get_celery().worker_main(argv)
+
+
+@app.command()
+def beat(log_level: str = "info") -> None:
+    """Run Celery beat (periodic reconciliation; fine-tune schedules when they exist)."""
+    from services.workers.celery_app import get_celery
+
+    get_celery().start(["beat", "--loglevel", log_level])
+
+
+@app.command()
+def reconcile() -> None:
+    """Re-send stalled shards once (what the workers' reconciler thread does periodically)."""
+    from services.workers.tasks import reconcile_once
+
+    typer.echo(f"re-sent {reconcile_once()} shards")
+
+
+@db.command("upgrade")
+def db_upgrade(revision: str = "head") -> None:
+    """Apply migrations to DREAM_DATABASE_URL."""
+    from services.store.migrate import upgrade_database
+
+    upgrade_database(get_settings().database_url, revision)
+    typer.echo("database is at " + revision, err=True)
+
+
+@admin.command("create-tenant")
+def create_tenant(name: str) -> None:
+    """Create a tenant; prints its id."""
+    from services.store import repo
+    from services.store.db import session_scope
+
+    with session_scope(get_settings().database_url) as s:
+        if repo.get_tenant_by_name(s, name=name):
+            raise typer.BadParameter(f"tenant {name!r} exists")
+        typer.echo(repo.create_tenant(s, name=name).id)
+
+
+@admin.command("create-key")
+def create_key(tenant: str, label: str = "") -> None:
+    """Create an API key for a tenant (by name); prints the key once, it is stored hashed."""
+    from services.store import repo
+    from services.store.db import session_scope
+
+    with session_scope(get_settings().database_url) as s:
+        record = repo.get_tenant_by_name(s, name=tenant)
+        if record is None:
+            raise typer.BadParameter(f"no tenant {tenant!r}")
+        _, key = repo.create_api_key(s, tenant_id=record.id, label=label)
+    typer.echo(key)
+
+
+def _client(api: str | None, key: str | None):
+    import httpx
+
+    settings = get_settings()
+    key = key or (settings.api_key.get_secret_value() if settings.api_key else None)
+    if not key:
+        raise typer.BadParameter("no API key: pass --key or set DREAM_API_KEY")
+    return httpx.Client(base_url=api or settings.api_url, timeout=httpx.Timeout(30, read=600),
+                        headers={"Authorization": f"Bearer {key}"})
+
+
+def _print_job(job: dict) -> None:
+    typer.echo(f"job {job['id']}  {job['status']}  {job['instruction']!r}")
+    for s in job.get("stage_summary", []):
+        counts = " ".join(f"{k}={v}" for k, v in sorted(s["counts"].items()))
+        typer.echo(f"  {s['stage']:<12} {s['state']:<10} {counts}")
+    costs = job.get("costs")
+    if costs:
+        typer.echo(f"  human {costs['human_seconds']:.0f} s, machine wall "
+                   f"{costs['machine_wall_seconds']:.1f} s / cpu {costs['machine_cpu_seconds']:.1f} s")
+    if job.get("error"):
+        typer.echo(f"  error: {job['error']}")
+
+
+def _fail_http(resp) -> None:
+    try:
+        body = resp.json()
+    except ValueError:
+        body = resp.text
+    typer.echo(f"HTTP {resp.status_code}: {json.dumps(body, indent=2)}", err=True)
+    raise typer.Exit(1)
+
+
+def _watch(client, job_id: str, interval: float = 2.0) -> dict:
+    last = None
+    while True:
+        resp = client.get(f"/v1/jobs/{job_id}")
+        if resp.status_code != 200:
+            _fail_http(resp)
+        job = resp.json()
+        line = [(s["stage"], s["state"]) for s in job["stage_summary"]]
+        if line != last:
+            _print_job(job)
+            last = line
+        if job["status"] in TERMINAL:
+            return job
+        time.sleep(interval)
+
+
+@app.command()
+def submit(
+    video: Annotated[Path, typer.Argument(exists=True, dir_okay=False)],
+    manifest: Annotated[Path, typer.Option(exists=True, dir_okay=False)],
+    api: str | None = None, key: str | None = None,
+    idempotency_key: str | None = None,
+    watch: bool = False,
+) -> None:
+    """Upload a video + manifest to the API; with --watch, follow the job to the end."""
+    headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
+    with _client(api, key) as client, video.open("rb") as fh:
+        resp = client.post("/v1/jobs", headers=headers, files={
+            "video": (video.name, fh, "application/octet-stream"),
+            "manifest": ("manifest.json", manifest.read_bytes(), "application/json")})
+        if resp.status_code != 202:
+            _fail_http(resp)
+        job = resp.json()
+        _print_job(job)
+        if watch:
+            job = _watch(client, job["id"])
+            raise typer.Exit(0 if job["status"] == "succeeded" else 1)
+
+
+@app.command()
+def status(job_id: str, api: str | None = None, key: str | None = None,
+           as_json: Annotated[bool, typer.Option("--json")] = False) -> None:
+    """Show a job's state, stages and costs."""
+    with _client(api, key) as client:
+        resp = client.get(f"/v1/jobs/{job_id}")
+        if resp.status_code != 200:
+            _fail_http(resp)
+        if as_json:
+            typer.echo(json.dumps(resp.json(), indent=2))
+        else:
+            _print_job(resp.json())
+
+
+@app.command()
+def run(
+    video: Annotated[Path, typer.Argument(exists=True, dir_okay=False)],
+    manifest: Annotated[Path, typer.Option(exists=True, dir_okay=False)],
+    instruction: Annotated[str | None, typer.Option(help="overrides the manifest's")] = None,
+    until: Annotated[str | None, typer.Option(help="stop after this stage")] = None,
+    workdir: Path = Path("dream-run"),
+    quiet: bool = False,
+) -> None:
+    """Run the whole job in this process (SQLite + a local directory); prints the outputs."""
+    from services.core.errors import InvalidInput
+    from services.core.manifest import parse_manifest
+    from services.workers.executor import open_embedded, run_embedded
+
+    _setup_logging("WARNING")
+    data = json.loads(manifest.read_text())
+    if instruction:
+        data["instruction"] = instruction
+    if until:
+        data.setdefault("generation", {})["until"] = until
+    try:
+        parsed = parse_manifest(data)
+        result = run_embedded(video, parsed, workdir=workdir, show_progress=not quiet)
+    except InvalidInput as exc:
+        typer.echo(f"error: {exc.message}", err=True)
+        for e in exc.errors:
+            typer.echo(f"  {e['path']}: {e['message']}", err=True)
+        raise typer.Exit(2) from None
+    rt = open_embedded(workdir)
+    from services.api.schemas import job_public
+    from services.store import repo
+    from services.store.models import Job
+
+    with rt.session() as s:
+        job = s.get(Job, result.job_id)
+        public = job_public(job, repo.list_costs(s, job_id=job.id)).model_dump(mode="json")
+    typer.echo("")
+    _print_job(public)
+    typer.echo(f"outputs: {result.store_dir}/jobs/{result.job_id}/")
+    typer.echo(f"records: {result.workdir / 'dream.db'}")
+    raise typer.Exit(0 if result.status == "succeeded" else 1)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,169 @@
+"""The job DAG model: the pipeline's stages, their queues, dependencies and fan-out, and the
+state machines of jobs and stage shards. Pure data; the orchestrator persists and advances it."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from enum import StrEnum
+from typing import Any
+
+from services.core.manifest import Generation
+
+
+class Queue(StrEnum):
+    """One queue per stage family; one worker pool per queue, each scales horizontally."""
+
+    INGEST = "ingest"
+    RECONSTRUCTION = "reconstruction"
+    TASKSPEC = "taskspec"
+    TAMP = "tamp"
+    AUGMENT = "augment"
+    RENDER = "render"
+    ASSEMBLE = "assemble"
+    FINETUNE = "finetune"
+
+
+class StageState(StrEnum):
+    PENDING = "pending"  # waiting for its inputs
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class JobState(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+TERMINAL_STAGE_STATES = frozenset({StageState.SUCCEEDED, StageState.FAILED, StageState.CANCELLED})
+TERMINAL_JOB_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED})
+
+# Legal stage transitions. FAILED/CANCELLED -> QUEUED is the explicit retry path.
+STAGE_TRANSITIONS: dict[StageState, frozenset[StageState]] = {
+    StageState.PENDING: frozenset({StageState.QUEUED, StageState.FAILED, StageState.CANCELLED}),
+    StageState.QUEUED: frozenset({StageState.RUNNING, StageState.FAILED, StageState.CANCELLED}),
+    StageState.RUNNING: frozenset(
+        {StageState.SUCCEEDED, StageState.FAILED, StageState.CANCELLED, StageState.QUEUED}
+    ),
+    StageState.SUCCEEDED: frozenset(),
+    StageState.FAILED: frozenset({StageState.QUEUED, StageState.PENDING}),
+    StageState.CANCELLED: frozenset({StageState.QUEUED, StageState.PENDING}),
+}
+
+
+def can_transition(current: StageState, new: StageState) -> bool:
+    return new in STAGE_TRANSITIONS[StageState(current)]
+
+
+@dataclass(frozen=True)
+class DagNode:
+    """One stage of a job: `shards` copies run in parallel once every stage in `after` is done."""
+
+    stage: str
+    queue: Queue
+    after: tuple[str, ...]
+    shards: int
+
+    def __post_init__(self) -> None:
+        if self.shards < 1:
+            raise ValueError(f"stage {self.stage} needs at least one shard")
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["queue"] = str(self.queue)
+        data["after"] = list(self.after)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DagNode:
+        return cls(data["stage"], Queue(data["queue"]), tuple(data["after"]), int(data["shards"]))
+
+
+@dataclass(frozen=True)
+class PipelineStage:
+    stage: str
+    queue: Queue
+    after: tuple[str, ...]
+    shard_count: Callable[[Generation], int]
+
+
+# Work per shard; chosen so a shard is minutes, not hours, on one core.
+SOURCE_DEMOS_PER_TAMP_SHARD = 10
+TARGET_DEMOS_PER_AUGMENT_SHARD = 100
+EPISODES_PER_RENDER_SHARD = 50
+
+
+def _one(_: Generation) -> int:
+    return 1
+
+
+PIPELINE: tuple[PipelineStage, ...] = (
+    PipelineStage("ingest", Queue.INGEST, (), _one),
+    PipelineStage("reconstruct", Queue.RECONSTRUCTION, ("ingest",), _one),
+    PipelineStage("align", Queue.RECONSTRUCTION, ("reconstruct",), _one),
+    PipelineStage("decompose", Queue.RECONSTRUCTION, ("align",), _one),
+    PipelineStage("taskspec", Queue.TASKSPEC, ("ingest",), _one),
+    PipelineStage(
+        "tamp", Queue.TAMP, ("decompose", "taskspec"),
+        lambda g: math.ceil(g.source_demos / SOURCE_DEMOS_PER_TAMP_SHARD),
+    ),
+    PipelineStage(
+        "augment", Queue.AUGMENT, ("tamp",),
+        lambda g: math.ceil(g.target_demos / TARGET_DEMOS_PER_AUGMENT_SHARD),
+    ),
+    PipelineStage(
+        "render", Queue.RENDER, ("augment",),
+        lambda g: math.ceil(g.target_demos / EPISODES_PER_RENDER_SHARD),
+    ),
+    PipelineStage("assemble", Queue.ASSEMBLE, ("render",), _one),
+    PipelineStage("publish", Queue.ASSEMBLE, ("assemble",), _one),
+)
+
+
+def validate_dag(nodes: Sequence[DagNode]) -> None:
+    """Raises ValueError unless names are unique, dependencies exist and there is no cycle."""
+    names = [n.stage for n in nodes]
+    if len(set(names)) != len(names):
+        raise ValueError("stage names in a DAG must be unique")
+    known: set[str] = set()
+    for node in nodes:  # nodes must be listed in a topological order
+        missing = [d for d in node.after if d not in known]
+        if missing:
+            raise ValueError(f"stage {node.stage} depends on {missing} which do not precede it")
+        known.add(node.stage)
+
+
+def plan_job_dag(
+    generation: Generation, pipeline: Iterable[PipelineStage] = PIPELINE
+) -> list[DagNode]:
+    """The DAG of one job, in topological order, cut to the ancestors of `generation.until`."""
+    stages = list(pipeline)
+    by_name = {s.stage: s for s in stages}
+    keep = set(by_name)
+    if generation.until is not None:
+        keep = set()
+        frontier = [generation.until]
+        while frontier:
+            name = frontier.pop()
+            if name not in keep:
+                keep.add(name)
+                frontier.extend(by_name[name].after)
+    nodes = [
+        DagNode(s.stage, s.queue, s.after, s.shard_count(generation))
+        for s in stages
+        if s.stage in keep
+    ]
+    validate_dag(nodes)
+    return nodes
+
+
+def stage_key(job_id: str, stage: str, shard: int, *parts: str) -> str:
+    """The deterministic object key of a stage shard's output: jobs/{job}/{stage}/{shard}/..."""
+    return "/".join([f"jobs/{job_id}/{stage}/{shard}", *parts]).rstrip("/")

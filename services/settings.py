@@ -1,0 +1,73 @@
+"""The one settings class (environment variables prefixed DREAM_), built lazily by get_settings()."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# Values that must never reach a non-development deployment.
+_PLACEHOLDER_SECRETS = {"", "change-me", "changeme", "minioadmin", "password", "secret", "dream"}
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="DREAM_", extra="ignore")
+
+    env: Literal["development", "test", "production"] = "development"
+
+    # Records. SQLite (embedded mode) or Postgres (postgresql+psycopg://...).
+    database_url: str = "sqlite:///./.dream/dream.db"
+    # Messages. Redis URL; "memory://" only for the embedded executor (which does not use it).
+    broker_url: str = "redis://127.0.0.1:6379/0"
+
+    # Object store: S3 endpoint (host:port) or, when unset, a local directory.
+    s3_endpoint: str | None = None
+    s3_access_key: str = ""
+    s3_secret_key: SecretStr = SecretStr("")
+    s3_bucket: str = "dream"
+    s3_secure: bool = False
+    s3_region: str | None = None
+    store_dir: Path = Path("./.dream/store")
+
+    # Uploads.
+    max_upload_bytes: int = Field(default=2 * 1024**3, gt=0)
+    max_manifest_bytes: int = Field(default=1024**2, gt=0)
+    upload_tmp_dir: Path | None = None
+    presign_expiry_s: int = Field(default=3600, ge=60, le=7 * 24 * 3600)
+
+    # Orchestration.
+    lease_s: float = Field(default=120.0, gt=0, description="a running shard's lease; renewed at 1/3")
+    max_deliveries: int = Field(default=3, ge=1, description="claims of one shard before FAILED")
+    max_transient_retries: int = Field(default=5, ge=0)
+    reconcile_interval_s: float = Field(default=15.0, ge=0, description="0 disables the thread")
+    requeue_stale_queued_s: float = Field(default=300.0, gt=0)
+    visibility_timeout_s: int = Field(default=7200, gt=0)
+    extra_stage_modules: str = Field(
+        default="", description="comma-separated modules whose import registers more stages"
+    )
+
+    # API.
+    api_url: str = "http://127.0.0.1:8000"
+    api_key: SecretStr | None = None
+    page_size_max: int = 200
+
+    @model_validator(mode="after")
+    def _refuse_placeholders_outside_development(self):
+        if self.env == "production" and self.s3_endpoint:
+            if self.s3_secret_key.get_secret_value().lower() in _PLACEHOLDER_SECRETS:
+                raise ValueError("DREAM_S3_SECRET_KEY is a placeholder; set a real secret")
+        if self.env == "production" and "://dream:dream@" in self.database_url:
+            raise ValueError("DREAM_DATABASE_URL uses a placeholder password")
+        return self
+
+    @property
+    def embedded_store(self) -> bool:
+        return not self.s3_endpoint
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()

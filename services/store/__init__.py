@@ -1,0 +1,1 @@
+"""Adapters to the outside world: SQLAlchemy records + repositories and the object store."""

@@ -1,0 +1,1 @@
+"""Celery app, queues, thin stage adapters, the orchestrator and the embedded executor."""

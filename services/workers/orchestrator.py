@@ -1,0 +1,333 @@
+"""The orchestrator: creates jobs with their stage rows, claims and completes shards, and
+advances each job's DAG in the database (Postgres is the source of truth; Redis only carries
+messages). Every function here takes a session and returns the shards that became ready; the
+caller (Celery task, API route or embedded executor) enqueues them after commit."""
+
+from __future__ import annotations
+
+import os
+import socket
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Literal
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from services.core.costs import CostItem
+from services.core.dag import (
+    TERMINAL_JOB_STATES,
+    TERMINAL_STAGE_STATES,
+    DagNode,
+    JobState,
+    StageState,
+)
+from services.store import repo
+from services.store.db import is_postgres
+from services.store.models import Job, StageRun, utcnow
+
+
+@dataclass(frozen=True)
+class ShardRef:
+    """Enough to enqueue a shard: the row id travels in the message, the queue routes it."""
+
+    stage_run_id: int
+    job_id: str
+    stage: str
+    shard: int
+    queue: str
+
+
+def _ref(row: StageRun) -> ShardRef:
+    return ShardRef(row.id, row.job_id, row.stage, row.shard, row.queue)
+
+
+def worker_identity() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _holder_is_dead(worker_id: str | None) -> bool:
+    """True when the holder ran on this host and its process is gone (a killed pool child)."""
+    if not worker_id or ":" not in worker_id:
+        return False
+    host, _, pid = worker_id.rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def create_job(
+    session: Session, *, job_id: str, tenant_id: str, manifest: dict, dag: list[DagNode],
+    upload_key: str, upload_filename: str, upload_size: int, upload_sha256: str,
+    video_probe: dict, human_costs: list[CostItem],
+) -> tuple[Job, list[ShardRef]]:
+    """Inserts the job, one PENDING row per stage shard and the human costs known now; then
+    advances the DAG (roots become QUEUED). Returns the job and the shards to enqueue."""
+    job = Job(
+        id=job_id, tenant_id=tenant_id, status=JobState.QUEUED,
+        instruction=manifest["instruction"], manifest=manifest,
+        dag=[n.to_dict() for n in dag], upload_key=upload_key, upload_filename=upload_filename,
+        upload_size=upload_size, upload_sha256=upload_sha256, video_probe=video_probe,
+    )
+    session.add(job)
+    session.flush()  # the job row first: costs reference it without an ORM relationship
+    for node in dag:
+        for shard in range(node.shards):
+            session.add(StageRun(job_id=job_id, stage=node.stage, shard=shard,
+                                 queue=str(node.queue), state=StageState.PENDING))
+    repo.add_costs(session, job_id=job_id, items=human_costs)
+    session.flush()
+    return job, advance_job(session, job_id=job_id, available=None)
+
+
+def _lock_job(session: Session, job_id: str) -> Job | None:
+    query = select(Job).where(Job.id == job_id)
+    if is_postgres(session):
+        query = query.with_for_update()
+    return session.scalar(query)
+
+
+def _fail_job(session: Session, job: Job, reason: str, now: datetime) -> None:
+    job.status = JobState.FAILED
+    job.error = reason
+    job.finished_at = now
+    session.execute(
+        update(StageRun)
+        .where(StageRun.job_id == job.id,
+               StageRun.state.in_([StageState.PENDING, StageState.QUEUED]))
+        .values(state=StageState.CANCELLED, error="job failed: " + reason, finished_at=now)
+    )
+
+
+def advance_job(
+    session: Session, *, job_id: str, available: set[str] | frozenset[str] | None
+) -> list[ShardRef]:
+    """Moves a job forward: PENDING shards whose inputs are complete become QUEUED; a failed
+    shard or an unavailable stage fails the job; a complete DAG succeeds it. Fan-in counts
+    distinct succeeded shard ids in the database, under a lock on the job row, so a shard
+    delivered twice can never release its successors twice. `available`=None skips the
+    availability check (used at creation; the check happens when a stage becomes ready)."""
+    job = _lock_job(session, job_id)
+    if job is None or job.status in TERMINAL_JOB_STATES:
+        return []
+    now = utcnow()
+    nodes = [DagNode.from_dict(d) for d in job.dag]
+
+    failed = session.scalars(
+        select(StageRun).where(StageRun.job_id == job_id, StageRun.state == StageState.FAILED)
+        .order_by(StageRun.id).limit(1)
+    ).first()
+    if failed is not None:
+        _fail_job(session, job, f"stage {failed.stage} shard {failed.shard}: {failed.error}", now)
+        return []
+
+    done_counts = dict(session.execute(
+        select(StageRun.stage, func.count(func.distinct(StageRun.shard)))
+        .where(StageRun.job_id == job_id, StageRun.state == StageState.SUCCEEDED)
+        .group_by(StageRun.stage)
+    ).all())
+    done = {n.stage for n in nodes if done_counts.get(n.stage, 0) >= n.shards}
+    if len(done) == len(nodes):
+        job.status = JobState.SUCCEEDED
+        job.finished_at = now
+        job.error = None
+        return []
+
+    ready: list[ShardRef] = []
+    for node in nodes:
+        if node.stage in done or not all(dep in done for dep in node.after):
+            continue
+        pending = session.scalars(
+            select(StageRun).where(StageRun.job_id == job_id, StageRun.stage == node.stage,
+                                   StageRun.state == StageState.PENDING)
+            .order_by(StageRun.shard)
+        ).all()
+        if not pending:
+            continue
+        if available is not None and node.stage not in available:
+            reason = f"stage {node.stage} is not available"
+            also = [n.stage for n in nodes if n.stage not in available and n.stage != node.stage]
+            if also:
+                reason += f" (nor are {', '.join(also)})"
+            for row in pending:
+                row.state, row.error, row.finished_at = StageState.FAILED, reason, now
+            _fail_job(session, job, reason, now)
+            return []
+        for row in pending:
+            row.state, row.enqueued_at = StageState.QUEUED, now
+            ready.append(_ref(row))
+    return ready
+
+
+@dataclass(frozen=True)
+class Claim:
+    outcome: Literal["run", "skip", "failed"]
+    reason: str
+    row_id: int
+    attempt: int = 0
+
+
+def claim_shard(
+    session: Session, *, stage_run_id: int, worker_id: str, lease_s: float, max_deliveries: int
+) -> Claim:
+    """Takes a shard for running. Duplicate deliveries of finished or live shards are skipped;
+    a shard whose previous holders were lost `max_deliveries` times is FAILED."""
+    query = select(StageRun).where(StageRun.id == stage_run_id)
+    if is_postgres(session):
+        query = query.with_for_update()
+    row = session.scalar(query)
+    if row is None:
+        return Claim("skip", "unknown shard", stage_run_id)
+    job = session.get(Job, row.job_id)
+    now = utcnow()
+    if job is None or job.status in TERMINAL_JOB_STATES:
+        if row.state in (StageState.QUEUED, StageState.RUNNING, StageState.PENDING):
+            row.state, row.finished_at = StageState.CANCELLED, now
+            row.error = row.error or f"job is {job.status if job else 'gone'}"
+        return Claim("skip", "job is finished", row.id)
+    if row.state in TERMINAL_STAGE_STATES:
+        return Claim("skip", f"shard already {row.state}", row.id)
+    if row.state == StageState.PENDING:
+        return Claim("skip", "shard is not ready", row.id)
+    if row.state == StageState.RUNNING:
+        lease_live = row.lease_expires_at is not None and row.lease_expires_at > now
+        if lease_live and not _holder_is_dead(row.worker_id):
+            return Claim("skip", f"shard is running on {row.worker_id}", row.id)
+    lost = row.deliveries - row.transient_retries
+    if lost >= max_deliveries:
+        row.state, row.finished_at = StageState.FAILED, now
+        row.error = (
+            f"shard was delivered {row.deliveries} times and its worker was lost each time "
+            f"(last on {row.worker_id}); giving up after {max_deliveries} deliveries"
+        )
+        return Claim("failed", row.error, row.id)
+    row.deliveries += 1
+    row.attempts += 1
+    row.state = StageState.RUNNING
+    row.worker_id = worker_id
+    row.started_at = now
+    row.lease_expires_at = now + timedelta(seconds=lease_s)
+    row.error = None
+    if job.status == JobState.QUEUED:
+        job.status = JobState.RUNNING
+    return Claim("run", "claimed", row.id, row.attempts)
+
+
+def renew_lease(session: Session, *, stage_run_id: int, worker_id: str, lease_s: float) -> bool:
+    """Extends a running shard's lease; False when this worker no longer holds it."""
+    result = session.execute(
+        update(StageRun)
+        .where(StageRun.id == stage_run_id, StageRun.worker_id == worker_id,
+               StageRun.state == StageState.RUNNING)
+        .values(lease_expires_at=utcnow() + timedelta(seconds=lease_s))
+    )
+    return result.rowcount == 1
+
+
+def complete_shard(
+    session: Session, *, stage_run_id: int, worker_id: str, artifacts: list, metrics: dict,
+    costs: list[CostItem], wall_s: float, cpu_s: float, available: set[str] | frozenset[str],
+) -> list[ShardRef]:
+    """Records a finished shard (outputs already in the store) and advances the job."""
+    row = session.get(StageRun, stage_run_id)
+    repo.add_costs(session, job_id=row.job_id, items=costs, stage=row.stage, shard=row.shard,
+                   attempt=row.attempts)
+    if row.state != StageState.RUNNING:
+        return []  # cancelled meanwhile, or a duplicate finished first: outputs are identical
+    repo.record_artifacts(session, job_id=row.job_id, stage=row.stage, shard=row.shard,
+                          objects=artifacts)
+    now = utcnow()
+    row.state, row.finished_at = StageState.SUCCEEDED, now
+    row.metrics, row.wall_s, row.cpu_s = metrics, wall_s, cpu_s
+    row.lease_expires_at, row.error = None, None
+    return advance_job(session, job_id=row.job_id, available=available)
+
+
+def fail_shard(
+    session: Session, *, stage_run_id: int, reason: str, costs: list[CostItem],
+    wall_s: float, cpu_s: float, available: set[str] | frozenset[str],
+) -> list[ShardRef]:
+    row = session.get(StageRun, stage_run_id)
+    repo.add_costs(session, job_id=row.job_id, items=costs, stage=row.stage, shard=row.shard,
+                   attempt=row.attempts)
+    if row.state != StageState.RUNNING:
+        return []
+    row.state, row.finished_at, row.error = StageState.FAILED, utcnow(), reason
+    row.wall_s, row.cpu_s, row.lease_expires_at = wall_s, cpu_s, None
+    return advance_job(session, job_id=row.job_id, available=available)
+
+
+def release_for_retry(
+    session: Session, *, stage_run_id: int, reason: str, costs: list[CostItem],
+    max_transient_retries: int, available: set[str] | frozenset[str],
+) -> tuple[bool, int, list[ShardRef]]:
+    """After a transient error: back to QUEUED for another try, or FAILED when retries are
+    used up. Returns (will_retry, retry_number, shards to enqueue)."""
+    row = session.get(StageRun, stage_run_id)
+    repo.add_costs(session, job_id=row.job_id, items=costs, stage=row.stage, shard=row.shard,
+                   attempt=row.attempts)
+    if row.state != StageState.RUNNING:
+        return False, 0, []
+    if row.transient_retries >= max_transient_retries:
+        row.state, row.finished_at = StageState.FAILED, utcnow()
+        row.error = f"gave up after {row.transient_retries} retries: {reason}"
+        return False, 0, advance_job(session, job_id=row.job_id, available=available)
+    row.transient_retries += 1
+    row.state, row.error, row.lease_expires_at = StageState.QUEUED, reason, None
+    row.enqueued_at = utcnow()
+    return True, row.transient_retries, [_ref(row)]
+
+
+def cancel_job(session: Session, *, job: Job) -> None:
+    if job.status in TERMINAL_JOB_STATES:
+        return
+    now = utcnow()
+    job.status, job.finished_at, job.error = JobState.CANCELLED, now, "cancelled by user"
+    session.execute(
+        update(StageRun)
+        .where(StageRun.job_id == job.id, StageRun.state.not_in(list(TERMINAL_STAGE_STATES)))
+        .values(state=StageState.CANCELLED, finished_at=now, error="cancelled by user",
+                lease_expires_at=None)
+    )
+
+
+def retry_job(
+    session: Session, *, job: Job, available: set[str] | frozenset[str]
+) -> list[ShardRef]:
+    """Re-runs failed and cancelled shards only; succeeded shards and their outputs stay."""
+    if job.status not in (JobState.FAILED, JobState.CANCELLED):
+        return []
+    session.execute(
+        update(StageRun)
+        .where(StageRun.job_id == job.id,
+               StageRun.state.in_([StageState.FAILED, StageState.CANCELLED]))
+        .values(state=StageState.PENDING, error=None, deliveries=0, transient_retries=0,
+                worker_id=None, lease_expires_at=None, finished_at=None)
+    )
+    job.status, job.error, job.finished_at = JobState.RUNNING, None, None
+    session.flush()
+    return advance_job(session, job_id=job.id, available=available)
+
+
+def find_stalled_shards(session: Session, *, requeue_stale_queued_s: float) -> list[ShardRef]:
+    """Shards whose message may be lost: RUNNING with an expired lease (not re-sent since it
+    expired) or QUEUED for longer than `requeue_stale_queued_s`. Marks them re-sent now."""
+    now = utcnow()
+    stale_queued = now - timedelta(seconds=requeue_stale_queued_s)
+    query = select(StageRun).where(
+        ((StageRun.state == StageState.RUNNING) & (StageRun.lease_expires_at < now)
+         & ((StageRun.enqueued_at.is_(None)) | (StageRun.enqueued_at < StageRun.lease_expires_at)))
+        | ((StageRun.state == StageState.QUEUED) & (StageRun.enqueued_at < stale_queued))
+    ).order_by(StageRun.id).limit(500)
+    if is_postgres(session):
+        query = query.with_for_update(skip_locked=True)
+    rows = session.scalars(query).all()
+    for row in rows:
+        row.enqueued_at = now
+    return [_ref(r) for r in rows]

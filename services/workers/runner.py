@@ -1,0 +1,158 @@
+"""Runs one stage shard wherever it is called from (Celery task, embedded executor, test):
+claim, run the stage adapter under a renewed lease, measure wall/CPU time, record the result."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+from sqlalchemy.exc import SQLAlchemyError
+
+from services.core.costs import machine_costs
+from services.core.errors import DreamError, StageUnavailable, TransientError
+from services.core.manifest import WorkspaceManifest
+from services.settings import Settings
+from services.store.db import session_scope
+from services.store.models import Job, StageRun
+from services.store.objects import ObjectStore, object_store_from_settings
+from services.workers import orchestrator
+from services.workers.orchestrator import ShardRef
+from services.workers.registry import ShardContext, StageImpl, load_stages, scratch_dir
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Runtime:
+    """Settings + store + stage registry: everything a shard needs besides its row."""
+
+    settings: Settings
+    store: ObjectStore
+    stages: dict[str, StageImpl]
+    worker_kind: str = "cpu"
+
+    @cached_property
+    def available(self) -> frozenset[str]:
+        return frozenset(self.stages)
+
+    def session(self):
+        return session_scope(self.settings.database_url)
+
+
+def build_runtime(settings: Settings, *, worker_kind: str = "cpu") -> Runtime:
+    return Runtime(settings, object_store_from_settings(settings),
+                   load_stages(settings.extra_stage_modules), worker_kind)
+
+
+@dataclass
+class ShardResult:
+    outcome: str  # succeeded | failed | retry | skipped
+    ready: list[ShardRef] = field(default_factory=list)
+    retry_in_s: float = 0.0
+    message: str = ""
+
+
+class _LeaseKeeper(threading.Thread):
+    """Renews the shard's lease every lease/3 seconds while the stage runs."""
+
+    def __init__(self, rt: Runtime, stage_run_id: int, worker_id: str) -> None:
+        super().__init__(daemon=True, name=f"lease-{stage_run_id}")
+        self._rt, self._id, self._worker = rt, stage_run_id, worker_id
+        self._stop_event = threading.Event()
+
+    def run(self) -> None:
+        period = self._rt.settings.lease_s / 3
+        while not self._stop_event.wait(period):
+            try:
+                with self._rt.session() as s:
+                    orchestrator.renew_lease(s, stage_run_id=self._id, worker_id=self._worker,
+                                             lease_s=self._rt.settings.lease_s)
+            except SQLAlchemyError as exc:  # the next renewal may succeed; the lease has slack
+                log.warning("lease renewal of shard %s failed: %s", self._id, exc)
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+
+def retry_backoff_s(retry_number: int) -> float:
+    return min(2.0 ** retry_number, 60.0)
+
+
+def execute_shard(
+    rt: Runtime, stage_run_id: int, *, worker_id: str | None = None,
+    progress: Callable[[float, str], None] | None = None,
+) -> ShardResult:
+    worker_id = worker_id or orchestrator.worker_identity()
+    settings = rt.settings
+    with rt.session() as s:
+        claim = orchestrator.claim_shard(s, stage_run_id=stage_run_id, worker_id=worker_id,
+                                         lease_s=settings.lease_s,
+                                         max_deliveries=settings.max_deliveries)
+        if claim.outcome == "failed":
+            row = s.get(StageRun, stage_run_id)
+            ready = orchestrator.advance_job(s, job_id=row.job_id, available=rt.available)
+            return ShardResult("failed", ready, message=claim.reason)
+        if claim.outcome == "skip":
+            return ShardResult("skipped", message=claim.reason)
+        row = s.get(StageRun, stage_run_id)
+        job = s.get(Job, row.job_id)
+        shards = next(int(n["shards"]) for n in job.dag if n["stage"] == row.stage)
+        ctx_args = dict(job_id=job.id, tenant_id=job.tenant_id, stage=row.stage, shard=row.shard,
+                        shards=shards, attempt=claim.attempt, upload_key=job.upload_key)
+        manifest_data = job.manifest
+
+    keeper = _LeaseKeeper(rt, stage_run_id, worker_id)
+    keeper.start()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    error: BaseException | None = None
+    outcome = None
+    try:
+        impl = rt.stages.get(ctx_args["stage"])
+        if impl is None:
+            raise StageUnavailable(ctx_args["stage"])
+        with scratch_dir(f"dream-{ctx_args['stage']}-") as tmp:
+            ctx = ShardContext(**ctx_args, manifest=WorkspaceManifest.model_validate(manifest_data),
+                               store=rt.store, workdir=Path(tmp),
+                               progress=progress or (lambda fraction, message: None))
+            outcome = impl.run(ctx)
+    except BaseException as exc:  # recorded below; KeyboardInterrupt/SystemExit re-raised
+        error = exc
+    finally:
+        keeper.stop()
+    wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
+    costs = machine_costs(wall_s, cpu_s, rt.worker_kind)
+
+    if error is not None and not isinstance(error, Exception):
+        raise error
+    with rt.session() as s:
+        if error is None:
+            ready = orchestrator.complete_shard(
+                s, stage_run_id=stage_run_id, worker_id=worker_id, artifacts=outcome.artifacts,
+                metrics=outcome.metrics, costs=costs + outcome.costs, wall_s=wall_s,
+                cpu_s=cpu_s, available=rt.available)
+            return ShardResult("succeeded", ready)
+        if isinstance(error, TransientError | SQLAlchemyError):
+            reason = f"{type(error).__name__}: {error}"
+            will_retry, n, ready = orchestrator.release_for_retry(
+                s, stage_run_id=stage_run_id, reason=reason, costs=costs,
+                max_transient_retries=settings.max_transient_retries, available=rt.available)
+            if will_retry:
+                log.warning("shard %s: transient error, retry %d: %s", stage_run_id, n, reason)
+                return ShardResult("retry", ready, retry_backoff_s(n), reason)
+            return ShardResult("failed", ready, message=reason)
+        if isinstance(error, DreamError):
+            reason = str(error)
+        else:
+            reason = f"{type(error).__name__}: {error}"
+            log.error("shard %s crashed:\n%s", stage_run_id,
+                      "".join(traceback.format_exception(error)))
+        ready = orchestrator.fail_shard(s, stage_run_id=stage_run_id, reason=reason,
+                                        costs=costs, wall_s=wall_s, cpu_s=cpu_s,
+                                        available=rt.available)
+        return ShardResult("failed", ready, message=reason)

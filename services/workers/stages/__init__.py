@@ -1,0 +1,1 @@
+"""Thin stage adapters: download inputs, call the pure stage, upload outputs."""
