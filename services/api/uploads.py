@@ -13,9 +13,8 @@ from pathlib import Path
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from services.core.errors import DreamError, InvalidInput, NotAVideoError
-from services.reconstruction.frames import describe_bytes, sniff_video_container
+from services.reconstruction.frames import SNIFF_BYTES, describe_bytes, sniff_video_container
 
-SNIFF_BYTES = 64
 # Multipart framing and the manifest ride on top of the video; allow this much beyond the limit.
 FRAMING_ALLOWANCE = 1024 * 1024
 

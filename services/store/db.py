@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import lru_cache
@@ -27,11 +28,23 @@ def get_engine(url: str) -> Engine:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
         event.listen(engine, "connect", _sqlite_pragmas)
-        return engine
-    return create_engine(
-        url, pool_pre_ping=True, pool_size=10, max_overflow=20, pool_timeout=10,
-        connect_args={"connect_timeout": 5},
-    )
+    else:
+        engine = create_engine(
+            url, pool_pre_ping=True, pool_size=10, max_overflow=20, pool_timeout=10,
+            connect_args={"connect_timeout": 5},
+        )
+    _engines[url] = engine
+    return engine
+
+
+def _forget_pools_after_fork() -> None:
+    """A forked child (Celery prefork pool) must not reuse its parent's open connections."""
+    for engine in _engines.values():
+        engine.dispose(close=False)
+
+
+_engines: dict[str, Engine] = {}
+os.register_at_fork(after_in_child=_forget_pools_after_fork)
 
 
 @lru_cache(maxsize=8)

@@ -87,9 +87,11 @@ def create_job(
 
 
 def _lock_job(session: Session, job_id: str) -> Job | None:
+    """SELECT ... FOR NO KEY UPDATE: serialises advances of one job without conflicting with
+    the KEY SHARE locks that inserting costs/artifacts (foreign keys to jobs) takes."""
     query = select(Job).where(Job.id == job_id)
     if is_postgres(session):
-        query = query.with_for_update()
+        query = query.with_for_update(key_share=True)
     return session.scalar(query)
 
 
@@ -180,7 +182,7 @@ def claim_shard(
     a shard whose previous holders were lost `max_deliveries` times is FAILED."""
     query = select(StageRun).where(StageRun.id == stage_run_id)
     if is_postgres(session):
-        query = query.with_for_update()
+        query = query.with_for_update(key_share=True)
     row = session.scalar(query)
     if row is None:
         return Claim("skip", "unknown shard", stage_run_id)

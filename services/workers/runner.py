@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.exc import OperationalError, SQLAlchemyError
+from tenacity import Retrying, retry_if_exception_type, stop_after_attempt, wait_exponential
 
 from services.core.costs import machine_costs
 from services.core.errors import DreamError, StageUnavailable, TransientError
@@ -130,6 +131,17 @@ def execute_shard(
 
     if error is not None and not isinstance(error, Exception):
         raise error
+    for attempt in Retrying(retry=retry_if_exception_type(OperationalError),
+                            stop=stop_after_attempt(4), wait=wait_exponential(0.1, max=2),
+                            reraise=True):
+        with attempt:  # a deadlock or a dropped connection while recording: record again
+            return _record(rt, stage_run_id, worker_id, outcome, error, costs, wall_s, cpu_s)
+    raise AssertionError("unreachable")
+
+
+def _record(rt: Runtime, stage_run_id: int, worker_id: str, outcome, error, costs,
+            wall_s: float, cpu_s: float) -> ShardResult:
+    settings = rt.settings
     with rt.session() as s:
         if error is None:
             ready = orchestrator.complete_shard(

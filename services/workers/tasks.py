@@ -4,6 +4,7 @@ ready. Task names are stable; payloads are ids only."""
 from __future__ import annotations
 
 import logging
+import os
 from functools import lru_cache
 
 from services.settings import get_settings
@@ -18,6 +19,11 @@ app = get_celery()
 @lru_cache(maxsize=1)
 def worker_runtime() -> Runtime:
     return build_runtime(get_settings())
+
+
+# The reconciler thread builds a runtime in the pool's parent; children forked afterwards build
+# their own (HTTP pools of the object store must not be shared across processes).
+os.register_at_fork(after_in_child=worker_runtime.cache_clear)
 
 
 def enqueue_all(refs) -> None:

@@ -1,0 +1,1 @@
+"""Factories that build deterministic synthetic inputs (videos, audio, damaged files) for tests."""

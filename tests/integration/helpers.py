@@ -1,0 +1,47 @@
+"""Helpers of the integration tests: jobs with test-only DAGs, submitted the way the API does."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sqlalchemy import select
+
+from services.core.dag import DagNode, Queue
+from services.core.manifest import parse_manifest
+from services.store.models import Job, StageRun
+from services.workers.celery_app import enqueue
+from services.workers.submission import UploadedVideo, sha256_of_file, submit_job
+from tests.factories.manifest import make_manifest
+
+
+def enqueue_strict(refs) -> None:
+    for ref in refs:
+        enqueue(ref)
+
+
+def submit_dag(rt, tenant_id: str, video: Path, dag: list[DagNode], **generation) -> str:
+    manifest = parse_manifest(make_manifest(**generation))
+    video = Path(video)
+    result = submit_job(
+        rt, tenant_id=tenant_id, manifest=manifest,
+        video=UploadedVideo(video, video.name, video.stat().st_size, sha256_of_file(video)),
+        enqueue=enqueue_strict, dag=dag)
+    return result.job_id
+
+
+def node(stage: str, shards: int = 1, after: tuple[str, ...] = (), queue: Queue = Queue.TAMP
+         ) -> DagNode:
+    return DagNode(stage, queue, after, shards)
+
+
+def job_state(rt, job_id: str) -> tuple[Job, list[StageRun]]:
+    with rt.session() as s:
+        job = s.get(Job, job_id)
+        rows = list(s.scalars(select(StageRun).where(StageRun.job_id == job_id)
+                              .order_by(StageRun.stage, StageRun.shard)).all())
+        return job, rows
+
+
+def job_finished(rt, job_id: str):
+    job, _ = job_state(rt, job_id)
+    return job if job.status in ("succeeded", "failed", "cancelled") else None
