@@ -29,12 +29,15 @@ venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) >&2
-	@$(PY) -m pip install -q --upgrade pip >&2
-	@$(PY) -m pip install -q -e '.[$(EXTRAS)]' >&2
+	@echo "setup: installing the project into $(VENV) (log: $(VENV)/install.log)" >&2
+	@{ $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e '.[$(EXTRAS)]'; } \
+		> $(VENV)/install.log 2>&1 || { tail -40 $(VENV)/install.log >&2; exit 1; }
 	@rm -f $(VENV)/.installed-* && touch $@
 
 services: setup
-	@deploy/scripts/services.sh start $(SERVICES_DIR)
+	@if deploy/scripts/services.sh status $(SERVICES_DIR) >/dev/null 2>&1; then \
+		echo "services: already running in $(SERVICES_DIR)" >&2; cat $(SERVICES_DIR)/env; \
+	else deploy/scripts/services.sh start $(SERVICES_DIR); fi
 	@set -a; source $(SERVICES_DIR)/env; set +a; $(VENV)/bin/dream db upgrade
 
 services-stop:

@@ -14,8 +14,9 @@ import typer
 
 from services.settings import get_settings
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__,
-                  pretty_exceptions_enable=False)
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help=__doc__, pretty_exceptions_enable=False
+)
 admin = typer.Typer(no_args_is_help=True, help="Tenants and API keys.")
 db = typer.Typer(no_args_is_help=True, help="Database migrations.")
 app.add_typer(admin, name="admin")
@@ -29,14 +30,21 @@ def _setup_logging(level: str = "INFO") -> None:
 
 
 @app.command()
-def serve(host: str = "127.0.0.1", port: int = 8000, workers: int = 1,
-          log_level: str = "info") -> None:
+def serve(
+    host: str = "127.0.0.1", port: int = 8000, workers: int = 1, log_level: str = "info"
+) -> None:
     """Run the HTTP API (uvicorn)."""
     import uvicorn
 
     _setup_logging(log_level.upper())
-    uvicorn.run("services.api.main:app", host=host, port=port, workers=workers,
-                log_level=log_level, access_log=False)
+    uvicorn.run(
+        "services.api.main:app",
+        host=host,
+        port=port,
+        workers=workers,
+        log_level=log_level,
+        access_log=False,
+    )
 
 
 @app.command()
@@ -55,8 +63,19 @@ def worker(
     unknown = [q for q in wanted if q not in {x.value for x in Queue}]
     if unknown:
         raise typer.BadParameter(f"unknown queues {unknown}; known: {[q.value for q in Queue]}")
-    argv = ["worker", "-Q", ",".join(wanted), "--concurrency", str(concurrency),
-            "--pool", pool, "--loglevel", log_level, "--without-gossip", "--without-mingle"]
+    argv = [
+        "worker",
+        "-Q",
+        ",".join(wanted),
+        "--concurrency",
+        str(concurrency),
+        "--pool",
+        pool,
+        "--loglevel",
+        log_level,
+        "--without-gossip",
+        "--without-mingle",
+    ]
     if name:
         argv += ["-n", name]
     get_celery().worker_main(argv)
@@ -120,8 +139,11 @@ def _client(api: str | None, key: str | None):
     key = key or (settings.api_key.get_secret_value() if settings.api_key else None)
     if not key:
         raise typer.BadParameter("no API key: pass --key or set DREAM_API_KEY")
-    return httpx.Client(base_url=api or settings.api_url, timeout=httpx.Timeout(30, read=600),
-                        headers={"Authorization": f"Bearer {key}"})
+    return httpx.Client(
+        base_url=api or settings.api_url,
+        timeout=httpx.Timeout(30, read=600),
+        headers={"Authorization": f"Bearer {key}"},
+    )
 
 
 def _print_job(job: dict) -> None:
@@ -131,8 +153,10 @@ def _print_job(job: dict) -> None:
         typer.echo(f"  {s['stage']:<12} {s['state']:<10} {counts}")
     costs = job.get("costs")
     if costs:
-        typer.echo(f"  human {costs['human_seconds']:.0f} s, machine wall "
-                   f"{costs['machine_wall_seconds']:.1f} s / cpu {costs['machine_cpu_seconds']:.1f} s")
+        typer.echo(
+            f"  human {costs['human_seconds']:.0f} s, machine wall "
+            f"{costs['machine_wall_seconds']:.1f} s / cpu {costs['machine_cpu_seconds']:.1f} s"
+        )
     if job.get("error"):
         typer.echo(f"  error: {job['error']}")
 
@@ -166,16 +190,22 @@ def _watch(client, job_id: str, interval: float = 2.0) -> dict:
 def submit(
     video: Annotated[Path, typer.Argument(exists=True, dir_okay=False)],
     manifest: Annotated[Path, typer.Option(exists=True, dir_okay=False)],
-    api: str | None = None, key: str | None = None,
+    api: str | None = None,
+    key: str | None = None,
     idempotency_key: str | None = None,
     watch: bool = False,
 ) -> None:
     """Upload a video + manifest to the API; with --watch, follow the job to the end."""
     headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
     with _client(api, key) as client, video.open("rb") as fh:
-        resp = client.post("/v1/jobs", headers=headers, files={
-            "video": (video.name, fh, "application/octet-stream"),
-            "manifest": ("manifest.json", manifest.read_bytes(), "application/json")})
+        resp = client.post(
+            "/v1/jobs",
+            headers=headers,
+            files={
+                "video": (video.name, fh, "application/octet-stream"),
+                "manifest": ("manifest.json", manifest.read_bytes(), "application/json"),
+            },
+        )
         if resp.status_code != 202:
             _fail_http(resp)
         job = resp.json()
@@ -186,8 +216,12 @@ def submit(
 
 
 @app.command()
-def status(job_id: str, api: str | None = None, key: str | None = None,
-           as_json: Annotated[bool, typer.Option("--json")] = False) -> None:
+def status(
+    job_id: str,
+    api: str | None = None,
+    key: str | None = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
     """Show a job's state, stages and costs."""
     with _client(api, key) as client:
         resp = client.get(f"/v1/jobs/{job_id}")
@@ -211,7 +245,7 @@ def run(
     """Run the whole job in this process (SQLite + a local directory); prints the outputs."""
     from services.core.errors import InvalidInput
     from services.core.manifest import parse_manifest
-    from services.workers.executor import open_embedded, run_embedded
+    from services.workers.executor import run_embedded
 
     _setup_logging("WARNING")
     data = json.loads(manifest.read_text())
@@ -227,16 +261,8 @@ def run(
         for e in exc.errors:
             typer.echo(f"  {e['path']}: {e['message']}", err=True)
         raise typer.Exit(2) from None
-    rt = open_embedded(workdir)
-    from services.api.schemas import job_public
-    from services.store import repo
-    from services.store.models import Job
-
-    with rt.session() as s:
-        job = s.get(Job, result.job_id)
-        public = job_public(job, repo.list_costs(s, job_id=job.id)).model_dump(mode="json")
     typer.echo("")
-    _print_job(public)
+    _print_job(result.report)
     typer.echo(f"outputs: {result.store_dir}/jobs/{result.job_id}/")
     typer.echo(f"records: {result.workdir / 'dream.db'}")
     raise typer.Exit(0 if result.status == "succeeded" else 1)

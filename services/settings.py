@@ -1,4 +1,5 @@
-"""The one settings class (environment variables prefixed DREAM_), built lazily by get_settings()."""
+"""The one settings class (environment variables prefixed DREAM_), built lazily by
+get_settings()."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from typing import Literal
 
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.engine import make_url
 
 # Values that must never reach a non-development deployment.
 _PLACEHOLDER_SECRETS = {"", "change-me", "changeme", "minioadmin", "password", "secret", "dream"}
@@ -39,7 +41,9 @@ class Settings(BaseSettings):
     presign_expiry_s: int = Field(default=3600, ge=60, le=7 * 24 * 3600)
 
     # Orchestration.
-    lease_s: float = Field(default=120.0, gt=0, description="a running shard's lease; renewed at 1/3")
+    lease_s: float = Field(
+        default=120.0, gt=0, description="a running shard's lease; renewed at 1/3"
+    )
     max_deliveries: int = Field(default=3, ge=1, description="claims of one shard before FAILED")
     max_transient_retries: int = Field(default=5, ge=0)
     reconcile_interval_s: float = Field(default=15.0, ge=0, description="0 disables the thread")
@@ -52,20 +56,21 @@ class Settings(BaseSettings):
     # API.
     api_url: str = "http://127.0.0.1:8000"
     api_key: SecretStr | None = None
-    page_size_max: int = 200
 
     @model_validator(mode="after")
     def _refuse_placeholders_outside_development(self):
-        if self.env == "production" and self.s3_endpoint:
-            if self.s3_secret_key.get_secret_value().lower() in _PLACEHOLDER_SECRETS:
-                raise ValueError("DREAM_S3_SECRET_KEY is a placeholder; set a real secret")
-        if self.env == "production" and "://dream:dream@" in self.database_url:
-            raise ValueError("DREAM_DATABASE_URL uses a placeholder password")
+        if self.env == "development":
+            return self
+        secret = self.s3_secret_key.get_secret_value().lower()
+        if self.s3_endpoint and secret in _PLACEHOLDER_SECRETS:
+            raise ValueError("DREAM_S3_SECRET_KEY is a placeholder; set a real secret")
+        url = make_url(self.database_url)
+        if (
+            url.get_backend_name() != "sqlite"
+            and (url.password or "").lower() in _PLACEHOLDER_SECRETS
+        ):
+            raise ValueError("DREAM_DATABASE_URL has a placeholder password; set a real one")
         return self
-
-    @property
-    def embedded_store(self) -> bool:
-        return not self.s3_endpoint
 
 
 @lru_cache(maxsize=1)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from tests.factories.video import make_video  # noqa: E402
+from tests.factories.video import make_video
 
 
 def main() -> None:

@@ -22,8 +22,11 @@ log = logging.getLogger(__name__)
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
-    app = FastAPI(title="DREAM", version="0.1.0",
-                  description="Workspace video + one instruction -> LeRobot training data.")
+    app = FastAPI(
+        title="DREAM",
+        version="0.1.0",
+        description="Workspace video + one instruction -> LeRobot training data.",
+    )
     app.state.runtime = build_runtime(settings, worker_kind="api")
     try:
         app.state.runtime.store.ensure_ready()
@@ -39,18 +42,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(UploadTooLarge)
     async def _too_large(_: Request, exc: UploadTooLarge) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=413,
-                            headers={"Connection": "close"})
+        return JSONResponse({"detail": str(exc)}, status_code=413, headers={"Connection": "close"})
 
     @app.exception_handler(TransientError)
     async def _transient(_: Request, exc: TransientError) -> JSONResponse:
-        return JSONResponse({"detail": f"service unavailable: {exc}"}, status_code=503,
-                            headers={"Retry-After": "5"})
+        return JSONResponse(
+            {"detail": f"service unavailable: {exc}"}, status_code=503, headers={"Retry-After": "5"}
+        )
 
     async def _database_down(_: Request, exc: Exception) -> JSONResponse:
         log.warning("database error: %s", type(exc).__name__)
-        return JSONResponse({"detail": "service unavailable: database unavailable"},
-                            status_code=503, headers={"Retry-After": "5"})
+        return JSONResponse(
+            {"detail": "service unavailable: database unavailable"},
+            status_code=503,
+            headers={"Retry-After": "5"},
+        )
 
     for exc_type in (OperationalError, PoolTimeout, DBAPIError):
         app.add_exception_handler(exc_type, _database_down)

@@ -89,7 +89,9 @@ class _State:
         if self.part.name == "video":
             self.video_size += len(chunk)
             if self.video_size > self.max_video:
-                self.error = UploadTooLarge(f"video is larger than the limit of {self.max_video} bytes")
+                self.error = UploadTooLarge(
+                    f"video is larger than the limit of {self.max_video} bytes"
+                )
                 return
             if not self.sniffed:
                 self.head += chunk[: SNIFF_BYTES - len(self.head)]
@@ -112,9 +114,18 @@ class _State:
             self.error = NotAVideoError(f"not a video: found {describe_bytes(self.head)}")
 
     def callbacks(self) -> dict:
-        return {name: getattr(self, name) for name in (
-            "on_part_begin", "on_header_field", "on_header_value", "on_header_end",
-            "on_headers_finished", "on_part_data", "on_part_end")}
+        return {
+            name: getattr(self, name)
+            for name in (
+                "on_part_begin",
+                "on_header_field",
+                "on_header_value",
+                "on_header_end",
+                "on_headers_finished",
+                "on_part_data",
+                "on_part_end",
+            )
+        }
 
     def discard(self) -> None:
         self.tmp.close()
@@ -122,8 +133,13 @@ class _State:
 
 
 async def parse_job_upload(
-    content_type: str, content_length: str | None, body: AsyncIterator[bytes], *,
-    max_video_bytes: int, max_manifest_bytes: int, tmp_dir: Path | None = None,
+    content_type: str,
+    content_length: str | None,
+    body: AsyncIterator[bytes],
+    *,
+    max_video_bytes: int,
+    max_manifest_bytes: int,
+    tmp_dir: Path | None = None,
 ) -> ParsedUpload:
     """Reads a multipart/form-data body with parts `video` (file) and `manifest` (JSON).
     Raises UploadTooLarge, NotAVideoError or InvalidInput; the caller deletes video_path."""
@@ -133,13 +149,17 @@ async def parse_job_upload(
         except ValueError:
             raise InvalidInput("Content-Length is not a number") from None
         if declared > max_video_bytes + max_manifest_bytes + FRAMING_ALLOWANCE:
-            raise UploadTooLarge(f"request body of {declared} bytes exceeds the upload limit "
-                                 f"of {max_video_bytes} bytes")
+            raise UploadTooLarge(
+                f"request body of {declared} bytes exceeds the upload limit "
+                f"of {max_video_bytes} bytes"
+            )
     mime, options = parse_options_header(content_type or "")
     boundary = options.get(b"boundary")
     if mime != b"multipart/form-data" or not boundary:
-        raise InvalidInput("expected multipart/form-data with parts 'video' and 'manifest'",
-                           errors=[{"path": "body", "message": f"content type is {content_type!r}"}])
+        raise InvalidInput(
+            "expected multipart/form-data with parts 'video' and 'manifest'",
+            errors=[{"path": "body", "message": f"content type is {content_type!r}"}],
+        )
     state = _State(tmp_dir, max_video_bytes, max_manifest_bytes)
     parser = MultipartParser(boundary, state.callbacks())
     try:
@@ -150,17 +170,26 @@ async def parse_job_upload(
         parser.finalize()
         if state.error is not None:
             raise state.error
-        missing = [n for n, seen in (("video", state.video_seen),
-                                     ("manifest", state.manifest_seen)) if not seen]
+        missing = [
+            n
+            for n, seen in (("video", state.video_seen), ("manifest", state.manifest_seen))
+            if not seen
+        ]
         if missing:
-            raise InvalidInput(f"missing form part(s): {', '.join(missing)}",
-                               errors=[{"path": f"body.{n}", "message": "field required"}
-                                       for n in missing])
+            raise InvalidInput(
+                f"missing form part(s): {', '.join(missing)}",
+                errors=[{"path": f"body.{n}", "message": "field required"} for n in missing],
+            )
         if state.video_size == 0:
             raise NotAVideoError("not a video: found empty file")
         state.tmp.close()
-        return ParsedUpload(bytes(state.manifest), state.path, state.filename, state.video_size,
-                            state.video_hash.hexdigest())
+        return ParsedUpload(
+            bytes(state.manifest),
+            state.path,
+            state.filename,
+            state.video_size,
+            state.video_hash.hexdigest(),
+        )
     except BaseException as exc:
         state.discard()
         if isinstance(exc, DreamError):

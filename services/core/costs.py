@@ -26,7 +26,9 @@ class CostItem:
             raise ValueError("cost seconds must be non-negative")
 
 
-def human_costs_at_submission(manifest: WorkspaceManifest, video_duration_s: float) -> list[CostItem]:
+def human_costs_at_submission(
+    manifest: WorkspaceManifest, video_duration_s: float
+) -> list[CostItem]:
     """Human time known when a job is submitted. Capture defaults to the video length."""
     declared = manifest.human_time
     items = [

@@ -144,8 +144,16 @@ class HumanTime(_Model):
 
 
 StageName = Literal[
-    "ingest", "reconstruct", "align", "decompose", "taskspec", "tamp", "augment", "render",
-    "assemble", "publish",
+    "ingest",
+    "reconstruct",
+    "align",
+    "decompose",
+    "taskspec",
+    "tamp",
+    "augment",
+    "render",
+    "assemble",
+    "publish",
 ]
 
 

@@ -30,7 +30,11 @@ def get_engine(url: str) -> Engine:
         event.listen(engine, "connect", _sqlite_pragmas)
     else:
         engine = create_engine(
-            url, pool_pre_ping=True, pool_size=10, max_overflow=20, pool_timeout=10,
+            url,
+            pool_pre_ping=True,
+            pool_size=10,
+            max_overflow=20,
+            pool_timeout=10,
             connect_args={"connect_timeout": 5},
         )
     _engines[url] = engine

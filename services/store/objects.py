@@ -91,7 +91,7 @@ class _StoreHelpers:
         """Downloads every object under `prefix` into dest, keeping relative paths."""
         out = []
         for key in self.list(prefix):  # type: ignore[attr-defined]
-            rel = key[len(prefix):].lstrip("/")
+            rel = key[len(prefix) :].lstrip("/")
             target = Path(dest) / rel
             self.get_file(key, target)  # type: ignore[attr-defined]
             out.append(target)
@@ -180,20 +180,35 @@ class S3ObjectStore(_StoreHelpers):
     """Objects in one bucket of an S3 server, through the MinIO Python SDK."""
 
     def __init__(
-        self, endpoint: str, access_key: str, secret_key: str, bucket: str,
-        *, secure: bool = False, region: str | None = None, timeout_s: float = 10.0,
+        self,
+        endpoint: str,
+        access_key: str,
+        secret_key: str,
+        bucket: str,
+        *,
+        secure: bool = False,
+        region: str | None = None,
+        timeout_s: float = 10.0,
     ) -> None:
         import urllib3
         from minio import Minio
 
         http = urllib3.PoolManager(
             timeout=urllib3.Timeout(connect=timeout_s, read=max(60.0, timeout_s)),
-            retries=urllib3.Retry(total=2, backoff_factor=0.2, status_forcelist=[500, 502, 503, 504]),
+            retries=urllib3.Retry(
+                total=2, backoff_factor=0.2, status_forcelist=[500, 502, 503, 504]
+            ),
             maxsize=16,
         )
         self.bucket = bucket
-        self._client = Minio(endpoint, access_key=access_key, secret_key=secret_key,
-                             secure=secure, region=region, http_client=http)
+        self._client = Minio(
+            endpoint,
+            access_key=access_key,
+            secret_key=secret_key,
+            secure=secure,
+            region=region,
+            http_client=http,
+        )
 
     @contextmanager
     def _translate(self, what: str) -> Iterator[None]:
@@ -223,8 +238,9 @@ class S3ObjectStore(_StoreHelpers):
     def put_stream(self, key: str, stream: BinaryIO, length: int = -1) -> ObjectInfo:
         reader = _HashingReader(stream)
         with self._translate(f"put {key}"):
-            self._client.put_object(self.bucket, _check_key(key), reader, length=length,
-                                    part_size=PART_SIZE)
+            self._client.put_object(
+                self.bucket, _check_key(key), reader, length=length, part_size=PART_SIZE
+            )
         return ObjectInfo(key, reader.size, reader.sha256)
 
     def get_file(self, key: str, path: Path) -> None:
@@ -246,8 +262,8 @@ class S3ObjectStore(_StoreHelpers):
     def list(self, prefix: str) -> list[str]:
         with self._translate(f"list {prefix}"):
             return sorted(
-                o.object_name for o in self._client.list_objects(self.bucket, prefix=prefix,
-                                                                 recursive=True)
+                o.object_name
+                for o in self._client.list_objects(self.bucket, prefix=prefix, recursive=True)
             )
 
     def delete(self, key: str) -> None:
@@ -276,8 +292,11 @@ def object_store_from_settings(settings) -> LocalObjectStore | S3ObjectStore:
     """The store the settings point at: S3 when DREAM_S3_ENDPOINT is set, else a directory."""
     if settings.s3_endpoint:
         return S3ObjectStore(
-            settings.s3_endpoint, settings.s3_access_key,
-            settings.s3_secret_key.get_secret_value(), settings.s3_bucket,
-            secure=settings.s3_secure, region=settings.s3_region,
+            settings.s3_endpoint,
+            settings.s3_access_key,
+            settings.s3_secret_key.get_secret_value(),
+            settings.s3_bucket,
+            secure=settings.s3_secure,
+            region=settings.s3_region,
         )
     return LocalObjectStore(settings.store_dir)

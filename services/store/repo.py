@@ -36,8 +36,12 @@ def get_tenant_by_name(session: Session, *, name: str) -> Tenant | None:
 def create_api_key(session: Session, *, tenant_id: str, label: str = "") -> tuple[ApiKey, str]:
     """Returns the record and the plaintext key; only the record is stored."""
     plaintext = API_KEY_PREFIX + secrets.token_urlsafe(32)
-    record = ApiKey(tenant_id=tenant_id, key_hash=hash_api_key(plaintext),
-                    prefix=plaintext[: len(API_KEY_PREFIX) + 6], label=label)
+    record = ApiKey(
+        tenant_id=tenant_id,
+        key_hash=hash_api_key(plaintext),
+        prefix=plaintext[: len(API_KEY_PREFIX) + 6],
+        label=label,
+    )
     session.add(record)
     session.flush()
     return record, plaintext
@@ -86,8 +90,9 @@ def get_idempotency_key(session: Session, *, tenant_id: str, key: str) -> Idempo
 def save_idempotency_key(
     session: Session, *, tenant_id: str, key: str, request_sha256: str, job_id: str
 ) -> None:
-    session.add(IdempotencyKey(tenant_id=tenant_id, key=key, request_sha256=request_sha256,
-                               job_id=job_id))
+    session.add(
+        IdempotencyKey(tenant_id=tenant_id, key=key, request_sha256=request_sha256, job_id=job_id)
+    )
 
 
 def record_artifacts(
@@ -97,8 +102,16 @@ def record_artifacts(
     for obj in objects:
         existing = session.scalar(select(Artifact).where(Artifact.key == obj.key))
         if existing is None:
-            session.add(Artifact(job_id=job_id, stage=stage, shard=shard, key=obj.key,
-                                 size=obj.size, sha256=obj.sha256))
+            session.add(
+                Artifact(
+                    job_id=job_id,
+                    stage=stage,
+                    shard=shard,
+                    key=obj.key,
+                    size=obj.size,
+                    sha256=obj.sha256,
+                )
+            )
         else:
             existing.size, existing.sha256, existing.created_at = obj.size, obj.sha256, utcnow()
 
@@ -111,16 +124,33 @@ def list_artifacts(session: Session, *, job_id: str, stage: str | None = None) -
 
 
 def add_costs(
-    session: Session, *, job_id: str, items: Iterable[CostItem], stage: str = "",
-    shard: int = -1, attempt: int = 0,
+    session: Session,
+    *,
+    job_id: str,
+    items: Iterable[CostItem],
+    stage: str = "",
+    shard: int = -1,
+    attempt: int = 0,
 ) -> None:
     for item in items:
-        session.add(CostEntry(job_id=job_id, kind=item.kind, category=item.category,
-                              source=item.source, seconds=item.seconds, stage=stage,
-                              shard=shard, attempt=attempt, worker_kind=item.worker_kind))
+        session.add(
+            CostEntry(
+                job_id=job_id,
+                kind=item.kind,
+                category=item.category,
+                source=item.source,
+                seconds=item.seconds,
+                stage=stage,
+                shard=shard,
+                attempt=attempt,
+                worker_kind=item.worker_kind,
+            )
+        )
 
 
 def list_costs(session: Session, *, job_id: str) -> list[CostEntry]:
-    return list(session.scalars(
-        select(CostEntry).where(CostEntry.job_id == job_id).order_by(CostEntry.id)
-    ).all())
+    return list(
+        session.scalars(
+            select(CostEntry).where(CostEntry.job_id == job_id).order_by(CostEntry.id)
+        ).all()
+    )

@@ -56,13 +56,20 @@ def get_celery() -> Celery:
         worker_hijack_root_logger=False,
         worker_cancel_long_running_tasks_on_connection_loss=True,
         beat_schedule={
-            "reconcile": {"task": RECONCILE_TASK, "schedule": 30.0,
-                          "options": {"queue": Queue.ASSEMBLE.value}},
+            "reconcile": {
+                "task": RECONCILE_TASK,
+                "schedule": 30.0,
+                "options": {"queue": Queue.ASSEMBLE.value},
+            },
         },
     )
     if longest >= settings.visibility_timeout_s:
-        log.info("visibility timeout %ss is below the longest time limit %ss; lost messages "
-                 "are recovered by the lease reconciler", settings.visibility_timeout_s, longest)
+        log.info(
+            "visibility timeout %ss is below the longest time limit %ss; lost messages "
+            "are recovered by the lease reconciler",
+            settings.visibility_timeout_s,
+            longest,
+        )
     return app
 
 
@@ -71,9 +78,14 @@ def enqueue(ref, *, countdown: float = 0.0) -> None:
     queue = Queue(ref.queue)
     soft, hard = TIME_LIMITS[queue]
     get_celery().send_task(
-        RUN_SHARD_TASK, args=[ref.stage_run_id], queue=queue.value,
-        soft_time_limit=soft, time_limit=hard, countdown=countdown or None,
-        retry=True, retry_policy={"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5},
+        RUN_SHARD_TASK,
+        args=[ref.stage_run_id],
+        queue=queue.value,
+        soft_time_limit=soft,
+        time_limit=hard,
+        countdown=countdown or None,
+        retry=True,
+        retry_policy={"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5},
     )
 
 

@@ -26,8 +26,13 @@ LOCAL_TENANT = "local"
 
 def embedded_settings(workdir: Path, **overrides) -> Settings:
     workdir = Path(workdir).resolve()
-    return Settings(database_url=f"sqlite:///{workdir / 'dream.db'}", store_dir=workdir / "store",
-                    s3_endpoint=None, reconcile_interval_s=0, **overrides)
+    return Settings(
+        database_url=f"sqlite:///{workdir / 'dream.db'}",
+        store_dir=workdir / "store",
+        s3_endpoint=None,
+        reconcile_interval_s=0,
+        **overrides,
+    )
 
 
 def open_embedded(workdir: Path, **overrides) -> Runtime:
@@ -42,7 +47,8 @@ def open_embedded(workdir: Path, **overrides) -> Runtime:
 def local_tenant_id(rt: Runtime) -> str:
     with rt.session() as s:
         tenant = repo.get_tenant_by_name(s, name=LOCAL_TENANT) or repo.create_tenant(
-            s, name=LOCAL_TENANT)
+            s, name=LOCAL_TENANT
+        )
         return tenant.id
 
 
@@ -53,10 +59,12 @@ class EmbeddedRun:
     error: str | None
     workdir: Path
     store_dir: Path
+    report: dict  # what GET /v1/jobs/{id} would return
 
 
-def run_job_to_completion(rt: Runtime, job_id: str, ready: list, *, show_progress: bool = True
-                          ) -> Job:
+def run_job_to_completion(
+    rt: Runtime, job_id: str, ready: list, *, show_progress: bool = True
+) -> Job:
     """Runs every shard that becomes ready, in order, until the job stops moving."""
     with rt.session() as s:
         shards = {d["stage"]: int(d["shards"]) for d in s.get(Job, job_id).dag}
@@ -66,8 +74,14 @@ def run_job_to_completion(rt: Runtime, job_id: str, ready: list, *, show_progres
         if stage not in bars:
             for other in bars.values():
                 other.refresh()
-            bars[stage] = tqdm(total=shards.get(stage, 1), desc=f"{stage:<11}", leave=True,
-                               disable=not show_progress, unit="shard", dynamic_ncols=True)
+            bars[stage] = tqdm(
+                total=shards.get(stage, 1),
+                desc=f"{stage:<11}",
+                leave=True,
+                disable=not show_progress,
+                unit="shard",
+                dynamic_ncols=True,
+            )
         return bars[stage]
 
     queue = deque(ready)
@@ -101,10 +115,23 @@ def run_embedded(
     ready: list = []
     video = Path(video)
     result = submit_job(
-        rt, tenant_id=tenant_id, manifest=manifest,
+        rt,
+        tenant_id=tenant_id,
+        manifest=manifest,
         video=UploadedVideo(video, video.name, video.stat().st_size, sha256_of_file(video)),
         enqueue=ready.extend,
     )
-    job = run_job_to_completion(rt, result.job_id, ready, show_progress=show_progress)
-    return EmbeddedRun(job.id, job.status, job.error, Path(workdir).resolve(),
-                       rt.settings.store_dir.resolve())
+    run_job_to_completion(rt, result.job_id, ready, show_progress=show_progress)
+    from services.workers.job_report import job_public
+
+    with rt.session() as s:
+        job = s.get(Job, result.job_id)
+        report = job_public(job, repo.list_costs(s, job_id=job.id)).model_dump(mode="json")
+    return EmbeddedRun(
+        job.id,
+        job.status,
+        job.error,
+        Path(workdir).resolve(),
+        rt.settings.store_dir.resolve(),
+        report,
+    )

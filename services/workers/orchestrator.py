@@ -63,24 +63,47 @@ def _holder_is_dead(worker_id: str | None) -> bool:
 
 
 def create_job(
-    session: Session, *, job_id: str, tenant_id: str, manifest: dict, dag: list[DagNode],
-    upload_key: str, upload_filename: str, upload_size: int, upload_sha256: str,
-    video_probe: dict, human_costs: list[CostItem],
+    session: Session,
+    *,
+    job_id: str,
+    tenant_id: str,
+    manifest: dict,
+    dag: list[DagNode],
+    upload_key: str,
+    upload_filename: str,
+    upload_size: int,
+    upload_sha256: str,
+    video_probe: dict,
+    human_costs: list[CostItem],
 ) -> tuple[Job, list[ShardRef]]:
     """Inserts the job, one PENDING row per stage shard and the human costs known now; then
     advances the DAG (roots become QUEUED). Returns the job and the shards to enqueue."""
     job = Job(
-        id=job_id, tenant_id=tenant_id, status=JobState.QUEUED,
-        instruction=manifest["instruction"], manifest=manifest,
-        dag=[n.to_dict() for n in dag], upload_key=upload_key, upload_filename=upload_filename,
-        upload_size=upload_size, upload_sha256=upload_sha256, video_probe=video_probe,
+        id=job_id,
+        tenant_id=tenant_id,
+        status=JobState.QUEUED,
+        instruction=manifest["instruction"],
+        manifest=manifest,
+        dag=[n.to_dict() for n in dag],
+        upload_key=upload_key,
+        upload_filename=upload_filename,
+        upload_size=upload_size,
+        upload_sha256=upload_sha256,
+        video_probe=video_probe,
     )
     session.add(job)
     session.flush()  # the job row first: costs reference it without an ORM relationship
     for node in dag:
         for shard in range(node.shards):
-            session.add(StageRun(job_id=job_id, stage=node.stage, shard=shard,
-                                 queue=str(node.queue), state=StageState.PENDING))
+            session.add(
+                StageRun(
+                    job_id=job_id,
+                    stage=node.stage,
+                    shard=shard,
+                    queue=str(node.queue),
+                    state=StageState.PENDING,
+                )
+            )
     repo.add_costs(session, job_id=job_id, items=human_costs)
     session.flush()
     return job, advance_job(session, job_id=job_id, available=None)
@@ -101,8 +124,9 @@ def _fail_job(session: Session, job: Job, reason: str, now: datetime) -> None:
     job.finished_at = now
     session.execute(
         update(StageRun)
-        .where(StageRun.job_id == job.id,
-               StageRun.state.in_([StageState.PENDING, StageState.QUEUED]))
+        .where(
+            StageRun.job_id == job.id, StageRun.state.in_([StageState.PENDING, StageState.QUEUED])
+        )
         .values(state=StageState.CANCELLED, error="job failed: " + reason, finished_at=now)
     )
 
@@ -122,18 +146,22 @@ def advance_job(
     nodes = [DagNode.from_dict(d) for d in job.dag]
 
     failed = session.scalars(
-        select(StageRun).where(StageRun.job_id == job_id, StageRun.state == StageState.FAILED)
-        .order_by(StageRun.id).limit(1)
+        select(StageRun)
+        .where(StageRun.job_id == job_id, StageRun.state == StageState.FAILED)
+        .order_by(StageRun.id)
+        .limit(1)
     ).first()
     if failed is not None:
         _fail_job(session, job, f"stage {failed.stage} shard {failed.shard}: {failed.error}", now)
         return []
 
-    done_counts = dict(session.execute(
-        select(StageRun.stage, func.count(func.distinct(StageRun.shard)))
-        .where(StageRun.job_id == job_id, StageRun.state == StageState.SUCCEEDED)
-        .group_by(StageRun.stage)
-    ).all())
+    done_counts = dict(
+        session.execute(
+            select(StageRun.stage, func.count(func.distinct(StageRun.shard)))
+            .where(StageRun.job_id == job_id, StageRun.state == StageState.SUCCEEDED)
+            .group_by(StageRun.stage)
+        ).all()
+    )
     done = {n.stage for n in nodes if done_counts.get(n.stage, 0) >= n.shards}
     if len(done) == len(nodes):
         job.status = JobState.SUCCEEDED
@@ -146,8 +174,12 @@ def advance_job(
         if node.stage in done or not all(dep in done for dep in node.after):
             continue
         pending = session.scalars(
-            select(StageRun).where(StageRun.job_id == job_id, StageRun.stage == node.stage,
-                                   StageRun.state == StageState.PENDING)
+            select(StageRun)
+            .where(
+                StageRun.job_id == job_id,
+                StageRun.stage == node.stage,
+                StageRun.state == StageState.PENDING,
+            )
             .order_by(StageRun.shard)
         ).all()
         if not pending:
@@ -225,25 +257,43 @@ def renew_lease(session: Session, *, stage_run_id: int, worker_id: str, lease_s:
     """Extends a running shard's lease; False when this worker no longer holds it."""
     result = session.execute(
         update(StageRun)
-        .where(StageRun.id == stage_run_id, StageRun.worker_id == worker_id,
-               StageRun.state == StageState.RUNNING)
+        .where(
+            StageRun.id == stage_run_id,
+            StageRun.worker_id == worker_id,
+            StageRun.state == StageState.RUNNING,
+        )
         .values(lease_expires_at=utcnow() + timedelta(seconds=lease_s))
     )
     return result.rowcount == 1
 
 
 def complete_shard(
-    session: Session, *, stage_run_id: int, worker_id: str, artifacts: list, metrics: dict,
-    costs: list[CostItem], wall_s: float, cpu_s: float, available: set[str] | frozenset[str],
+    session: Session,
+    *,
+    stage_run_id: int,
+    worker_id: str,
+    artifacts: list,
+    metrics: dict,
+    costs: list[CostItem],
+    wall_s: float,
+    cpu_s: float,
+    available: set[str] | frozenset[str],
 ) -> list[ShardRef]:
     """Records a finished shard (outputs already in the store) and advances the job."""
     row = session.get(StageRun, stage_run_id)
-    repo.add_costs(session, job_id=row.job_id, items=costs, stage=row.stage, shard=row.shard,
-                   attempt=row.attempts)
+    repo.add_costs(
+        session,
+        job_id=row.job_id,
+        items=costs,
+        stage=row.stage,
+        shard=row.shard,
+        attempt=row.attempts,
+    )
     if row.state != StageState.RUNNING:
         return []  # cancelled meanwhile, or a duplicate finished first: outputs are identical
-    repo.record_artifacts(session, job_id=row.job_id, stage=row.stage, shard=row.shard,
-                          objects=artifacts)
+    repo.record_artifacts(
+        session, job_id=row.job_id, stage=row.stage, shard=row.shard, objects=artifacts
+    )
     now = utcnow()
     row.state, row.finished_at = StageState.SUCCEEDED, now
     row.metrics, row.wall_s, row.cpu_s = metrics, wall_s, cpu_s
@@ -252,12 +302,24 @@ def complete_shard(
 
 
 def fail_shard(
-    session: Session, *, stage_run_id: int, reason: str, costs: list[CostItem],
-    wall_s: float, cpu_s: float, available: set[str] | frozenset[str],
+    session: Session,
+    *,
+    stage_run_id: int,
+    reason: str,
+    costs: list[CostItem],
+    wall_s: float,
+    cpu_s: float,
+    available: set[str] | frozenset[str],
 ) -> list[ShardRef]:
     row = session.get(StageRun, stage_run_id)
-    repo.add_costs(session, job_id=row.job_id, items=costs, stage=row.stage, shard=row.shard,
-                   attempt=row.attempts)
+    repo.add_costs(
+        session,
+        job_id=row.job_id,
+        items=costs,
+        stage=row.stage,
+        shard=row.shard,
+        attempt=row.attempts,
+    )
     if row.state != StageState.RUNNING:
         return []
     row.state, row.finished_at, row.error = StageState.FAILED, utcnow(), reason
@@ -266,14 +328,25 @@ def fail_shard(
 
 
 def release_for_retry(
-    session: Session, *, stage_run_id: int, reason: str, costs: list[CostItem],
-    max_transient_retries: int, available: set[str] | frozenset[str],
+    session: Session,
+    *,
+    stage_run_id: int,
+    reason: str,
+    costs: list[CostItem],
+    max_transient_retries: int,
+    available: set[str] | frozenset[str],
 ) -> tuple[bool, int, list[ShardRef]]:
     """After a transient error: back to QUEUED for another try, or FAILED when retries are
     used up. Returns (will_retry, retry_number, shards to enqueue)."""
     row = session.get(StageRun, stage_run_id)
-    repo.add_costs(session, job_id=row.job_id, items=costs, stage=row.stage, shard=row.shard,
-                   attempt=row.attempts)
+    repo.add_costs(
+        session,
+        job_id=row.job_id,
+        items=costs,
+        stage=row.stage,
+        shard=row.shard,
+        attempt=row.attempts,
+    )
     if row.state != StageState.RUNNING:
         return False, 0, []
     if row.transient_retries >= max_transient_retries:
@@ -294,8 +367,12 @@ def cancel_job(session: Session, *, job: Job) -> None:
     session.execute(
         update(StageRun)
         .where(StageRun.job_id == job.id, StageRun.state.not_in(list(TERMINAL_STAGE_STATES)))
-        .values(state=StageState.CANCELLED, finished_at=now, error="cancelled by user",
-                lease_expires_at=None)
+        .values(
+            state=StageState.CANCELLED,
+            finished_at=now,
+            error="cancelled by user",
+            lease_expires_at=None,
+        )
     )
 
 
@@ -307,10 +384,18 @@ def retry_job(
         return []
     session.execute(
         update(StageRun)
-        .where(StageRun.job_id == job.id,
-               StageRun.state.in_([StageState.FAILED, StageState.CANCELLED]))
-        .values(state=StageState.PENDING, error=None, deliveries=0, transient_retries=0,
-                worker_id=None, lease_expires_at=None, finished_at=None)
+        .where(
+            StageRun.job_id == job.id, StageRun.state.in_([StageState.FAILED, StageState.CANCELLED])
+        )
+        .values(
+            state=StageState.PENDING,
+            error=None,
+            deliveries=0,
+            transient_retries=0,
+            worker_id=None,
+            lease_expires_at=None,
+            finished_at=None,
+        )
     )
     job.status, job.error, job.finished_at = JobState.RUNNING, None, None
     session.flush()
@@ -322,11 +407,22 @@ def find_stalled_shards(session: Session, *, requeue_stale_queued_s: float) -> l
     expired) or QUEUED for longer than `requeue_stale_queued_s`. Marks them re-sent now."""
     now = utcnow()
     stale_queued = now - timedelta(seconds=requeue_stale_queued_s)
-    query = select(StageRun).where(
-        ((StageRun.state == StageState.RUNNING) & (StageRun.lease_expires_at < now)
-         & ((StageRun.enqueued_at.is_(None)) | (StageRun.enqueued_at < StageRun.lease_expires_at)))
-        | ((StageRun.state == StageState.QUEUED) & (StageRun.enqueued_at < stale_queued))
-    ).order_by(StageRun.id).limit(500)
+    query = (
+        select(StageRun)
+        .where(
+            (
+                (StageRun.state == StageState.RUNNING)
+                & (StageRun.lease_expires_at < now)
+                & (
+                    (StageRun.enqueued_at.is_(None))
+                    | (StageRun.enqueued_at < StageRun.lease_expires_at)
+                )
+            )
+            | ((StageRun.state == StageState.QUEUED) & (StageRun.enqueued_at < stale_queued))
+        )
+        .order_by(StageRun.id)
+        .limit(500)
+    )
     if is_postgres(session):
         query = query.with_for_update(skip_locked=True)
     rows = session.scalars(query).all()

@@ -47,8 +47,12 @@ class Runtime:
 
 
 def build_runtime(settings: Settings, *, worker_kind: str = "cpu") -> Runtime:
-    return Runtime(settings, object_store_from_settings(settings),
-                   load_stages(settings.extra_stage_modules), worker_kind)
+    return Runtime(
+        settings,
+        object_store_from_settings(settings),
+        load_stages(settings.extra_stage_modules),
+        worker_kind,
+    )
 
 
 @dataclass
@@ -72,8 +76,12 @@ class _LeaseKeeper(threading.Thread):
         while not self._stop_event.wait(period):
             try:
                 with self._rt.session() as s:
-                    orchestrator.renew_lease(s, stage_run_id=self._id, worker_id=self._worker,
-                                             lease_s=self._rt.settings.lease_s)
+                    orchestrator.renew_lease(
+                        s,
+                        stage_run_id=self._id,
+                        worker_id=self._worker,
+                        lease_s=self._rt.settings.lease_s,
+                    )
             except SQLAlchemyError as exc:  # the next renewal may succeed; the lease has slack
                 log.warning("lease renewal of shard %s failed: %s", self._id, exc)
 
@@ -82,19 +90,26 @@ class _LeaseKeeper(threading.Thread):
 
 
 def retry_backoff_s(retry_number: int) -> float:
-    return min(2.0 ** retry_number, 60.0)
+    return min(2.0**retry_number, 60.0)
 
 
 def execute_shard(
-    rt: Runtime, stage_run_id: int, *, worker_id: str | None = None,
+    rt: Runtime,
+    stage_run_id: int,
+    *,
+    worker_id: str | None = None,
     progress: Callable[[float, str], None] | None = None,
 ) -> ShardResult:
     worker_id = worker_id or orchestrator.worker_identity()
     settings = rt.settings
     with rt.session() as s:
-        claim = orchestrator.claim_shard(s, stage_run_id=stage_run_id, worker_id=worker_id,
-                                         lease_s=settings.lease_s,
-                                         max_deliveries=settings.max_deliveries)
+        claim = orchestrator.claim_shard(
+            s,
+            stage_run_id=stage_run_id,
+            worker_id=worker_id,
+            lease_s=settings.lease_s,
+            max_deliveries=settings.max_deliveries,
+        )
         if claim.outcome == "failed":
             row = s.get(StageRun, stage_run_id)
             ready = orchestrator.advance_job(s, job_id=row.job_id, available=rt.available)
@@ -104,8 +119,15 @@ def execute_shard(
         row = s.get(StageRun, stage_run_id)
         job = s.get(Job, row.job_id)
         shards = next(int(n["shards"]) for n in job.dag if n["stage"] == row.stage)
-        ctx_args = dict(job_id=job.id, tenant_id=job.tenant_id, stage=row.stage, shard=row.shard,
-                        shards=shards, attempt=claim.attempt, upload_key=job.upload_key)
+        ctx_args = {
+            "job_id": job.id,
+            "tenant_id": job.tenant_id,
+            "stage": row.stage,
+            "shard": row.shard,
+            "shards": shards,
+            "attempt": claim.attempt,
+            "upload_key": job.upload_key,
+        }
         manifest_data = job.manifest
 
     keeper = _LeaseKeeper(rt, stage_run_id, worker_id)
@@ -118,9 +140,13 @@ def execute_shard(
         if impl is None:
             raise StageUnavailable(ctx_args["stage"])
         with scratch_dir(f"dream-{ctx_args['stage']}-") as tmp:
-            ctx = ShardContext(**ctx_args, manifest=WorkspaceManifest.model_validate(manifest_data),
-                               store=rt.store, workdir=Path(tmp),
-                               progress=progress or (lambda fraction, message: None))
+            ctx = ShardContext(
+                **ctx_args,
+                manifest=WorkspaceManifest.model_validate(manifest_data),
+                store=rt.store,
+                workdir=Path(tmp),
+                progress=progress or (lambda fraction, message: None),
+            )
             outcome = impl.run(ctx)
     except BaseException as exc:  # recorded below; KeyboardInterrupt/SystemExit re-raised
         error = exc
@@ -131,29 +157,52 @@ def execute_shard(
 
     if error is not None and not isinstance(error, Exception):
         raise error
-    for attempt in Retrying(retry=retry_if_exception_type(OperationalError),
-                            stop=stop_after_attempt(4), wait=wait_exponential(0.1, max=2),
-                            reraise=True):
+    for attempt in Retrying(
+        retry=retry_if_exception_type(OperationalError),
+        stop=stop_after_attempt(4),
+        wait=wait_exponential(0.1, max=2),
+        reraise=True,
+    ):
         with attempt:  # a deadlock or a dropped connection while recording: record again
             return _record(rt, stage_run_id, worker_id, outcome, error, costs, wall_s, cpu_s)
     raise AssertionError("unreachable")
 
 
-def _record(rt: Runtime, stage_run_id: int, worker_id: str, outcome, error, costs,
-            wall_s: float, cpu_s: float) -> ShardResult:
+def _record(
+    rt: Runtime,
+    stage_run_id: int,
+    worker_id: str,
+    outcome,
+    error,
+    costs,
+    wall_s: float,
+    cpu_s: float,
+) -> ShardResult:
     settings = rt.settings
     with rt.session() as s:
         if error is None:
             ready = orchestrator.complete_shard(
-                s, stage_run_id=stage_run_id, worker_id=worker_id, artifacts=outcome.artifacts,
-                metrics=outcome.metrics, costs=costs + outcome.costs, wall_s=wall_s,
-                cpu_s=cpu_s, available=rt.available)
+                s,
+                stage_run_id=stage_run_id,
+                worker_id=worker_id,
+                artifacts=outcome.artifacts,
+                metrics=outcome.metrics,
+                costs=costs + outcome.costs,
+                wall_s=wall_s,
+                cpu_s=cpu_s,
+                available=rt.available,
+            )
             return ShardResult("succeeded", ready)
         if isinstance(error, TransientError | SQLAlchemyError):
             reason = f"{type(error).__name__}: {error}"
             will_retry, n, ready = orchestrator.release_for_retry(
-                s, stage_run_id=stage_run_id, reason=reason, costs=costs,
-                max_transient_retries=settings.max_transient_retries, available=rt.available)
+                s,
+                stage_run_id=stage_run_id,
+                reason=reason,
+                costs=costs,
+                max_transient_retries=settings.max_transient_retries,
+                available=rt.available,
+            )
             if will_retry:
                 log.warning("shard %s: transient error, retry %d: %s", stage_run_id, n, reason)
                 return ShardResult("retry", ready, retry_backoff_s(n), reason)
@@ -162,9 +211,16 @@ def _record(rt: Runtime, stage_run_id: int, worker_id: str, outcome, error, cost
             reason = str(error)
         else:
             reason = f"{type(error).__name__}: {error}"
-            log.error("shard %s crashed:\n%s", stage_run_id,
-                      "".join(traceback.format_exception(error)))
-        ready = orchestrator.fail_shard(s, stage_run_id=stage_run_id, reason=reason,
-                                        costs=costs, wall_s=wall_s, cpu_s=cpu_s,
-                                        available=rt.available)
+            log.error(
+                "shard %s crashed:\n%s", stage_run_id, "".join(traceback.format_exception(error))
+            )
+        ready = orchestrator.fail_shard(
+            s,
+            stage_run_id=stage_run_id,
+            reason=reason,
+            costs=costs,
+            wall_s=wall_s,
+            cpu_s=cpu_s,
+            available=rt.available,
+        )
         return ShardResult("failed", ready, message=reason)

@@ -68,8 +68,13 @@ def sha256_of_file(path: Path) -> str:
 
 
 def submit_job(
-    rt, *, tenant_id: str, manifest: WorkspaceManifest, video: UploadedVideo,
-    idempotency_key: str | None = None, enqueue: Callable[[list[ShardRef]], None],
+    rt,
+    *,
+    tenant_id: str,
+    manifest: WorkspaceManifest,
+    video: UploadedVideo,
+    idempotency_key: str | None = None,
+    enqueue: Callable[[list[ShardRef]], None],
     dag: list[DagNode] | None = None,
 ) -> SubmitResult:
     """Creates a job from a validated manifest and a local video file. Raises NotAVideoError,
@@ -88,13 +93,26 @@ def submit_job(
     try:
         with rt.session() as s:
             _, ready = orchestrator.create_job(
-                s, job_id=job_id, tenant_id=tenant_id, manifest=manifest.model_dump(mode="json"),
-                dag=nodes, upload_key=upload_key, upload_filename=video.filename,
-                upload_size=video.size, upload_sha256=video.sha256, video_probe=probe.to_dict(),
-                human_costs=human_costs_at_submission(manifest, probe.duration_s))
+                s,
+                job_id=job_id,
+                tenant_id=tenant_id,
+                manifest=manifest.model_dump(mode="json"),
+                dag=nodes,
+                upload_key=upload_key,
+                upload_filename=video.filename,
+                upload_size=video.size,
+                upload_sha256=video.sha256,
+                video_probe=probe.to_dict(),
+                human_costs=human_costs_at_submission(manifest, probe.duration_s),
+            )
             if idempotency_key:
-                repo.save_idempotency_key(s, tenant_id=tenant_id, key=idempotency_key,
-                                          request_sha256=fingerprint, job_id=job_id)
+                repo.save_idempotency_key(
+                    s,
+                    tenant_id=tenant_id,
+                    key=idempotency_key,
+                    request_sha256=fingerprint,
+                    job_id=job_id,
+                )
     except IntegrityError:
         _discard_upload(rt, upload_key)
         existing = _idempotent_job(rt, tenant_id, idempotency_key or "", fingerprint)

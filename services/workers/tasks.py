@@ -31,8 +31,9 @@ def enqueue_all(refs) -> None:
         try:
             enqueue(ref)
         except Exception as exc:  # the shard is QUEUED in the database: the reconciler resends
-            log.warning("enqueue of shard %s failed (reconciler will resend): %s",
-                        ref.stage_run_id, exc)
+            log.warning(
+                "enqueue of shard %s failed (reconciler will resend): %s", ref.stage_run_id, exc
+            )
 
 
 @app.task(name=RUN_SHARD_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True)

@@ -40,8 +40,11 @@ TEST_ENV = {
 def _require_services():
     missing = [v for v in REQUIRED if not os.environ.get(v)]
     if missing:
-        pytest.fail(f"integration tests need real servers ({', '.join(missing)} unset): "
-                    "run them through `make test`", pytrace=False)
+        pytest.fail(
+            f"integration tests need real servers ({', '.join(missing)} unset): "
+            "run them through `make test`",
+            pytrace=False,
+        )
 
 
 def child_env(**overrides: str) -> dict[str, str]:
@@ -84,7 +87,10 @@ def start_api(tmp_path: Path, **env: str) -> ApiServer:
     log = tmp_path / f"api-{port}.log"
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "serve", "--port", str(port)],
-        env=child_env(**env), stdout=log.open("wb"), stderr=subprocess.STDOUT, cwd=ROOT,
+        env=child_env(**env),
+        stdout=log.open("wb"),
+        stderr=subprocess.STDOUT,
+        cwd=ROOT,
         start_new_session=True,
     )
     url = f"http://127.0.0.1:{port}"
@@ -125,14 +131,31 @@ class Workers:
     tmp: Path
     started: list[subprocess.Popen] = field(default_factory=list)
 
-    def start(self, queues: str, name: str, *, pool: str = "prefork", **env: str
-              ) -> subprocess.Popen:
+    def start(
+        self, queues: str, name: str, *, pool: str = "prefork", **env: str
+    ) -> subprocess.Popen:
         log = self.tmp / f"worker-{name}.log"
         proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "worker", "--queues", queues,
-             "--pool", pool, "--concurrency", "1", "--name", f"{name}@%h",
-             "--log-level", "info"],
-            env=child_env(**env), stdout=log.open("wb"), stderr=subprocess.STDOUT, cwd=ROOT,
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "worker",
+                "--queues",
+                queues,
+                "--pool",
+                pool,
+                "--concurrency",
+                "1",
+                "--name",
+                f"{name}@%h",
+                "--log-level",
+                "info",
+            ],
+            env=child_env(**env),
+            stdout=log.open("wb"),
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
             start_new_session=True,
         )
         self.started.append(proc)

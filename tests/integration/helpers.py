@@ -23,22 +23,32 @@ def submit_dag(rt, tenant_id: str, video: Path, dag: list[DagNode], **generation
     manifest = parse_manifest(make_manifest(**generation))
     video = Path(video)
     result = submit_job(
-        rt, tenant_id=tenant_id, manifest=manifest,
+        rt,
+        tenant_id=tenant_id,
+        manifest=manifest,
         video=UploadedVideo(video, video.name, video.stat().st_size, sha256_of_file(video)),
-        enqueue=enqueue_strict, dag=dag)
+        enqueue=enqueue_strict,
+        dag=dag,
+    )
     return result.job_id
 
 
-def node(stage: str, shards: int = 1, after: tuple[str, ...] = (), queue: Queue = Queue.TAMP
-         ) -> DagNode:
+def node(
+    stage: str, shards: int = 1, after: tuple[str, ...] = (), queue: Queue = Queue.TAMP
+) -> DagNode:
     return DagNode(stage, queue, after, shards)
 
 
 def job_state(rt, job_id: str) -> tuple[Job, list[StageRun]]:
     with rt.session() as s:
         job = s.get(Job, job_id)
-        rows = list(s.scalars(select(StageRun).where(StageRun.job_id == job_id)
-                              .order_by(StageRun.stage, StageRun.shard)).all())
+        rows = list(
+            s.scalars(
+                select(StageRun)
+                .where(StageRun.job_id == job_id)
+                .order_by(StageRun.stage, StageRun.shard)
+            ).all()
+        )
         return job, rows
 
 

@@ -21,10 +21,15 @@ from tests.integration.helpers import job_state
 def _post(api, tenant, video_path, manifest: dict | str, headers=None):
     body = manifest if isinstance(manifest, str) else json.dumps(manifest)
     with open(video_path, "rb") as fh:
-        return httpx.post(f"{api.url}/v1/jobs", headers={**tenant.headers, **(headers or {})},
-                          files={"video": (video_path.name, fh, "video/mp4"),
-                                 "manifest": ("manifest.json", body, "application/json")},
-                          timeout=60)
+        return httpx.post(
+            f"{api.url}/v1/jobs",
+            headers={**tenant.headers, **(headers or {})},
+            files={
+                "video": (video_path.name, fh, "video/mp4"),
+                "manifest": ("manifest.json", body, "application/json"),
+            },
+            timeout=60,
+        )
 
 
 def _wait_job(api, tenant, job_id, timeout=90):
@@ -35,17 +40,31 @@ def _wait_job(api, tenant, job_id, timeout=90):
     return wait_for(done, timeout=timeout, what=f"job {job_id}")
 
 
-def test_curl_submission_runs_ingest_on_a_worker(api, workers, make_tenant, runtime, small_video,
-                                                 tmp_path):
+def test_curl_submission_runs_ingest_on_a_worker(
+    api, workers, make_tenant, runtime, small_video, tmp_path
+):
     tenant = make_tenant()
     workers.start("ingest", "ingest1")
     manifest_path = tmp_path / "manifest.json"
-    manifest_path.write_text(json.dumps(make_manifest(until="ingest",
-                                                      ingest={"frame_count": 12})))
+    manifest_path.write_text(json.dumps(make_manifest(until="ingest", ingest={"frame_count": 12})))
     out = subprocess.run(
-        ["curl", "-sS", "-w", "\n%{http_code}", "-H", f"Authorization: Bearer {tenant.key}",
-         "-F", f"video=@{small_video};type=video/mp4", "-F", f"manifest=<{manifest_path}",
-         f"{api.url}/v1/jobs"], capture_output=True, text=True, check=True)
+        [
+            "curl",
+            "-sS",
+            "-w",
+            "\n%{http_code}",
+            "-H",
+            f"Authorization: Bearer {tenant.key}",
+            "-F",
+            f"video=@{small_video};type=video/mp4",
+            "-F",
+            f"manifest=<{manifest_path}",
+            f"{api.url}/v1/jobs",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     body, code = out.stdout.rsplit("\n", 1)
     assert code == "202", body
     job_id = json.loads(body)["id"]
@@ -57,8 +76,12 @@ def test_curl_submission_runs_ingest_on_a_worker(api, workers, make_tenant, runt
     assert ingest["metrics"]["frames_kept"] >= 2
     assert ingest["worker_id"] and ingest["wall_s"] > 0
     kinds = {(c["kind"], c["category"]) for c in job["costs"]["entries"]}
-    assert {("human", "capture"), ("human", "calibration"), ("machine", "wall"),
-            ("machine", "cpu")} <= kinds
+    assert {
+        ("human", "capture"),
+        ("human", "calibration"),
+        ("machine", "wall"),
+        ("machine", "cpu"),
+    } <= kinds
     assert job["costs"]["human_seconds"] == pytest.approx(2.0 + 120 + 30, abs=0.1)
 
     keys = runtime.store.list(f"jobs/{job_id}/ingest/0/")
@@ -69,10 +92,14 @@ def test_curl_submission_runs_ingest_on_a_worker(api, workers, make_tenant, runt
     assert (probe["width"], probe["height"]) == (320, 240)
 
     with runtime.session() as s:
-        assert s.scalar(select(func.count()).select_from(StageRun)
-                        .where(StageRun.job_id == job_id)) == 1
-        assert s.scalar(select(func.count()).select_from(CostEntry)
-                        .where(CostEntry.job_id == job_id)) >= 4
+        assert (
+            s.scalar(select(func.count()).select_from(StageRun).where(StageRun.job_id == job_id))
+            == 1
+        )
+        assert (
+            s.scalar(select(func.count()).select_from(CostEntry).where(CostEntry.job_id == job_id))
+            >= 4
+        )
 
     artifacts = httpx.get(f"{api.url}/v1/jobs/{job_id}/artifacts", headers=tenant.headers).json()
     probe_art = next(a for a in artifacts["items"] if a["key"].endswith("probe.json"))
@@ -81,7 +108,8 @@ def test_curl_submission_runs_ingest_on_a_worker(api, workers, make_tenant, runt
 
 
 def test_embedded_run_gives_the_same_frames_as_the_distributed_run(
-        api, workers, make_tenant, runtime, small_video, tmp_path):
+    api, workers, make_tenant, runtime, small_video, tmp_path
+):
     from services.core.manifest import parse_manifest
     from services.store.objects import LocalObjectStore
     from services.workers.executor import run_embedded
@@ -95,8 +123,9 @@ def test_embedded_run_gives_the_same_frames_as_the_distributed_run(
     assert job["status"] == "succeeded"
     distributed = json.loads(runtime.store.get_bytes(f"jobs/{job['id']}/ingest/0/frames.json"))
 
-    run = run_embedded(small_video, parse_manifest(manifest), workdir=tmp_path / "embedded",
-                       show_progress=False)
+    run = run_embedded(
+        small_video, parse_manifest(manifest), workdir=tmp_path / "embedded", show_progress=False
+    )
     assert run.status == "succeeded", run.error
     local = LocalObjectStore(run.store_dir)
     embedded = json.loads(local.get_bytes(f"jobs/{run.job_id}/ingest/0/frames.json"))
@@ -110,13 +139,14 @@ def test_tenants_see_only_their_own_jobs(api, make_tenant, small_video):
     assert resp.status_code == 202, resp.text
     job_id = resp.json()["id"]
     assert httpx.get(f"{api.url}/v1/jobs/{job_id}", headers=bob.headers).status_code == 404
-    assert httpx.get(f"{api.url}/v1/jobs/{job_id}/artifacts",
-                     headers=bob.headers).status_code == 404
-    assert httpx.post(f"{api.url}/v1/jobs/{job_id}/cancel",
-                      headers=bob.headers).status_code == 404
+    assert (
+        httpx.get(f"{api.url}/v1/jobs/{job_id}/artifacts", headers=bob.headers).status_code == 404
+    )
+    assert httpx.post(f"{api.url}/v1/jobs/{job_id}/cancel", headers=bob.headers).status_code == 404
     assert httpx.get(f"{api.url}/v1/jobs", headers=bob.headers).json()["total"] == 0
-    mine = httpx.get(f"{api.url}/v1/jobs", headers=alice.headers,
-                     params={"status": "queued", "limit": 1}).json()
+    mine = httpx.get(
+        f"{api.url}/v1/jobs", headers=alice.headers, params={"status": "queued", "limit": 1}
+    ).json()
     assert mine["total"] == 1 and mine["items"][0]["id"] == job_id
     cancelled = httpx.post(f"{api.url}/v1/jobs/{job_id}/cancel", headers=alice.headers).json()
     assert cancelled["status"] == "cancelled"
@@ -125,11 +155,16 @@ def test_tenants_see_only_their_own_jobs(api, make_tenant, small_video):
 
 def test_listing_paginates(api, make_tenant, small_video):
     tenant = make_tenant()
-    ids = [_post(api, tenant, small_video, make_manifest(until="ingest", seed=i)).json()["id"]
-           for i in range(3)]
+    ids = [
+        _post(api, tenant, small_video, make_manifest(until="ingest", seed=i)).json()["id"]
+        for i in range(3)
+    ]
     first = httpx.get(f"{api.url}/v1/jobs", headers=tenant.headers, params={"limit": 2}).json()
-    second = httpx.get(f"{api.url}/v1/jobs", headers=tenant.headers,
-                       params={"limit": 2, "offset": first["next_offset"]}).json()
+    second = httpx.get(
+        f"{api.url}/v1/jobs",
+        headers=tenant.headers,
+        params={"limit": 2, "offset": first["next_offset"]},
+    ).json()
     assert first["total"] == 3 and second["next_offset"] is None
     assert sorted(j["id"] for j in first["items"] + second["items"]) == sorted(ids)
 
@@ -148,12 +183,19 @@ def test_idempotency_key_returns_the_original_job(api, make_tenant, small_video,
     assert first.status_code == again.status_code == 202
     assert first.json()["id"] == again.json()["id"]
     assert again.headers.get("Idempotent-Replayed") == "true"
-    other = _post(api, tenant, small_video, make_manifest(until="ingest", seed=99),
-                  headers={"Idempotency-Key": "abc-1"})
+    other = _post(
+        api,
+        tenant,
+        small_video,
+        make_manifest(until="ingest", seed=99),
+        headers={"Idempotency-Key": "abc-1"},
+    )
     assert other.status_code == 422 and "Idempotency-Key" in other.json()["detail"]
     with runtime.session() as s:
-        assert s.scalar(select(func.count()).select_from(Job)
-                        .where(Job.tenant_id == tenant.tenant_id)) == 1
+        assert (
+            s.scalar(select(func.count()).select_from(Job).where(Job.tenant_id == tenant.tenant_id))
+            == 1
+        )
 
 
 def test_not_a_video_is_422_saying_what_was_found(api, make_tenant, small_video, tmp_path):
@@ -196,15 +238,18 @@ def test_upload_over_the_limit_is_413(settings, make_tenant, tmp_path):
         assert resp.status_code == 413
 
         def chunks():  # no Content-Length: the limit must hold while streaming
-            yield b"--B\r\nContent-Disposition: form-data; name=\"video\"; filename=\"v.mp4\"\r\n\r\n"
+            yield b'--B\r\nContent-Disposition: form-data; name="video"; filename="v.mp4"\r\n\r\n'
             data = padded.read_bytes()
             for i in range(0, len(data), 256 * 1024):
-                yield data[i:i + 256 * 1024]
+                yield data[i : i + 256 * 1024]
             yield b"\r\n--B--\r\n"
 
-        streamed = httpx.post(f"{server.url}/v1/jobs", content=chunks(), timeout=60,
-                              headers={**tenant.headers,
-                                       "Content-Type": "multipart/form-data; boundary=B"})
+        streamed = httpx.post(
+            f"{server.url}/v1/jobs",
+            content=chunks(),
+            timeout=60,
+            headers={**tenant.headers, "Content-Type": "multipart/form-data; boundary=B"},
+        )
         assert streamed.status_code == 413
     finally:
         stop_process(server.process)

@@ -16,7 +16,16 @@ def test_docker_compose_config_is_valid():
     if exe is None:
         pytest.fail("docker-compose is missing: deploy/scripts/install-deps.sh installs it")
     result = subprocess.run(
-        [exe, "-f", str(ROOT / "docker-compose.yml"), "--env-file",
-         str(ROOT / "deploy" / ".env.example"), "config", "-q"],
-        capture_output=True, text=True)
+        [
+            exe,
+            "-f",
+            str(ROOT / "docker-compose.yml"),
+            "--env-file",
+            str(ROOT / "deploy" / ".env.example"),
+            "config",
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 0, result.stderr

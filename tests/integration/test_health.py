@@ -35,8 +35,9 @@ def _dead(kind: str, settings) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("down", ["database", "broker", "store"])
-def test_a_dependency_down_gives_503_and_says_which(down, settings, make_tenant, small_video,
-                                                    tmp_path, runtime):
+def test_a_dependency_down_gives_503_and_says_which(
+    down, settings, make_tenant, small_video, tmp_path, runtime
+):
     tenant = make_tenant()
     server = start_api(tmp_path, **_dead(down, settings))
     try:
@@ -47,9 +48,14 @@ def test_a_dependency_down_gives_503_and_says_which(down, settings, make_tenant,
         assert all(v == "ok" for k, v in checks.items() if k != down)
         with small_video.open("rb") as fh:
             resp = httpx.post(
-                f"{server.url}/v1/jobs", headers=tenant.headers, timeout=60,
-                files={"video": ("v.mp4", fh, "video/mp4"),
-                       "manifest": ("m.json", json.dumps(make_manifest(until="ingest")))})
+                f"{server.url}/v1/jobs",
+                headers=tenant.headers,
+                timeout=60,
+                files={
+                    "video": ("v.mp4", fh, "video/mp4"),
+                    "manifest": ("m.json", json.dumps(make_manifest(until="ingest"))),
+                },
+            )
         assert resp.status_code == 503, resp.text
     finally:
         stop_process(server.process)
@@ -58,6 +64,8 @@ def test_a_dependency_down_gives_503_and_says_which(down, settings, make_tenant,
 
         from services.store.models import Job
 
-        assert s.scalar(select(func.count()).select_from(Job)
-                        .where(Job.tenant_id == tenant.tenant_id)) == 0
+        assert (
+            s.scalar(select(func.count()).select_from(Job).where(Job.tenant_id == tenant.tenant_id))
+            == 0
+        )
     assert runtime.store.list(f"uploads/{tenant.tenant_id}/") == []

@@ -49,8 +49,9 @@ def test_killed_worker_shard_is_rerun_elsewhere(runtime, workers, make_tenant, s
     assert len(runtime.store.list(f"jobs/{job_id}/debug_collect/0/runs/")) == 1
 
 
-def test_poison_shard_fails_the_job_after_max_deliveries(runtime, workers, make_tenant,
-                                                          small_video):
+def test_poison_shard_fails_the_job_after_max_deliveries(
+    runtime, workers, make_tenant, small_video
+):
     tenant = make_tenant()
     workers.start("tamp", "victim")
     job_id = submit_dag(runtime, tenant.tenant_id, small_video, [node("debug_poison")])
@@ -61,8 +62,9 @@ def test_poison_shard_fails_the_job_after_max_deliveries(runtime, workers, make_
     assert row.state == "failed" and row.attempts == 3
 
 
-def test_fan_in_of_50_shards_runs_once_despite_a_duplicate_delivery(runtime, workers,
-                                                                   make_tenant, small_video):
+def test_fan_in_of_50_shards_runs_once_despite_a_duplicate_delivery(
+    runtime, workers, make_tenant, small_video
+):
     tenant = make_tenant()
     dag = [node("debug_fanout", shards=50), node("debug_collect", after=("debug_fanout",))]
     job_id = submit_dag(runtime, tenant.tenant_id, small_video, dag)
@@ -77,7 +79,9 @@ def test_fan_in_of_50_shards_runs_once_despite_a_duplicate_delivery(runtime, wor
     collect = next(r for r in rows if r.stage == "debug_collect")
     assert collect.attempts == 1 and collect.metrics["inputs"] == 50
     assert len(runtime.store.list(f"jobs/{job_id}/debug_collect/0/runs/")) == 1
-    assert all(r.attempts == 1 for r in rows), [(r.shard, r.attempts, r.deliveries, r.worker_id, r.error) for r in rows if r.attempts != 1]
+    assert all(r.attempts == 1 for r in rows), [
+        (r.shard, r.attempts, r.deliveries, r.worker_id, r.error) for r in rows if r.attempts != 1
+    ]
     enqueue(ShardRef(collect.id, job_id, collect.stage, 0, Queue.TAMP.value))  # late duplicate
     time.sleep(2)
     assert len(runtime.store.list(f"jobs/{job_id}/debug_collect/0/runs/")) == 1
@@ -100,18 +104,19 @@ def test_retry_reruns_failed_shards_only(api, runtime, workers, make_tenant, sma
     _, rows = job_state(runtime, job_id)
     attempts = {r.stage: r.attempts for r in rows}
     assert attempts == {"ingest": 1, "debug_gate": 2}
-    assert httpx.post(f"{api.url}/v1/jobs/{job_id}/retry",
-                      headers=tenant.headers).status_code == 409
+    assert (
+        httpx.post(f"{api.url}/v1/jobs/{job_id}/retry", headers=tenant.headers).status_code == 409
+    )
 
 
-def test_job_needing_an_unbuilt_stage_fails_with_that_reason(runtime, workers, make_tenant,
-                                                              small_video):
+def test_job_needing_an_unbuilt_stage_fails_with_that_reason(
+    runtime, workers, make_tenant, small_video
+):
     tenant = make_tenant()
     workers.start("ingest", "honest")
-    from tests.integration.helpers import submit_dag as submit
-
     from services.core.dag import plan_job_dag
     from services.core.manifest import Generation
+    from tests.integration.helpers import submit_dag as submit
 
     job_id = submit(runtime, tenant.tenant_id, small_video, plan_job_dag(Generation()))
     job = wait_for(lambda: job_finished(runtime, job_id), timeout=90, what="full-pipeline job")
@@ -139,12 +144,18 @@ def test_broker_failure_leaves_no_job_and_no_upload(runtime, make_tenant, small_
         raise ConnectionError("redis is down")
 
     with pytest.raises(BrokerUnavailable):
-        submit_job(runtime, tenant_id=tenant.tenant_id,
-                   manifest=parse_manifest(make_manifest(until="ingest")),
-                   video=UploadedVideo(small_video, "v.mp4", small_video.stat().st_size,
-                                       sha256_of_file(small_video)),
-                   enqueue=broken_broker)
+        submit_job(
+            runtime,
+            tenant_id=tenant.tenant_id,
+            manifest=parse_manifest(make_manifest(until="ingest")),
+            video=UploadedVideo(
+                small_video, "v.mp4", small_video.stat().st_size, sha256_of_file(small_video)
+            ),
+            enqueue=broken_broker,
+        )
     with runtime.session() as s:
-        assert s.scalar(select(func.count()).select_from(Job)
-                        .where(Job.tenant_id == tenant.tenant_id)) == 0
+        assert (
+            s.scalar(select(func.count()).select_from(Job).where(Job.tenant_id == tenant.tenant_id))
+            == 0
+        )
     assert runtime.store.list(f"uploads/{tenant.tenant_id}/") == []

@@ -45,8 +45,9 @@ def _check_all(rt) -> dict[str, str]:
 async def readyz(rt: RuntimeDep) -> JSONResponse:
     results = await run_in_threadpool(_check_all, rt)
     ok = all(v == "ok" for v in results.values())
-    return JSONResponse({"status": "ok" if ok else "unavailable", "checks": results},
-                        status_code=200 if ok else 503)
+    return JSONResponse(
+        {"status": "ok" if ok else "unavailable", "checks": results}, status_code=200 if ok else 503
+    )
 
 
 @router.get("/metrics", include_in_schema=False)

@@ -11,14 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from services.api.deps import RuntimeDep, SessionDep, TenantDep
 from services.api.metrics import JOBS_SUBMITTED, UPLOAD_BYTES
-from services.api.schemas import (
-    ArtifactListPublic,
-    ArtifactPublic,
-    JobListPublic,
-    JobPublic,
-    job_public,
-    job_summary,
-)
+from services.api.schemas import ArtifactListPublic, ArtifactPublic, JobListPublic
 from services.api.uploads import parse_job_upload
 from services.core.dag import JobState
 from services.core.manifest import parse_manifest
@@ -26,6 +19,7 @@ from services.store import repo
 from services.store.models import Job
 from services.workers import orchestrator
 from services.workers.celery_app import enqueue, ping_broker
+from services.workers.job_report import JobPublic, job_public, job_summary
 from services.workers.submission import BrokerUnavailable, UploadedVideo, submit_job
 
 log = logging.getLogger(__name__)
@@ -34,15 +28,25 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 _MULTIPART_BODY = {
     "requestBody": {
         "required": True,
-        "content": {"multipart/form-data": {"schema": {
-            "type": "object", "required": ["video", "manifest"],
-            "properties": {
-                "video": {"type": "string", "format": "binary",
-                          "description": "the workspace capture (mp4, mov, mkv, webm, avi)"},
-                "manifest": {"type": "string",
-                             "description": "workspace manifest JSON (/v1/schemas/manifest)"},
-            },
-        }}},
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["video", "manifest"],
+                    "properties": {
+                        "video": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "the workspace capture (mp4, mov, mkv, webm, avi)",
+                        },
+                        "manifest": {
+                            "type": "string",
+                            "description": "workspace manifest JSON (/v1/schemas/manifest)",
+                        },
+                    },
+                }
+            }
+        },
     }
 }
 
@@ -59,13 +63,22 @@ def _own_job(session, tenant_id: str, job_id: str) -> Job:
     return job
 
 
-@router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=JobPublic,
-             openapi_extra=_MULTIPART_BODY,
-             responses={413: {"description": "upload too large"},
-                        422: {"description": "not a video / invalid manifest"},
-                        503: {"description": "database, broker or store unavailable"}})
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobPublic,
+    openapi_extra=_MULTIPART_BODY,
+    responses={
+        413: {"description": "upload too large"},
+        422: {"description": "not a video / invalid manifest"},
+        503: {"description": "database, broker or store unavailable"},
+    },
+)
 async def create_job(
-    request: Request, response: Response, tenant: TenantDep, rt: RuntimeDep,
+    request: Request,
+    response: Response,
+    tenant: TenantDep,
+    rt: RuntimeDep,
     idempotency_key: Annotated[str | None, Header(max_length=256)] = None,
 ) -> JobPublic:
     try:
@@ -74,16 +87,23 @@ async def create_job(
         raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
     settings = rt.settings
     upload = await parse_job_upload(
-        request.headers.get("content-type", ""), request.headers.get("content-length"),
-        request.stream(), max_video_bytes=settings.max_upload_bytes,
-        max_manifest_bytes=settings.max_manifest_bytes, tmp_dir=settings.upload_tmp_dir,
+        request.headers.get("content-type", ""),
+        request.headers.get("content-length"),
+        request.stream(),
+        max_video_bytes=settings.max_upload_bytes,
+        max_manifest_bytes=settings.max_manifest_bytes,
+        tmp_dir=settings.upload_tmp_dir,
     )
     try:
         manifest = parse_manifest(upload.manifest)
         result = await run_in_threadpool(
-            submit_job, rt, tenant_id=tenant.id, manifest=manifest,
+            submit_job,
+            rt,
+            tenant_id=tenant.id,
+            manifest=manifest,
             video=UploadedVideo(upload.video_path, upload.filename, upload.size, upload.sha256),
-            idempotency_key=idempotency_key, enqueue=_enqueue_strict,
+            idempotency_key=idempotency_key,
+            enqueue=_enqueue_strict,
         )
     finally:
         upload.video_path.unlink(missing_ok=True)
@@ -104,17 +124,28 @@ def _load_public(rt, tenant_id: str, job_id: str) -> JobPublic:
 
 @router.get("", response_model=JobListPublic)
 def list_jobs(
-    session: SessionDep, tenant: TenantDep, rt: RuntimeDep,
+    session: SessionDep,
+    tenant: TenantDep,
+    rt: RuntimeDep,
     status_filter: Annotated[JobState | None, Query(alias="status")] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> JobListPublic:
-    page = repo.list_jobs(session, tenant_id=tenant.id,
-                          status=status_filter.value if status_filter else None,
-                          limit=limit, offset=offset)
+    page = repo.list_jobs(
+        session,
+        tenant_id=tenant.id,
+        status=status_filter.value if status_filter else None,
+        limit=limit,
+        offset=offset,
+    )
     next_offset = offset + limit if offset + limit < page.total else None
-    return JobListPublic(items=[job_summary(j) for j in page.items], total=page.total,
-                         limit=limit, offset=offset, next_offset=next_offset)
+    return JobListPublic(
+        items=[job_summary(j) for j in page.items],
+        total=page.total,
+        limit=limit,
+        offset=offset,
+        next_offset=next_offset,
+    )
 
 
 @router.get("/{job_id}", response_model=JobPublic)
@@ -137,8 +168,10 @@ def retry_job(job_id: str, rt: RuntimeDep, tenant: TenantDep) -> JobPublic:
     with rt.session() as s:
         job = _own_job(s, tenant.id, job_id)
         if job.status not in (JobState.FAILED, JobState.CANCELLED):
-            raise HTTPException(status.HTTP_409_CONFLICT,
-                                f"job is {job.status}; only failed or cancelled jobs can be retried")
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"job is {job.status}; only failed or cancelled jobs can be retried",
+            )
         ready = orchestrator.retry_job(s, job=job, available=rt.available)
     for ref in ready:  # QUEUED in the database already: a failed send is resent by the reconciler
         try:
@@ -150,15 +183,25 @@ def retry_job(job_id: str, rt: RuntimeDep, tenant: TenantDep) -> JobPublic:
 
 @router.get("/{job_id}/artifacts", response_model=ArtifactListPublic)
 def list_artifacts(
-    job_id: str, session: SessionDep, tenant: TenantDep, rt: RuntimeDep,
+    job_id: str,
+    session: SessionDep,
+    tenant: TenantDep,
+    rt: RuntimeDep,
     stage: Annotated[str | None, Query(max_length=64)] = None,
 ) -> ArtifactListPublic:
     job = _own_job(session, tenant.id, job_id)
     expiry = rt.settings.presign_expiry_s
     expires_at = datetime.now(UTC) + timedelta(seconds=expiry)
     items = [
-        ArtifactPublic(key=a.key, stage=a.stage, shard=a.shard, size=a.size, sha256=a.sha256,
-                       url=rt.store.presigned_url(a.key, expiry), expires_at=expires_at)
+        ArtifactPublic(
+            key=a.key,
+            stage=a.stage,
+            shard=a.shard,
+            size=a.size,
+            sha256=a.sha256,
+            url=rt.store.presigned_url(a.key, expiry),
+            expires_at=expires_at,
+        )
         for a in repo.list_artifacts(session, job_id=job.id, stage=stage)
     ]
     return ArtifactListPublic(items=items)

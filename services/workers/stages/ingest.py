@@ -18,7 +18,9 @@ def run_ingest(ctx: ShardContext) -> ShardOutcome:
     params = ctx.manifest.generation.ingest
 
     result = ingest_video(
-        video, out_dir / "frames", params,
+        video,
+        out_dir / "frames",
+        params,
         progress=lambda done, total: ctx.progress(min(done / max(total, 1), 1.0), "decoding"),
     )
     # Reports live beside the frames directory, not inside it.

@@ -1,0 +1,55 @@
+"""The `dream` command against the real servers: admin, submit --watch, status."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+from tests.factories.manifest import make_manifest
+from tests.integration.conftest import ROOT, child_env
+
+
+def dream(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        env=child_env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_admin_submit_watch_and_status(api, workers, small_video, tmp_path):
+    name = f"cli-{time.time_ns()}"
+    created = dream("admin", "create-tenant", name)
+    assert created.returncode == 0, created.stderr
+    assert len(created.stdout.strip()) == 32
+    assert dream("admin", "create-tenant", name).returncode != 0  # names are unique
+    key = dream("admin", "create-key", name).stdout.strip()
+    assert key.startswith("dream_") and len(key) > 40
+
+    workers.start("ingest", "cli")
+    manifest = tmp_path / "m.json"
+    manifest.write_text(json.dumps(make_manifest(until="ingest", ingest={"frame_count": 8})))
+    submitted = dream(
+        "submit",
+        str(small_video),
+        "--manifest",
+        str(manifest),
+        "--api",
+        api.url,
+        "--key",
+        key,
+        "--watch",
+    )
+    assert submitted.returncode == 0, submitted.stdout + submitted.stderr
+    assert "succeeded" in submitted.stdout
+    job_id = submitted.stdout.split()[1]
+
+    status = dream("status", job_id, "--api", api.url, "--key", key, "--json")
+    assert status.returncode == 0, status.stderr
+    assert json.loads(status.stdout)["status"] == "succeeded"
+    assert dream("status", job_id, "--api", api.url, "--key", "dream_wrong").returncode == 1
