@@ -30,7 +30,8 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) >&2
 	@echo "setup: installing the project into $(VENV) (log: $(VENV)/install.log)" >&2
-	@{ $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e '.[$(EXTRAS)]'; } \
+	@{ $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e '.[$(EXTRAS)]' && \
+		$(PY) -m pip install -q --no-deps 'robosuite==1.5.2'; } \
 		> $(VENV)/install.log 2>&1 || { tail -40 $(VENV)/install.log >&2; exit 1; }
 	@rm -f $(VENV)/.installed-* && touch $@
 

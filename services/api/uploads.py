@@ -10,7 +10,7 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from python_multipart.multipart import MultipartParser, parse_options_header
+from python_multipart.multipart import MultipartParser, MultipartState, parse_options_header
 
 from services.core.errors import DreamError, InvalidInput, NotAVideoError
 from services.reconstruction.frames import SNIFF_BYTES, describe_bytes, sniff_video_container
@@ -170,6 +170,8 @@ async def parse_job_upload(
         parser.finalize()
         if state.error is not None:
             raise state.error
+        if parser.state != MultipartState.END:  # finalize() does not check this itself
+            raise InvalidInput("multipart body ended before its closing boundary (truncated?)")
         missing = [
             n
             for n, seen in (("video", state.video_seen), ("manifest", state.manifest_seen))

@@ -20,8 +20,13 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur.close()
 
 
-@lru_cache(maxsize=8)
+_engines: dict[str, Engine] = {}
+
+
 def get_engine(url: str) -> Engine:
+    """One engine per URL for the life of the process."""
+    if url in _engines:
+        return _engines[url]
     if url.startswith("sqlite"):
         path = url.split("///", 1)[-1]
         if path and path != ":memory:":
@@ -47,7 +52,6 @@ def _forget_pools_after_fork() -> None:
         engine.dispose(close=False)
 
 
-_engines: dict[str, Engine] = {}
 os.register_at_fork(after_in_child=_forget_pools_after_fork)
 
 

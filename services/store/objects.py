@@ -120,6 +120,7 @@ class LocalObjectStore(_StoreHelpers):
     def put_stream(self, key: str, stream: BinaryIO, length: int = -1) -> ObjectInfo:
         target = self._path(key)
         reader = _HashingReader(stream)
+        tmp = None
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".part-")
@@ -127,8 +128,12 @@ class LocalObjectStore(_StoreHelpers):
                 while chunk := reader.read(_COPY_CHUNK):
                     out.write(chunk)
             os.replace(tmp, target)
-        except OSError as exc:
-            raise StoreUnavailable(f"cannot write {key}: {exc}") from exc
+        except BaseException as exc:
+            if tmp is not None:
+                Path(tmp).unlink(missing_ok=True)
+            if isinstance(exc, OSError):
+                raise StoreUnavailable(f"cannot write {key}: {exc}") from exc
+            raise
         return ObjectInfo(key, reader.size, reader.sha256)
 
     def get_file(self, key: str, path: Path) -> None:
@@ -148,9 +153,11 @@ class LocalObjectStore(_StoreHelpers):
             raise ObjectNotFound(f"no object {key}") from None
 
     def list(self, prefix: str) -> list[str]:
-        base = self.root / prefix
-        start = base if base.is_dir() else base.parent
-        if not start.exists():
+        """Keys starting with `prefix` (plain string prefix, as S3 lists)."""
+        if prefix.startswith("/") or ".." in prefix.split("/") or "\\" in prefix:
+            raise StorageError(f"invalid key prefix {prefix!r}")
+        start = self.root / prefix.rpartition("/")[0]
+        if not start.is_dir():
             return []
         keys = []
         for path in start.rglob("*"):

@@ -272,6 +272,7 @@ def complete_shard(
     *,
     stage_run_id: int,
     worker_id: str,
+    attempt: int,
     artifacts: list,
     metrics: dict,
     costs: list[CostItem],
@@ -287,7 +288,7 @@ def complete_shard(
         items=costs,
         stage=row.stage,
         shard=row.shard,
-        attempt=row.attempts,
+        attempt=attempt,
     )
     if row.state != StageState.RUNNING:
         return []  # cancelled meanwhile, or a duplicate finished first: outputs are identical
@@ -305,6 +306,7 @@ def fail_shard(
     session: Session,
     *,
     stage_run_id: int,
+    attempt: int,
     reason: str,
     costs: list[CostItem],
     wall_s: float,
@@ -318,10 +320,10 @@ def fail_shard(
         items=costs,
         stage=row.stage,
         shard=row.shard,
-        attempt=row.attempts,
+        attempt=attempt,
     )
-    if row.state != StageState.RUNNING:
-        return []
+    if row.state != StageState.RUNNING or row.attempts != attempt:
+        return []  # another worker holds a newer attempt; its outcome decides
     row.state, row.finished_at, row.error = StageState.FAILED, utcnow(), reason
     row.wall_s, row.cpu_s, row.lease_expires_at = wall_s, cpu_s, None
     return advance_job(session, job_id=row.job_id, available=available)
@@ -331,6 +333,7 @@ def release_for_retry(
     session: Session,
     *,
     stage_run_id: int,
+    attempt: int,
     reason: str,
     costs: list[CostItem],
     max_transient_retries: int,
@@ -345,9 +348,9 @@ def release_for_retry(
         items=costs,
         stage=row.stage,
         shard=row.shard,
-        attempt=row.attempts,
+        attempt=attempt,
     )
-    if row.state != StageState.RUNNING:
+    if row.state != StageState.RUNNING or row.attempts != attempt:
         return False, 0, []
     if row.transient_retries >= max_transient_retries:
         row.state, row.finished_at = StageState.FAILED, utcnow()

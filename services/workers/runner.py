@@ -164,7 +164,9 @@ def execute_shard(
         reraise=True,
     ):
         with attempt:  # a deadlock or a dropped connection while recording: record again
-            return _record(rt, stage_run_id, worker_id, outcome, error, costs, wall_s, cpu_s)
+            return _record(
+                rt, stage_run_id, worker_id, claim.attempt, outcome, error, costs, wall_s, cpu_s
+            )
     raise AssertionError("unreachable")
 
 
@@ -172,6 +174,7 @@ def _record(
     rt: Runtime,
     stage_run_id: int,
     worker_id: str,
+    attempt: int,
     outcome,
     error,
     costs,
@@ -185,6 +188,7 @@ def _record(
                 s,
                 stage_run_id=stage_run_id,
                 worker_id=worker_id,
+                attempt=attempt,
                 artifacts=outcome.artifacts,
                 metrics=outcome.metrics,
                 costs=costs + outcome.costs,
@@ -198,6 +202,7 @@ def _record(
             will_retry, n, ready = orchestrator.release_for_retry(
                 s,
                 stage_run_id=stage_run_id,
+                attempt=attempt,
                 reason=reason,
                 costs=costs,
                 max_transient_retries=settings.max_transient_retries,
@@ -217,6 +222,7 @@ def _record(
         ready = orchestrator.fail_shard(
             s,
             stage_run_id=stage_run_id,
+            attempt=attempt,
             reason=reason,
             costs=costs,
             wall_s=wall_s,

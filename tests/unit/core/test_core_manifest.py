@@ -1,0 +1,146 @@
+"""Unit tests of the workspace manifest (services/core/manifest.py): the demo manifest parses,
+each kind of mistake is reported with its path, and the published JSON Schema."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+
+import pytest
+
+from services.core.errors import InvalidInput, ManifestError
+from services.core.manifest import (
+    FrameSamplingParams,
+    manifest_json_schema,
+    parse_manifest,
+)
+from tests.factories.manifest import DEMO_MANIFEST, make_manifest
+
+
+def test_demo_manifest_is_valid():
+    manifest = parse_manifest(DEMO_MANIFEST.read_bytes())
+    assert manifest.robot.name == "xarm7"
+    assert len(manifest.robot.capture_joint_positions) == 7
+    assert [o.name for o in manifest.objects] == ["blue_block", "red_bowl"]
+    assert manifest.objects[1].movable is False
+    assert manifest.objects[0].initial_pose.orientation_wxyz == (1.0, 0.0, 0.0, 0.0)
+    assert manifest.cameras.wrist is not None
+    assert manifest.generation.source_demos == 4
+    assert manifest.generation.ingest == FrameSamplingParams(frame_count=24)
+    assert manifest.generation.until is None
+    assert manifest.human_time.capture_s is None
+
+
+def test_text_bytes_and_dict_parse_the_same():
+    data = make_manifest()
+    text = json.dumps(data)
+    assert parse_manifest(text) == parse_manifest(text.encode()) == parse_manifest(data)
+
+
+def test_dump_parses_back_to_the_same_manifest():
+    manifest = parse_manifest(make_manifest(until="taskspec"))
+    assert parse_manifest(manifest.model_dump(mode="json")) == manifest
+
+
+def _set(path: str, value) -> Callable[[dict], None]:
+    def mutate(data: dict) -> None:
+        *parents, last = path.split(".")
+        target = data
+        for p in parents:
+            target = target[int(p)] if isinstance(target, list) else target[p]
+        if isinstance(target, list):
+            target[int(last)] = value
+        else:
+            target[last] = value
+    return mutate
+
+
+def _duplicate_first_object(data: dict) -> None:
+    data["objects"].append(dict(data["objects"][0]))
+
+
+BAD_MANIFESTS = [
+    ("non-unit quaternion",
+     _set("cameras.fixed.extrinsics.orientation_wxyz", [1.0, 1.0, 0.0, 0.0]),
+     "cameras.fixed.extrinsics.orientation_wxyz", "unit norm (got 1.4142)"),
+    ("reversed region",
+     _set("randomisation.region.x", [0.6, 0.35]),
+     "randomisation.region", "x range is reversed (0.6 > 0.35)"),
+    ("reversed yaw",
+     _set("randomisation.region.yaw", [1.0, -1.0]),
+     "randomisation.region", "yaw range is reversed"),
+    ("unknown object in per_object",
+     _set("randomisation.per_object", {"ghost": {"x": [0, 1], "y": [0, 1]}}),
+     "$", "randomisation names unknown objects: ghost"),
+    ("duplicate object names", _duplicate_first_object,
+     "$", "object names must be unique, repeated: blue_block"),
+    ("wrong joint count for xarm7",
+     _set("robot.capture_joint_positions", [0.0] * 6),
+     "robot", "xarm7 has 7 arm joints, got 6 joint positions"),
+    ("frame_count too small", _set("generation.ingest.frame_count", 1),
+     "generation.ingest", "frame_count must be between 2 and 2000"),
+    ("frame_count too large", _set("generation.ingest.frame_count", 2001),
+     "generation.ingest", "frame_count must be between 2 and 2000"),
+    ("unknown top-level key", _set("colour", "blue"),
+     "colour", "Extra inputs are not permitted"),
+    ("unknown nested key", _set("robot.gripper", "parallel"),
+     "robot.gripper", "Extra inputs are not permitted"),
+    ("blank instruction", _set("instruction", "   "),
+     "$", "instruction is blank"),
+    ("wrong version", _set("version", "2"), "version", "'1'"),
+    ("unknown until stage", _set("generation.until", "deploy"), "generation.until", "ingest"),
+    ("negative focal length", _set("cameras.fixed.intrinsics.fx", -1.0),
+     "cameras.fixed.intrinsics.fx", "greater than 0"),
+    ("zero object size", _set("objects.0.size_m", [0.04, 0.0, 0.04]),
+     "objects.0.size_m.1", "greater than 0"),
+    ("negative declared time", _set("human_time.calibration_s", -5),
+     "human_time.calibration_s", "greater than or equal to 0"),
+]
+
+
+@pytest.mark.parametrize(("mutate", "path", "message"),
+                         [case[1:] for case in BAD_MANIFESTS],
+                         ids=[case[0] for case in BAD_MANIFESTS])
+def test_bad_manifest_reports_path_and_reason(mutate, path, message):
+    data = make_manifest()
+    mutate(data)
+    with pytest.raises(ManifestError) as info:
+        parse_manifest(data)
+    err = info.value
+    assert isinstance(err, InvalidInput)
+    matching = [e for e in err.errors if e["path"] == path]
+    assert matching, err.errors
+    assert any(message in e["message"] for e in matching), matching
+    assert err.message.startswith("manifest is invalid: ")
+
+
+def test_missing_required_fields_are_each_reported():
+    data = make_manifest()
+    del data["robot"], data["instruction"]
+    with pytest.raises(ManifestError) as info:
+        parse_manifest(data)
+    assert {e["path"] for e in info.value.errors} == {"robot", "instruction"}
+
+
+def test_malformed_json_text_is_a_manifest_error():
+    with pytest.raises(ManifestError) as info:
+        parse_manifest('{"robot": ')
+    assert [e["path"] for e in info.value.errors] == ["$"]
+
+
+def test_unregistered_robot_joint_count_is_not_checked_here():
+    data = make_manifest()
+    data["robot"] = {"name": "my_arm", "capture_joint_positions": [0.1, 0.2, 0.3]}
+    assert parse_manifest(data).robot.capture_joint_positions == [0.1, 0.2, 0.3]
+
+
+def test_json_schema_describes_the_top_level():
+    schema = manifest_json_schema()
+    assert schema["type"] == "object"
+    assert schema["additionalProperties"] is False
+    assert set(schema["properties"]) == {
+        "version", "robot", "cameras", "objects", "randomisation", "instruction",
+        "human_time", "generation"}
+    assert set(schema["required"]) == {"robot", "cameras", "instruction"}
+    assert {"Pose", "Robot", "Region", "Generation"} <= set(schema["$defs"])
+    json.dumps(schema)  # serialisable as published
