@@ -36,6 +36,7 @@ def node(stage: str, shards: int = 1, after: tuple[str, ...] = ()) -> DagNode:
 def make_runtime(tmp_path: Path):
     def make(**overrides):
         return open_embedded(tmp_path / f"rt{len(list(tmp_path.iterdir()))}", **overrides)
+
     return make
 
 
@@ -51,10 +52,18 @@ def submit(small_video: Path):
     def submit_dag(rt, dag: list[DagNode], **generation) -> tuple[str, list[ShardRef]]:
         enqueued: list[ShardRef] = []
         result = submit_job(
-            rt, tenant_id=local_tenant_id(rt), manifest=parse_manifest(make_manifest(**generation)),
-            video=UploadedVideo(small_video, small_video.name, small_video.stat().st_size,
-                                sha256_of_file(small_video)),
-            enqueue=enqueued.extend, dag=dag)
+            rt,
+            tenant_id=local_tenant_id(rt),
+            manifest=parse_manifest(make_manifest(**generation)),
+            video=UploadedVideo(
+                small_video,
+                small_video.name,
+                small_video.stat().st_size,
+                sha256_of_file(small_video),
+            ),
+            enqueue=enqueued.extend,
+            dag=dag,
+        )
         return result.job_id, enqueued
 
     return submit_dag
@@ -71,23 +80,38 @@ def row_id(rt, job_id: str, stage: str, shard: int = 0) -> int:
     return snapshot(rt, job_id)[1][(stage, shard)].id
 
 
-def claim(s, rid: int, worker: str = "w1", *, max_deliveries: int = 3,
-          lease_s: float = LEASE_S) -> orch.Claim:
-    return orch.claim_shard(s, stage_run_id=rid, worker_id=worker, lease_s=lease_s,
-                            max_deliveries=max_deliveries)
+def claim(
+    s, rid: int, worker: str = "w1", *, max_deliveries: int = 3, lease_s: float = LEASE_S
+) -> orch.Claim:
+    return orch.claim_shard(
+        s, stage_run_id=rid, worker_id=worker, lease_s=lease_s, max_deliveries=max_deliveries
+    )
 
 
 def current_attempt(s, rid: int) -> int:
     return s.get(StageRun, rid).attempts
 
 
-def complete(s, rid: int, worker: str = "w1", available=frozenset({"a", "b", "c"}),
-             attempt: int | None = None):
+def complete(
+    s,
+    rid: int,
+    worker: str = "w1",
+    available=frozenset({"a", "b", "c"}),
+    attempt: int | None = None,
+):
     attempt = current_attempt(s, rid) if attempt is None else attempt
-    return orch.complete_shard(s, stage_run_id=rid, worker_id=worker, attempt=attempt,
-                               artifacts=[], metrics={},
-                               costs=machine_costs(1.0, 0.5, "cpu"), wall_s=1.0, cpu_s=0.5,
-                               available=available)
+    return orch.complete_shard(
+        s,
+        stage_run_id=rid,
+        worker_id=worker,
+        attempt=attempt,
+        artifacts=[],
+        metrics={},
+        costs=machine_costs(1.0, 0.5, "cpu"),
+        wall_s=1.0,
+        cpu_s=0.5,
+        available=available,
+    )
 
 
 def run_to_success(rt, rid: int, worker: str = "w1", available=frozenset({"a", "b", "c"})):
@@ -116,9 +140,16 @@ def test_create_queues_roots_and_leaves_the_rest_pending(rt, submit):
     job, rows = snapshot(rt, job_id)
     assert job.status == "queued"
     assert {k: r.state for k, r in rows.items()} == {
-        ("a", 0): "queued", ("a", 1): "queued", ("c", 0): "queued", ("b", 0): "pending"}
+        ("a", 0): "queued",
+        ("a", 1): "queued",
+        ("c", 0): "queued",
+        ("b", 0): "pending",
+    }
     assert sorted((r.stage, r.shard, r.queue) for r in ready) == [
-        ("a", 0, "tamp"), ("a", 1, "tamp"), ("c", 0, "tamp")]
+        ("a", 0, "tamp"),
+        ("a", 1, "tamp"),
+        ("c", 0, "tamp"),
+    ]
     assert {r.stage_run_id for r in ready} == {rows[k].id for k in [("a", 0), ("a", 1), ("c", 0)]}
     assert all(rows[k].enqueued_at is not None for k in [("a", 0), ("a", 1), ("c", 0)])
     assert rows[("b", 0)].enqueued_at is None
@@ -130,9 +161,11 @@ def test_create_records_human_costs_and_stores_the_upload(rt, submit, small_vide
     job, _ = snapshot(rt, job_id)
     with rt.session() as s:
         costs = {(c.category, c.source): c.seconds for c in repo.list_costs(s, job_id=job_id)}
-    assert costs == {("capture", "measured"): pytest.approx(2.0, abs=0.1),
-                     ("calibration", "declared"): 120.0,
-                     ("task_specification", "declared"): 30.0}
+    assert costs == {
+        ("capture", "measured"): pytest.approx(2.0, abs=0.1),
+        ("calibration", "declared"): 120.0,
+        ("task_specification", "declared"): 30.0,
+    }
     assert job.upload_key == f"uploads/{job.tenant_id}/{job_id}/capture.mp4"
     assert rt.store.get_bytes(job.upload_key) == small_video.read_bytes()
     assert job.upload_sha256 == sha256_of_file(small_video)
@@ -153,8 +186,9 @@ def test_claim_moves_a_queued_shard_to_running(rt, submit):
     assert job.status == "running"
 
 
-@pytest.mark.parametrize(("rid", "reason"), [(None, "shard is not ready"),
-                                             (10_000, "unknown shard")])
+@pytest.mark.parametrize(
+    ("rid", "reason"), [(None, "shard is not ready"), (10_000, "unknown shard")]
+)
 def test_claim_skips_pending_and_unknown_shards(rt, submit, rid, reason):
     job_id, _ = submit(rt, [node("a"), node("b", after=("a",))])
     rid = rid or row_id(rt, job_id, "b")
@@ -168,7 +202,8 @@ def test_claim_skips_a_finished_shard(rt, submit):
     run_to_success(rt, ref.stage_run_id)
     with rt.session() as s:
         assert claim(s, ref.stage_run_id, "w2") == orch.Claim(
-            "skip", "shard already succeeded", ref.stage_run_id)
+            "skip", "shard already succeeded", ref.stage_run_id
+        )
     assert snapshot(rt, job_id)[1][("a", 0)].deliveries == 1
 
 
@@ -200,8 +235,11 @@ def _dead_pid() -> int:
     return child.pid
 
 
-@pytest.mark.parametrize(("holder_pid", "outcome"), [(_dead_pid, "run"), (os.getpid, "skip")],
-                         ids=["holder-dead", "holder-alive"])
+@pytest.mark.parametrize(
+    ("holder_pid", "outcome"),
+    [(_dead_pid, "run"), (os.getpid, "skip")],
+    ids=["holder-dead", "holder-alive"],
+)
 def test_live_lease_of_a_dead_local_process_is_taken_over(rt, submit, holder_pid, outcome):
     _, [ref] = submit(rt, [node("a")])
     holder = f"{socket.gethostname()}:{holder_pid()}"
@@ -237,9 +275,14 @@ def test_transient_retries_do_not_count_as_lost_deliveries(rt, submit):
             assert claim(s, ref.stage_run_id, max_deliveries=1).outcome == "run"
         with rt.session() as s:
             will_retry, _, _ = orch.release_for_retry(
-                s, stage_run_id=ref.stage_run_id,
-                attempt=current_attempt(s, ref.stage_run_id), reason="db blip", costs=[],
-                max_transient_retries=5, available={"a"})
+                s,
+                stage_run_id=ref.stage_run_id,
+                attempt=current_attempt(s, ref.stage_run_id),
+                reason="db blip",
+                costs=[],
+                max_transient_retries=5,
+                available={"a"},
+            )
             assert will_retry
     with rt.session() as s:
         assert claim(s, ref.stage_run_id, max_deliveries=1).outcome == "run"
@@ -285,7 +328,11 @@ def test_last_stage_succeeds_the_job(rt, submit):
     with rt.session() as s:
         machine = [c for c in repo.list_costs(s, job_id=job_id) if c.kind == "machine"]
     assert sorted((c.stage, c.category, c.attempt) for c in machine) == [
-        ("a", "cpu", 1), ("a", "wall", 1), ("b", "cpu", 1), ("b", "wall", 1)]
+        ("a", "cpu", 1),
+        ("a", "wall", 1),
+        ("b", "cpu", 1),
+        ("b", "wall", 1),
+    ]
 
 
 def test_a_stale_and_a_current_worker_can_both_report(rt, submit):
@@ -300,8 +347,9 @@ def test_a_stale_and_a_current_worker_can_both_report(rt, submit):
     with rt.session() as s:
         assert complete(s, ref.stage_run_id, "w2", attempt=2) == []
     with rt.session() as s:
-        attempts = sorted(c.attempt for c in repo.list_costs(s, job_id=job_id)
-                          if c.category == "wall")
+        attempts = sorted(
+            c.attempt for c in repo.list_costs(s, job_id=job_id) if c.category == "wall"
+        )
     assert attempts == [1, 2]
 
 
@@ -322,8 +370,19 @@ def test_failed_shard_fails_the_job_and_cancels_what_waits(rt, submit):
         claim(s, a0)
         claim(s, a1, "w2")
     with rt.session() as s:
-        assert orch.fail_shard(s, stage_run_id=a0, attempt=current_attempt(s, a0), reason="no grasp", costs=[], wall_s=1.0,
-                               cpu_s=1.0, available={"a", "b"}) == []
+        assert (
+            orch.fail_shard(
+                s,
+                stage_run_id=a0,
+                attempt=current_attempt(s, a0),
+                reason="no grasp",
+                costs=[],
+                wall_s=1.0,
+                cpu_s=1.0,
+                available={"a", "b"},
+            )
+            == []
+        )
     job, rows = snapshot(rt, job_id)
     assert (job.status, job.error) == ("failed", "stage a shard 0: no grasp")
     assert rows[("b", 0)].state == "cancelled"
@@ -348,8 +407,11 @@ def test_cancel_marks_every_unfinished_shard_and_later_claims_skip(rt, submit):
     job, rows = snapshot(rt, job_id)
     assert (job.status, job.error) == ("cancelled", "cancelled by user")
     assert {k: r.state for k, r in rows.items()} == {
-        ("a", 0): "succeeded", ("a", 1): "cancelled", ("a", 2): "cancelled",
-        ("b", 0): "cancelled"}
+        ("a", 0): "succeeded",
+        ("a", 1): "cancelled",
+        ("a", 2): "cancelled",
+        ("b", 0): "cancelled",
+    }
     assert rows[("a", 1)].lease_expires_at is None
     with rt.session() as s:
         assert claim(s, a2).reason == "job is finished"
@@ -367,8 +429,16 @@ def test_retry_reruns_failed_and_cancelled_shards_only(rt, submit):
     with rt.session() as s:
         claim(s, a1)
     with rt.session() as s:
-        orch.fail_shard(s, stage_run_id=a1, attempt=current_attempt(s, a1), reason="boom", costs=[], wall_s=0.0, cpu_s=0.0,
-                        available={"a", "b"})
+        orch.fail_shard(
+            s,
+            stage_run_id=a1,
+            attempt=current_attempt(s, a1),
+            reason="boom",
+            costs=[],
+            wall_s=0.0,
+            cpu_s=0.0,
+            available={"a", "b"},
+        )
     assert snapshot(rt, job_id)[0].status == "failed"
     with rt.session() as s:
         ready = orch.retry_job(s, job=s.get(Job, job_id), available={"a", "b"})
@@ -381,7 +451,11 @@ def test_retry_reruns_failed_and_cancelled_shards_only(rt, submit):
     assert (a0_row.state, a0_row.attempts) == ("succeeded", 1)
     assert a0_row.finished_at is not None
     assert (a1_row.state, a1_row.error, a1_row.deliveries, a1_row.attempts) == (
-        "queued", None, 0, 1)
+        "queued",
+        None,
+        0,
+        1,
+    )
     assert (b_row.state, b_row.error) == ("pending", None)
     with rt.session() as s:
         assert claim(s, a1).attempt == 2  # attempts keep counting: cost entries stay unique
@@ -428,8 +502,11 @@ def test_find_stalled_picks_old_queued_shards(rt, submit):
     _, ready = submit(rt, [node("a", shards=3), node("b", after=("a",))])
     a0, a1, _ = (r.stage_run_id for r in sorted(ready, key=lambda r: r.shard))
     with rt.session() as s:
-        s.execute(update(StageRun).where(StageRun.id.in_([a0, a1]))
-                  .values(enqueued_at=utcnow() - timedelta(seconds=301)))
+        s.execute(
+            update(StageRun)
+            .where(StageRun.id.in_([a0, a1]))
+            .values(enqueued_at=utcnow() - timedelta(seconds=301))
+        )
     assert _stalled(rt) == [("a", 0), ("a", 1)]
     assert _stalled(rt) == []  # pending b is never re-sent; fresh a2 is not stale yet
 
@@ -437,12 +514,14 @@ def test_find_stalled_picks_old_queued_shards(rt, submit):
 def test_renew_lease_only_for_the_holder_of_a_running_shard(rt, submit):
     _, [ref] = submit(rt, [node("a")])
     with rt.session() as s:
-        assert not orch.renew_lease(s, stage_run_id=ref.stage_run_id, worker_id="w1",
-                                    lease_s=LEASE_S)  # still queued
+        assert not orch.renew_lease(
+            s, stage_run_id=ref.stage_run_id, worker_id="w1", lease_s=LEASE_S
+        )  # still queued
         claim(s, ref.stage_run_id, "w1")
     with rt.session() as s:
-        assert orch.renew_lease(s, stage_run_id=ref.stage_run_id, worker_id="w1",
-                                lease_s=2 * LEASE_S)
+        assert orch.renew_lease(
+            s, stage_run_id=ref.stage_run_id, worker_id="w1", lease_s=2 * LEASE_S
+        )
     with rt.session() as s:
         row = s.get(StageRun, ref.stage_run_id)
         assert row.lease_expires_at - row.started_at > timedelta(seconds=1.5 * LEASE_S)
