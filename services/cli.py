@@ -19,8 +19,12 @@ app = typer.Typer(
 )
 admin = typer.Typer(no_args_is_help=True, help="Tenants and API keys.")
 db = typer.Typer(no_args_is_help=True, help="Database migrations.")
+scene = typer.Typer(no_args_is_help=True, help="Scene descriptions (the compact sim world).")
+capture = typer.Typer(no_args_is_help=True, help="Synthetic workspace captures.")
 app.add_typer(admin, name="admin")
 app.add_typer(db, name="db")
+app.add_typer(scene, name="scene")
+app.add_typer(capture, name="capture")
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
 
@@ -257,15 +261,40 @@ def run(
         parsed = parse_manifest(data)
         result = run_embedded(video, parsed, workdir=workdir, show_progress=not quiet)
     except InvalidInput as exc:
-        typer.echo(f"error: {exc.message}", err=True)
-        for e in exc.errors:
-            typer.echo(f"  {e['path']}: {e['message']}", err=True)
+        _echo_invalid(exc)
         raise typer.Exit(2) from None
     typer.echo("")
     _print_job(result.report)
     typer.echo(f"outputs: {result.store_dir}/jobs/{result.job_id}/")
     typer.echo(f"records: {result.workdir / 'dream.db'}")
     raise typer.Exit(0 if result.status == "succeeded" else 1)
+
+
+def _echo_invalid(exc) -> None:
+    typer.echo(f"error: {exc.message}", err=True)
+    for e in exc.errors:
+        typer.echo(f"  {e['path']}: {e['message']}", err=True)
+
+
+@scene.command("compose")
+def scene_compose(
+    manifest: Annotated[Path, typer.Argument(exists=True, dir_okay=False)],
+    out: Annotated[Path, typer.Option(help="directory for scene.json + preview.png")] = Path(
+        "scene"
+    ),
+) -> None:
+    """Build a scene description from a manifest + the asset library, validate it (reach,
+    interpenetration, support, camera view) and render a preview from the fixed camera."""
+    from services.core.errors import InvalidInput
+    from services.planner.scene_compose import compose_main
+
+    try:
+        scene_path, preview_path = compose_main(manifest, out)
+    except InvalidInput as exc:
+        _echo_invalid(exc)
+        raise typer.Exit(2) from None
+    typer.echo(f"scene: {scene_path}")
+    typer.echo(f"preview: {preview_path}")
 
 
 def main() -> None:
