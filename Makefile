@@ -56,6 +56,7 @@ demo: setup
 		--workdir $(DEMO_DIR)/run
 
 bench: setup
+	@$(PY) bench/sim.py --out build/bench/sim.json
 	@deploy/scripts/run-with-services.sh $(PY) bench/backbone.py --out build/bench/backbone.json
 
 lint: venv
