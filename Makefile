@@ -50,10 +50,19 @@ test: setup
 unit: venv
 	@$(PY) -m pytest tests/unit -q $(PYTEST_ARGS)
 
+DEMO_EXAMPLE ?= examples/block_into_bowl
+DEMO_FRAMES ?= 120
+DEMO_SOURCE_DEMOS ?= 10
+DEMO_TARGET_DEMOS ?= 50
+
 demo: setup
-	@$(PY) examples/demo/make_capture.py $(DEMO_DIR)/capture.mp4 >&2
-	@$(VENV)/bin/dream run $(DEMO_DIR)/capture.mp4 --manifest examples/demo/manifest.json \
-		--workdir $(DEMO_DIR)/run
+	@test -f $(DEMO_DIR)/capture/capture.mp4 || $(VENV)/bin/dream capture synth \
+		--scene $(DEMO_EXAMPLE)/scene.json --out $(DEMO_DIR)/capture --seed 0 \
+		--frames $(DEMO_FRAMES) > /dev/null
+	@rm -rf $(DEMO_DIR)/run
+	@$(VENV)/bin/dream run $(DEMO_DIR)/capture/capture.mp4 \
+		--manifest $(DEMO_DIR)/capture/manifest.json --workdir $(DEMO_DIR)/run \
+		--source-demos $(DEMO_SOURCE_DEMOS) --target-demos $(DEMO_TARGET_DEMOS)
 
 bench: setup
 	@$(PY) bench/sim.py --out build/bench/sim.json

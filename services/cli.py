@@ -243,6 +243,8 @@ def run(
     manifest: Annotated[Path, typer.Option(exists=True, dir_okay=False)],
     instruction: Annotated[str | None, typer.Option(help="overrides the manifest's")] = None,
     until: Annotated[str | None, typer.Option(help="stop after this stage")] = None,
+    source_demos: Annotated[int | None, typer.Option(help="overrides generation")] = None,
+    target_demos: Annotated[int | None, typer.Option(help="overrides generation")] = None,
     workdir: Path = Path("dream-run"),
     quiet: bool = False,
 ) -> None:
@@ -255,8 +257,8 @@ def run(
     data = json.loads(manifest.read_text())
     if instruction:
         data["instruction"] = instruction
-    if until:
-        data.setdefault("generation", {})["until"] = until
+    overrides = {"until": until, "source_demos": source_demos, "target_demos": target_demos}
+    data.setdefault("generation", {}).update({k: v for k, v in overrides.items() if v is not None})
     try:
         parsed = parse_manifest(data)
         result = run_embedded(video, parsed, workdir=workdir, show_progress=not quiet)
@@ -295,6 +297,44 @@ def scene_compose(
         raise typer.Exit(2) from None
     typer.echo(f"scene: {scene_path}")
     typer.echo(f"preview: {preview_path}")
+
+
+@capture.command("synth")
+def capture_synth(
+    scene_path: Annotated[
+        Path,
+        typer.Option("--scene", exists=True, dir_okay=False, help="scene.json or manifest.json"),
+    ],
+    out: Annotated[Path, typer.Option(help="output directory")],
+    seed: int = 0,
+    robot: Annotated[str | None, typer.Option(help="xarm7 | panda | a registered robot")] = None,
+    frames: int = 120,
+    width: int = 640,
+    height: int = 480,
+    plain_robot: Annotated[bool, typer.Option(help="uniform robot surface (harder SfM)")] = False,
+    low_light: bool = False,
+    motion_blur: bool = False,
+) -> None:
+    """Render a hand-held capture of the workspace (video, deployment-camera stills,
+    manifest.json, ground_truth.json), deterministic per seed."""
+    from services.core.errors import InvalidInput
+    from services.planner.sim.capture import capture_main
+
+    try:
+        capture_main(
+            scene_path,
+            out,
+            seed=seed,
+            robot=robot,
+            frames=frames,
+            size=(width, height),
+            textured_robot=not plain_robot,
+            low_light=low_light,
+            motion_blur=motion_blur,
+        )
+    except InvalidInput as exc:
+        _echo_invalid(exc)
+        raise typer.Exit(2) from None
 
 
 def main() -> None:

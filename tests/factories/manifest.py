@@ -6,7 +6,7 @@ import copy
 import json
 from pathlib import Path
 
-DEMO_MANIFEST = Path(__file__).resolve().parents[2] / "examples" / "demo" / "manifest.json"
+DEMO_MANIFEST = Path(__file__).resolve().parent / "workspace_manifest.json"
 
 
 def make_manifest(**generation) -> dict:

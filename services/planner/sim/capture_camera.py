@@ -146,7 +146,9 @@ class _Wobble:
         )
 
     def __call__(self, t: float) -> npt.NDArray[np.float64]:
-        return (self.amplitudes * np.sin(2 * math.pi * self.frequencies_hz * t + self.phases)).sum(0)
+        return (self.amplitudes * np.sin(2 * math.pi * self.frequencies_hz * t + self.phases)).sum(
+            0
+        )
 
 
 @dataclass(frozen=True)
@@ -192,7 +194,7 @@ class HandHeldOrbit:
             azimuth_start_rad=middle - direction * arc / 2,
             arc_rad=direction * arc,
             distance_m=distance_m,
-            elevation_rad=(math.radians(28), math.radians(52)),
+            elevation_rad=(math.radians(24), math.radians(46)),
             distance_wobble=_Wobble.draw(rng, 1, 1.0, 0.05, 0.25),
             elevation_wobble=_Wobble.draw(rng, 1, 1.0, 0.05, 0.3),
             sway=_Wobble.draw(rng, 3, 0.02, 0.2, 0.8),

@@ -60,7 +60,9 @@ def wood_texture(rng: np.random.Generator, size: tuple[int, int] = (1024, 1024))
     rings = np.sin((yy / h * 18.0 + offsets + 6.0 * warp) * 2.0 * np.pi / 3.0)
     grain = 0.5 + 0.5 * rings
     streak = fractal_noise(rng, size, base_cells=16, octaves=3)
-    t = np.clip(0.55 * grain + 0.45 * streak, 0, 1)
+    fine_warp = fractal_noise(rng, size, base_cells=24, octaves=2)
+    fine = 0.5 + 0.5 * np.sin((yy / 7.0 + 9.0 * fine_warp + offsets) * 2.0 * np.pi / 3.0)
+    t = np.clip(0.4 * grain + 0.35 * streak + 0.25 * fine, 0, 1)
     img = _mix((196, 150, 104), (122, 80, 46), t) + tints[..., None]
     seam = np.abs(((xx + plank_w / 2) % plank_w) - plank_w / 2) < 2.5
     img[seam] *= 0.45
@@ -76,6 +78,10 @@ def wood_texture(rng: np.random.Generator, size: tuple[int, int] = (1024, 1024))
                 fill=(shade + 30, shade, shade // 2),
             )
     _scatter_marks(rng, draw, w, h, count=int(rng.integers(30, 45)), alpha_dark=True)
+    # Crumbs, scratches and pen dots: the small detail SfM matches between nearby views.
+    _scatter_marks(
+        rng, draw, w, h, count=int(rng.integers(220, 300)), muted=True, min_size=3, max_size=9
+    )
     return np.asarray(pil)
 
 
@@ -87,21 +93,28 @@ def _scatter_marks(
     *,
     count: int,
     alpha_dark: bool = False,
+    muted: bool = False,
     min_size: int = 8,
     max_size: int = 40,
 ) -> None:
-    """Stains, tape, stickers and pen strokes: compact shapes of many colours and sizes."""
+    """Stains, tape, stickers and pen strokes: compact shapes of many colours and sizes
+    (`muted`: greys and browns, like crumbs and scratches)."""
     for _ in range(count):
         kind = int(rng.integers(0, 5))
         cx, cy = rng.uniform(0, w), rng.uniform(0, h)
         s = rng.uniform(min_size, max_size)
         color = tuple(int(c) for c in rng.integers(0, 256, 3))
+        if muted:
+            level = rng.uniform(20, 240)
+            color = tuple(int(np.clip(level * f, 0, 255)) for f in (1.0, 0.85, 0.7))
         if alpha_dark and kind == 0:
             color = tuple(int(c) for c in rng.integers(40, 100, 3))
         if kind in (0, 1):
             draw.ellipse((cx - s, cy - s * 0.7, cx + s, cy + s * 0.7), fill=color)
         elif kind == 2:
-            draw.rectangle((cx - s, cy - s / 2, cx + s, cy + s / 2), fill=color, outline=(20, 20, 20))
+            draw.rectangle(
+                (cx - s, cy - s / 2, cx + s, cy + s / 2), fill=color, outline=(20, 20, 20)
+            )
         elif kind == 3:
             pts = [(cx + rng.uniform(-s, s), cy + rng.uniform(-s, s)) for _ in range(4)]
             draw.line(pts, fill=color, width=int(rng.integers(2, 5)))
@@ -165,7 +178,9 @@ def wall_texture(rng: np.random.Generator, size: tuple[int, int] = (512, 1024)) 
     draw = ImageDraw.Draw(pil)
     for _ in range(int(rng.integers(2, 5))):
         cx, cy = rng.uniform(0, w), rng.uniform(0.75 * h, 0.9 * h)
-        draw.rectangle((cx - 10, cy - 14, cx + 10, cy + 14), fill=(240, 240, 235), outline=(60,) * 3)
+        draw.rectangle(
+            (cx - 10, cy - 14, cx + 10, cy + 14), fill=(240, 240, 235), outline=(60,) * 3
+        )
         draw.ellipse((cx - 4, cy - 6, cx + 4, cy + 2), fill=(30, 30, 30))
     cx, cy, r = rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.3) * h, rng.uniform(18, 32)
     draw.ellipse((cx - r, cy - r, cx + r, cy + r), fill=(250, 250, 250), outline=(20,) * 3, width=4)
@@ -225,6 +240,14 @@ def robot_skin_texture(
 def _robot_tile(
     rng: np.random.Generator, draw: ImageDraw.ImageDraw, x0: int, y0: int, w: int, h: int
 ) -> None:
+    for _ in range(int(rng.integers(50, 70))):  # grime and paint wear, a few mm across
+        cx, cy = x0 + rng.uniform(0, w), y0 + rng.uniform(0, h)
+        r = rng.uniform(4, 9)
+        shade = int(rng.choice([rng.integers(70, 140), rng.integers(180, 215)]))
+        draw.ellipse(
+            (cx - r, cy - r * rng.uniform(0.5, 1.0), cx + r, cy + r),
+            fill=(shade, shade, int(shade * 0.96)),
+        )
     seam = (70, 70, 72)
     for _ in range(int(rng.integers(2, 4))):  # panel seams
         if rng.random() < 0.5:
@@ -235,11 +258,11 @@ def _robot_tile(
             draw.line((x, y0, x, y0 + h), fill=seam, width=3)
     for _ in range(int(rng.integers(8, 14))):  # screw heads
         cx, cy = x0 + rng.uniform(0.05, 0.95) * w, y0 + rng.uniform(0.05, 0.95) * h
-        r = rng.uniform(4, 7)
+        r = rng.uniform(5, 9)
         draw.ellipse((cx - r, cy - r, cx + r, cy + r), fill=(45, 45, 48))
         draw.ellipse((cx - r / 2.5, cy - r / 2.5, cx + r / 2.5, cy + r / 2.5), fill=(170, 170, 175))
-    for _ in range(int(rng.integers(2, 4))):  # decals: brand strip, warning triangle, label
-        kind = int(rng.integers(0, 3))
+    for _ in range(int(rng.integers(3, 6))):  # decals: brand strip, warning triangle, label
+        kind = int(rng.choice(3, p=[0.5, 0.2, 0.3]))
         cx, cy = x0 + rng.uniform(0.15, 0.85) * w, y0 + rng.uniform(0.15, 0.85) * h
         s = rng.uniform(0.08, 0.16) * min(w, h)
         if kind == 0:
@@ -252,7 +275,9 @@ def _robot_tile(
                 fill=(245, 200, 20),
                 outline=(10, 10, 10),
             )
-            draw.rectangle((cx - 0.1 * s, cy - 0.4 * s, cx + 0.1 * s, cy + 0.35 * s), fill=(10,) * 3)
+            draw.rectangle(
+                (cx - 0.1 * s, cy - 0.4 * s, cx + 0.1 * s, cy + 0.35 * s), fill=(10,) * 3
+            )
         else:
             draw.rectangle((cx - s, cy - s, cx + s, cy + s), fill=(250, 250, 250), outline=(0,) * 3)
             _text_block(rng, draw, int(cx - 0.8 * s), int(cy - 0.8 * s), int(1.6 * s), int(1.6 * s))

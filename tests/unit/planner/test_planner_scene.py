@@ -175,9 +175,11 @@ def test_compose_colour_from_asset_when_the_name_has_none():
     assert (banana.category, banana.color) == ("fruit", "yellow")
 
 
-def test_compose_demo_manifest():
-    demo = Path(__file__).resolve().parents[3] / "examples" / "demo" / "manifest.json"
-    scene = compose_scene(parse_manifest(demo.read_text()))
+def test_compose_factory_manifest_and_the_cameras_see_the_workspace():
+    from tests.factories.manifest import DEMO_MANIFEST
+
+    scene = compose_scene(parse_manifest(DEMO_MANIFEST.read_text()))
+    validate_scene(scene)
     assert scene.robot.name == "xarm7"
     assert scene.support.top_z == pytest.approx(0.0)
     assert [o.category for o in scene.objects] == ["block", "container"]
@@ -349,3 +351,13 @@ def test_compose_main_resolves_mesh_paths_next_to_the_manifest(tmp_path):
     scene_path, _ = compose_main(manifest_path, tmp_path / "out")
     scene = SceneDescription.model_validate_json(scene_path.read_text())
     assert scene.objects[0].asset == str(tmp_path / "crate.obj")
+
+
+@pytest.mark.parametrize("example", ["block_into_bowl", "fruit_packing"])
+def test_shipped_examples_validate(example):
+    root = Path(__file__).resolve().parents[3] / "examples" / example
+    manifest = parse_manifest((root / "manifest.json").read_text())
+    validate_scene(compose_scene(manifest))
+    shipped = SceneDescription.model_validate_json((root / "scene.json").read_text())
+    validate_scene(shipped)
+    assert [o.name for o in shipped.objects] == [o.name for o in manifest.objects]
