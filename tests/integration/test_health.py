@@ -21,6 +21,8 @@ def test_ready_when_everything_is_up(api):
     assert "dream_http_requests_total" in metrics
     schema = httpx.get(f"{api.url}/v1/schemas/manifest").json()
     assert "robot" in schema["properties"]
+    scene = httpx.get(f"{api.url}/v1/schemas/scene").json()
+    assert {"support", "objects", "cameras"} <= set(scene["properties"])
     assert "/v1/jobs" in httpx.get(f"{api.url}/openapi.json").json()["paths"]
 
 
