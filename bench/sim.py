@@ -15,14 +15,14 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
-import pybullet as p  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import pybullet as p
+import torch
 
-from services.core.scene import SceneDescription  # noqa: E402
-from services.planner.robots import get_robot  # noqa: E402
-from services.planner.robots.kinematics import RobotKinematics  # noqa: E402
-from services.planner.sim.world import World  # noqa: E402
+from services.core.scene import SceneDescription
+from services.planner.robots import get_robot
+from services.planner.robots.kinematics import RobotKinematics
+from services.planner.sim.world import World
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT / "examples" / "fruit_packing" / "scene.json"
