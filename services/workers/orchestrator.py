@@ -135,7 +135,8 @@ def advance_job(
     session: Session, *, job_id: str, available: set[str] | frozenset[str] | None
 ) -> list[ShardRef]:
     """Moves a job forward: PENDING shards whose inputs are complete become QUEUED; a failed
-    shard or an unavailable stage fails the job; a complete DAG succeeds it. Fan-in counts
+    shard or an unavailable stage fails the job once no shard is in flight; a complete DAG
+    succeeds it. Fan-in counts
     distinct succeeded shard ids in the database, under a lock on the job row, so a shard
     delivered twice can never release its successors twice. `available`=None skips the
     availability check (used at creation; the check happens when a stage becomes ready)."""
@@ -145,6 +146,14 @@ def advance_job(
     now = utcnow()
     nodes = [DagNode.from_dict(d) for d in job.dag]
 
+    in_flight = session.scalar(
+        select(func.count())
+        .select_from(StageRun)
+        .where(
+            StageRun.job_id == job_id,
+            StageRun.state.in_([StageState.QUEUED, StageState.RUNNING]),
+        )
+    )
     failed = session.scalars(
         select(StageRun)
         .where(StageRun.job_id == job_id, StageRun.state == StageState.FAILED)
@@ -152,7 +161,10 @@ def advance_job(
         .limit(1)
     ).first()
     if failed is not None:
-        _fail_job(session, job, f"stage {failed.stage} shard {failed.shard}: {failed.error}", now)
+        # Nothing new starts; shards already queued or running finish (their outputs are kept
+        # for a retry), then the job fails with the first failure's reason.
+        if not in_flight:
+            _fail_job(session, job, _failure_reason(failed), now)
         return []
 
     done_counts = dict(
@@ -170,6 +182,7 @@ def advance_job(
         return []
 
     ready: list[ShardRef] = []
+    unavailable: StageRun | None = None
     for node in nodes:
         if node.stage in done or not all(dep in done for dep in node.after):
             continue
@@ -191,12 +204,21 @@ def advance_job(
                 reason += f" (nor are {', '.join(also)})"
             for row in pending:
                 row.state, row.error, row.finished_at = StageState.FAILED, reason, now
-            _fail_job(session, job, reason, now)
-            return []
+            unavailable = unavailable or pending[0]
+            continue  # stages that are available and ready still run (e.g. taskspec)
         for row in pending:
             row.state, row.enqueued_at = StageState.QUEUED, now
             ready.append(_ref(row))
+    if unavailable is not None and not ready and not in_flight:
+        _fail_job(session, job, _failure_reason(unavailable), now)
     return ready
+
+
+def _failure_reason(row: StageRun) -> str:
+    error = row.error or "failed"
+    if error.startswith(f"stage {row.stage} "):
+        return error
+    return f"stage {row.stage} shard {row.shard}: {error}"
 
 
 @dataclass(frozen=True)

@@ -363,7 +363,7 @@ def test_unavailable_downstream_stage_fails_the_job(rt, submit):
     assert (rows[("c", 0)].state, rows[("c", 0)].error) == ("cancelled", "job failed: " + job.error)
 
 
-def test_failed_shard_fails_the_job_and_cancels_what_waits(rt, submit):
+def test_failed_shard_fails_the_job_once_in_flight_shards_finish(rt, submit):
     job_id, ready = submit(rt, [node("a", shards=2), node("b", after=("a",))])
     a0, a1 = (r.stage_run_id for r in sorted(ready, key=lambda r: r.shard))
     with rt.session() as s:
@@ -384,13 +384,14 @@ def test_failed_shard_fails_the_job_and_cancels_what_waits(rt, submit):
             == []
         )
     job, rows = snapshot(rt, job_id)
+    assert job.status == "running"  # a1 is still in flight: it may finish, for a retry
+    assert rows[("b", 0)].state == "pending"
+    with rt.session() as s:
+        assert complete(s, a1, "w2", available={"a", "b"}) == []  # b never starts
+    job, rows = snapshot(rt, job_id)
     assert (job.status, job.error) == ("failed", "stage a shard 0: no grasp")
     assert rows[("b", 0)].state == "cancelled"
-    assert rows[("a", 1)].state == "running"  # still held by w2; its next claim cancels it
-    with rt.session() as s:
-        assert claim(s, a1, "w3") == orch.Claim("skip", "job is finished", a1)
-    row = snapshot(rt, job_id)[1][("a", 1)]
-    assert (row.state, row.error) == ("cancelled", "job is failed")
+    assert rows[("a", 1)].state == "succeeded"  # kept: a retry re-runs a0 only
 
 
 # --- cancel and retry -------------------------------------------------------------------------

@@ -185,7 +185,7 @@ def test_unavailable_root_stage_fails_the_job(rt, submit):
     result = execute_shard(rt, ref.stage_run_id, worker_id="w1")
     assert (result.outcome, result.message) == ("failed", "stage unit_missing is not available")
     job, _ = job_and_row(rt, job_id, ref.stage_run_id)
-    assert job.error == "stage unit_missing shard 0: stage unit_missing is not available"
+    assert job.error == "stage unit_missing is not available"
 
 
 def test_unavailable_downstream_stage_fails_the_job_when_it_becomes_ready(rt, submit):
