@@ -299,6 +299,23 @@ def scene_compose(
     typer.echo(f"preview: {preview_path}")
 
 
+@app.command()
+def taskspec(
+    manifest: Annotated[Path, typer.Option(exists=True, dir_okay=False)],
+    instruction: Annotated[str | None, typer.Option(help="overrides the manifest's")] = None,
+    translator: Annotated[str | None, typer.Option(help="offline | llm")] = None,
+) -> None:
+    """Translate the instruction into goal atoms, the initial symbolic state and a staged
+    success rubric over the fixed vocabulary; prints JSON (exit 0) or the reason (exit 2)."""
+    from services.planner.taskspec.spec import taskspec_main
+
+    raise typer.Exit(
+        taskspec_main(
+            manifest, instruction=instruction, translator=translator or get_settings().translator
+        )
+    )
+
+
 @capture.command("synth")
 def capture_synth(
     scene_path: Annotated[
