@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
-from sqlalchemy.orm import Session
 
 from services.settings import Settings
 from services.store import repo
-from services.store.db import get_sessionmaker, session_scope
+from services.store.db import session_scope
 from services.store.models import Tenant
 from services.workers.runner import Runtime
 
@@ -27,21 +25,6 @@ def get_app_settings(rt: RuntimeDep) -> Settings:
 
 
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
-
-
-def get_session(settings: SettingsDep) -> Iterator[Session]:
-    session = get_sessionmaker(settings.database_url)()
-    try:
-        yield session
-        session.commit()
-    except BaseException:
-        session.rollback()
-        raise
-    finally:
-        session.close()
-
-
-SessionDep = Annotated[Session, Depends(get_session)]
 
 
 def get_tenant(request: Request, settings: SettingsDep) -> Tenant:

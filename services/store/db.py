@@ -37,8 +37,9 @@ def get_engine(url: str) -> Engine:
         engine = create_engine(
             url,
             pool_pre_ping=True,
-            pool_size=10,
-            max_overflow=20,
+            # >= the API's 40 threadpool workers, so a request never waits for a connection.
+            pool_size=20,
+            max_overflow=30,
             pool_timeout=10,
             connect_args={"connect_timeout": 5},
         )

@@ -288,10 +288,10 @@ class S3ObjectStore(_StoreHelpers):
         return len(keys)
 
     def presigned_url(self, key: str, expires_s: int) -> str:
+        # No stat: callers presign keys the artifacts table recorded; presigning is local math.
         with self._translate(f"presign {key}"):
-            self._client.stat_object(self.bucket, _check_key(key))
             return self._client.presigned_get_object(
-                self.bucket, key, expires=timedelta(seconds=expires_s)
+                self.bucket, _check_key(key), expires=timedelta(seconds=expires_s)
             )
 
 

@@ -9,7 +9,7 @@ from typing import Annotated
 from fastapi import APIRouter, Header, HTTPException, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
-from services.api.deps import RuntimeDep, SessionDep, TenantDep
+from services.api.deps import RuntimeDep, TenantDep
 from services.api.metrics import JOBS_SUBMITTED, UPLOAD_BYTES
 from services.api.schemas import ArtifactListPublic, ArtifactPublic, JobListPublic
 from services.api.uploads import parse_job_upload
@@ -122,45 +122,44 @@ def _load_public(rt, tenant_id: str, job_id: str) -> JobPublic:
         return job_public(job, repo.list_costs(s, job_id=job.id))
 
 
+# Read routes open their session inside the function and build the response before it closes:
+# a session held until FastAPI has serialised the response starves the connection pool under
+# concurrency (bench/backbone.py measured 40 % 503s at 200 in flight before this).
+
+
 @router.get("", response_model=JobListPublic)
 def list_jobs(
-    session: SessionDep,
     tenant: TenantDep,
     rt: RuntimeDep,
     status_filter: Annotated[JobState | None, Query(alias="status")] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> JobListPublic:
-    page = repo.list_jobs(
-        session,
-        tenant_id=tenant.id,
-        status=status_filter.value if status_filter else None,
-        limit=limit,
-        offset=offset,
-    )
+    with rt.session() as s:
+        page = repo.list_jobs(
+            s,
+            tenant_id=tenant.id,
+            status=status_filter.value if status_filter else None,
+            limit=limit,
+            offset=offset,
+        )
+        items = [job_summary(j) for j in page.items]
     next_offset = offset + limit if offset + limit < page.total else None
     return JobListPublic(
-        items=[job_summary(j) for j in page.items],
-        total=page.total,
-        limit=limit,
-        offset=offset,
-        next_offset=next_offset,
+        items=items, total=page.total, limit=limit, offset=offset, next_offset=next_offset
     )
 
 
 @router.get("/{job_id}", response_model=JobPublic)
-def get_job(job_id: str, session: SessionDep, tenant: TenantDep) -> JobPublic:
-    job = _own_job(session, tenant.id, job_id)
-    return job_public(job, repo.list_costs(session, job_id=job.id))
+def get_job(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> JobPublic:
+    return _load_public(rt, tenant.id, job_id)
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic)
-def cancel_job(job_id: str, session: SessionDep, tenant: TenantDep) -> JobPublic:
-    job = _own_job(session, tenant.id, job_id)
-    orchestrator.cancel_job(session, job=job)
-    session.flush()
-    session.refresh(job)
-    return job_public(job, repo.list_costs(session, job_id=job.id))
+def cancel_job(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> JobPublic:
+    with rt.session() as s:
+        orchestrator.cancel_job(s, job=_own_job(s, tenant.id, job_id))
+    return _load_public(rt, tenant.id, job_id)
 
 
 @router.post("/{job_id}/retry", response_model=JobPublic)
@@ -184,24 +183,28 @@ def retry_job(job_id: str, rt: RuntimeDep, tenant: TenantDep) -> JobPublic:
 @router.get("/{job_id}/artifacts", response_model=ArtifactListPublic)
 def list_artifacts(
     job_id: str,
-    session: SessionDep,
     tenant: TenantDep,
     rt: RuntimeDep,
     stage: Annotated[str | None, Query(max_length=64)] = None,
 ) -> ArtifactListPublic:
-    job = _own_job(session, tenant.id, job_id)
+    with rt.session() as s:
+        job = _own_job(s, tenant.id, job_id)
+        artifacts = [
+            (a.key, a.stage, a.shard, a.size, a.sha256)
+            for a in repo.list_artifacts(s, job_id=job.id, stage=stage)
+        ]
     expiry = rt.settings.presign_expiry_s
     expires_at = datetime.now(UTC) + timedelta(seconds=expiry)
     items = [
         ArtifactPublic(
-            key=a.key,
-            stage=a.stage,
-            shard=a.shard,
-            size=a.size,
-            sha256=a.sha256,
-            url=rt.store.presigned_url(a.key, expiry),
+            key=key,
+            stage=stage_name,
+            shard=shard,
+            size=size,
+            sha256=sha,
+            url=rt.store.presigned_url(key, expiry),
             expires_at=expires_at,
         )
-        for a in repo.list_artifacts(session, job_id=job.id, stage=stage)
+        for key, stage_name, shard, size, sha in artifacts
     ]
     return ArtifactListPublic(items=items)
