@@ -155,6 +155,9 @@ def _print_job(job: dict) -> None:
     for s in job.get("stage_summary", []):
         counts = " ".join(f"{k}={v}" for k, v in sorted(s["counts"].items()))
         typer.echo(f"  {s['stage']:<12} {s['state']:<10} {counts}")
+    spec = job.get("task_spec")
+    if spec:
+        typer.echo(f"  goals: {', '.join(spec.get('goals', []))}")
     costs = job.get("costs")
     if costs:
         typer.echo(
@@ -309,9 +312,13 @@ def taskspec(
     success rubric over the fixed vocabulary; prints JSON (exit 0) or the reason (exit 2)."""
     from services.planner.taskspec.spec import taskspec_main
 
+    settings = get_settings()
     raise typer.Exit(
         taskspec_main(
-            manifest, instruction=instruction, translator=translator or get_settings().translator
+            manifest,
+            instruction=instruction,
+            translator=translator or settings.taskspec_translator,
+            settings=settings,
         )
     )
 

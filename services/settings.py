@@ -54,12 +54,12 @@ class Settings(BaseSettings):
     )
 
     # Task specification.
-    translator: Literal["offline", "llm"] = "offline"
+    taskspec_translator: Literal["offline", "llm"] = "offline"
     llm_base_url: str = "https://api.openai.com/v1"
     llm_model: str = "gpt-4o-mini"
     llm_api_key: SecretStr | None = None
     llm_timeout_s: float = Field(default=30.0, gt=0)
-    llm_max_retries: int = Field(default=3, ge=0, le=10)
+    llm_max_attempts: int = Field(default=4, ge=1, le=10)
 
     # Caches of derived files (converted robots, convex decompositions).
     cache_dir: Path | None = Field(default=None, description="default ~/.cache/dream")

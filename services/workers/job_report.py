@@ -73,6 +73,7 @@ class JobSummaryPublic(BaseModel):
 
 class JobPublic(JobSummaryPublic):
     upload: UploadPublic
+    task_spec: dict[str, Any] | None = None  # goals, translator, rubric stages, spec_key
     stage_summary: list[StageSummary]
     stages: list[StagePublic]
     costs: CostsPublic
@@ -125,6 +126,9 @@ def job_public(job: Job, costs: list[CostEntry]) -> JobPublic:
             size=job.upload_size,
             sha256=job.upload_sha256,
             probe=job.video_probe,
+        ),
+        task_spec=next(
+            (r.metrics for r in rows if r.stage == "taskspec" and r.state == "succeeded"), None
         ),
         stage_summary=_stage_summaries(job, rows),
         stages=[StagePublic.model_validate(r, from_attributes=True) for r in rows],

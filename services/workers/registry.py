@@ -19,7 +19,10 @@ from services.store.objects import ObjectInfo
 log = logging.getLogger(__name__)
 
 # Built-in stage adapters; each module registers itself on import.
-BUILTIN_STAGE_MODULES = ("services.workers.stages.ingest",)
+BUILTIN_STAGE_MODULES = (
+    "services.workers.stages.ingest",
+    "services.workers.stages.taskspec",
+)
 
 
 @dataclass
@@ -37,6 +40,7 @@ class ShardContext:
     store: Any  # ObjectStore
     workdir: Path
     progress: Callable[[float, str], None] = lambda fraction, message: None
+    settings: Any = None  # the runtime's Settings (embedded and distributed differ)
 
     def key(self, *parts: str) -> str:
         return stage_key(self.job_id, self.stage, self.shard, *parts)

@@ -146,6 +146,7 @@ def execute_shard(
                 store=rt.store,
                 workdir=Path(tmp),
                 progress=progress or (lambda fraction, message: None),
+                settings=rt.settings,
             )
             outcome = impl.run(ctx)
     except BaseException as exc:  # recorded below; KeyboardInterrupt/SystemExit re-raised

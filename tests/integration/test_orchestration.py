@@ -113,7 +113,7 @@ def test_job_needing_an_unbuilt_stage_fails_with_that_reason(
     runtime, workers, make_tenant, small_video
 ):
     tenant = make_tenant()
-    workers.start("ingest", "honest")
+    workers.start("ingest,taskspec", "honest")
     from services.core.dag import plan_job_dag
     from services.core.manifest import Generation
     from tests.integration.helpers import submit_dag as submit
@@ -125,6 +125,7 @@ def test_job_needing_an_unbuilt_stage_fails_with_that_reason(
     _, rows = job_state(runtime, job_id)
     states = {r.stage: r.state for r in rows}
     assert states["ingest"] == "succeeded" and states["reconstruct"] == "failed"
+    assert states["taskspec"] == "succeeded"  # ran beside the unavailable stage
     assert states["render"] == "cancelled"
 
 

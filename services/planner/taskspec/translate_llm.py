@@ -59,7 +59,11 @@ does NOT hold).
 Argument types: movable (an object the robot can pick up), surface (things can be placed on \
 it), container (things can be placed inside it), any (any object or the support). Lengths in \
 meters, angles as named, speeds in m/s, regions as {"x": [lo, hi], "y": [lo, hi]} meters in \
-the robot base frame. Put an object into a container with In, onto anything else with On.
+the robot base frame. Put an object into a container with In, onto anything else with On. \
+Movable, Surface, Container and HandEmpty describe the scene and are never goals. A rubric \
+you give must check every goal with a stage of the matching checker (on for On, inside for \
+In, grasped or lifted for Holding, upright for Upright). Output that breaks any of these \
+rules is rejected.
 """
 
 

@@ -4,15 +4,16 @@ red bowl") whose noun phrases are resolved against the scene's objects. No netwo
 
 Grammar, per clause (clauses are split on '.', ';', 'then', and on 'and'/',' before a verb):
     [politeness] VERB OBJECTS [PREP TARGET] [politeness]
-VERB: put/place/move/... (place), stack/pile (tower), pack (into the only container when no
-target is named), pick up/grab/take (sets what 'it'/'them' refer to; with 'out of'/'from' it
-means "back onto the table"). OBJECTS: noun phrases joined by 'and'/',' with articles,
-quantifiers (all, every, both, two...), colours, sizes (big/small by volume, tall/short by
-height, ranked among the matching objects) and a head noun matched against each object's
-name tokens, asset, category and a few synonyms. The predicate follows the target's type: In
-when the vocabulary types it as a container, else On. Anything the parser cannot read with
-certainty (an unknown word, an ambiguous or missing referent, a negation) fails closed with
-a TaskSpecError naming the phrase.
+VERB: put/place/move/... (place), stack/pile (a tower, biggest object at the bottom), pack
+(into the only container when no target is named), pick up/grab/take (alone: Holding(x);
+with 'out of'/'from'/'off': back onto the table; either gives way to a later clause that
+places 'it'). OBJECTS: noun phrases joined by 'and'/',' with articles, quantifiers (all,
+every, both, two...), colours, sizes (big/small by volume, tall/short by height, ranked among
+the matching objects) and a head noun matched against each object's name tokens, asset,
+category and a few synonyms. The predicate follows the target's vocabulary type: In for a
+container, else On; 'next to'/'near'/'beside' give Near. Anything the parser cannot read with
+certainty (an unknown word, an ambiguous or missing referent, a negation, a spatial relation
+such as 'left of') fails closed with a TaskSpecError naming the phrase.
 """
 
 from __future__ import annotations
@@ -549,7 +550,9 @@ class _Parser:
         ]
         if len(containers) != 1:
             found = ", ".join(containers) or "none"
-            raise _fail(f"{phrase!r} names no container and the scene has not one ({found})")
+            raise _fail(
+                f"{phrase!r} names no container, and the scene has not exactly one ({found})"
+            )
         return containers[0]
 
     # -- noun phrases ----------------------------------------------------------------------

@@ -14,7 +14,7 @@ def run_taskspec(ctx: ShardContext) -> ShardOutcome:
     from services.planner.taskspec.spec import build_task_spec
     from services.settings import get_settings
 
-    settings = get_settings()
+    settings = ctx.settings or get_settings()
     ctx.progress(0.0, "composing the scene")
     scene = compose_scene(ctx.manifest)
     validate_scene(scene)
@@ -37,5 +37,6 @@ def run_taskspec(ctx: ShardContext) -> ShardOutcome:
             "goals": [str(g) for g in spec.goals],
             "translator": spec.translator,
             "rubric_stages": [stage.name for stage in spec.rubric.stages],
+            "spec_key": ctx.key("spec.json"),
         },
     )
