@@ -17,7 +17,7 @@ from services.store import repo
 from services.store.migrate import upgrade_database
 from services.store.models import Job
 from services.workers.runner import Runtime, build_runtime, execute_shard
-from services.workers.submission import UploadedVideo, sha256_of_file, submit_job
+from services.workers.submission import UploadedVideo, submit_job
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +118,7 @@ def run_embedded(
         rt,
         tenant_id=tenant_id,
         manifest=manifest,
-        video=UploadedVideo(video, video.name, video.stat().st_size, sha256_of_file(video)),
+        video=UploadedVideo.from_path(video),
         enqueue=ready.extend,
     )
     run_job_to_completion(rt, result.job_id, ready, show_progress=show_progress)

@@ -289,6 +289,17 @@ def renew_lease(session: Session, *, stage_run_id: int, worker_id: str, lease_s:
     return result.rowcount == 1
 
 
+def _row_with_attempt_costs(
+    session: Session, stage_run_id: int, attempt: int, costs: list[CostItem]
+) -> StageRun:
+    """The shard's row, after recording what this attempt cost (whatever its outcome)."""
+    row = session.get(StageRun, stage_run_id)
+    repo.add_costs(
+        session, job_id=row.job_id, items=costs, stage=row.stage, shard=row.shard, attempt=attempt
+    )
+    return row
+
+
 def complete_shard(
     session: Session,
     *,
@@ -303,15 +314,7 @@ def complete_shard(
     available: set[str] | frozenset[str],
 ) -> list[ShardRef]:
     """Records a finished shard (outputs already in the store) and advances the job."""
-    row = session.get(StageRun, stage_run_id)
-    repo.add_costs(
-        session,
-        job_id=row.job_id,
-        items=costs,
-        stage=row.stage,
-        shard=row.shard,
-        attempt=attempt,
-    )
+    row = _row_with_attempt_costs(session, stage_run_id, attempt, costs)
     if row.state != StageState.RUNNING:
         return []  # cancelled meanwhile, or a duplicate finished first: outputs are identical
     repo.record_artifacts(
@@ -335,15 +338,7 @@ def fail_shard(
     cpu_s: float,
     available: set[str] | frozenset[str],
 ) -> list[ShardRef]:
-    row = session.get(StageRun, stage_run_id)
-    repo.add_costs(
-        session,
-        job_id=row.job_id,
-        items=costs,
-        stage=row.stage,
-        shard=row.shard,
-        attempt=attempt,
-    )
+    row = _row_with_attempt_costs(session, stage_run_id, attempt, costs)
     if row.state != StageState.RUNNING or row.attempts != attempt:
         return []  # another worker holds a newer attempt; its outcome decides
     row.state, row.finished_at, row.error = StageState.FAILED, utcnow(), reason
@@ -363,15 +358,7 @@ def release_for_retry(
 ) -> tuple[bool, int, list[ShardRef]]:
     """After a transient error: back to QUEUED for another try, or FAILED when retries are
     used up. Returns (will_retry, retry_number, shards to enqueue)."""
-    row = session.get(StageRun, stage_run_id)
-    repo.add_costs(
-        session,
-        job_id=row.job_id,
-        items=costs,
-        stage=row.stage,
-        shard=row.shard,
-        attempt=attempt,
-    )
+    row = _row_with_attempt_costs(session, stage_run_id, attempt, costs)
     if row.state != StageState.RUNNING or row.attempts != attempt:
         return False, 0, []
     if row.transient_retries >= max_transient_retries:

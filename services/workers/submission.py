@@ -42,6 +42,12 @@ class UploadedVideo:
     size: int
     sha256: str
 
+    @classmethod
+    def from_path(cls, path: Path) -> UploadedVideo:
+        """A local file as an upload (embedded mode, tests): size and hash read from disk."""
+        path = Path(path)
+        return cls(path, path.name, path.stat().st_size, sha256_of_file(path))
+
 
 @dataclass(frozen=True)
 class SubmitResult:

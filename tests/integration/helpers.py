@@ -10,7 +10,7 @@ from services.core.dag import DagNode, Queue
 from services.core.manifest import parse_manifest
 from services.store.models import Job, StageRun
 from services.workers.celery_app import enqueue
-from services.workers.submission import UploadedVideo, sha256_of_file, submit_job
+from services.workers.submission import UploadedVideo, submit_job
 from tests.factories.manifest import make_manifest
 
 
@@ -26,7 +26,7 @@ def submit_dag(rt, tenant_id: str, video: Path, dag: list[DagNode], **generation
         rt,
         tenant_id=tenant_id,
         manifest=manifest,
-        video=UploadedVideo(video, video.name, video.stat().st_size, sha256_of_file(video)),
+        video=UploadedVideo.from_path(video),
         enqueue=enqueue_strict,
         dag=dag,
     )
