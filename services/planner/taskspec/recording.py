@@ -10,7 +10,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from services.core.scene import SceneDescription
-from services.planner.taskspec.vocabulary import WorldView, body, object_types, support_body
+from services.planner.taskspec.vocabulary import (
+    WorldView,
+    body,
+    is_rounded,
+    object_types,
+    support_body,
+)
 
 if TYPE_CHECKING:
     from services.planner.sim.world import World
@@ -123,7 +129,7 @@ def view_of(frame: SimFrame, scene: SceneDescription) -> WorldView:
     bodies = {scene.support.name: support_body(scene)}
     for obj in scene.objects:
         position, wxyz = frame.objects[obj.name]
-        bodies[obj.name] = body(position, obj.size_m, wxyz)
+        bodies[obj.name] = body(position, obj.size_m, wxyz, rounded=is_rounded(obj))
     return WorldView(
         bodies=bodies,
         support=scene.support.name,

@@ -57,17 +57,22 @@ class Tolerances:
 @dataclass(frozen=True)
 class BodyState:
     """One body's pose (position (3,) m, orientation (4,) wxyz, robot base frame) and its
-    extents size_m (3,) along its own axes; the pose is the centre of the extents box."""
+    extents size_m (3,) along its own axes; the pose is the centre of the extents box.
+    rounded: the body is closer to an ellipsoid than a box (fruit), so a tilted one does not
+    reach as low as its box's corner would."""
 
     position: Array
     orientation_wxyz: Array
     size_m: Array
+    rounded: bool = False
 
     def aabb(self) -> tuple[Array, Array]:
-        """World-frame axis-aligned box (lower (3,), upper (3,)) of the rotated extents."""
+        """World-frame axis-aligned box (lower (3,), upper (3,)) of the rotated extents (of
+        the inscribed ellipsoid when rounded)."""
         w, x, y, z = self.orientation_wxyz
         rot = Rotation.from_quat([x, y, z, w]).as_matrix()
-        half = np.abs(rot) @ (np.asarray(self.size_m, dtype=np.float64) / 2)
+        semi = np.asarray(self.size_m, dtype=np.float64) / 2
+        half = np.sqrt(((rot * semi) ** 2).sum(axis=1)) if self.rounded else np.abs(rot) @ semi
         centre = np.asarray(self.position, dtype=np.float64)
         return centre - half, centre + half
 
@@ -78,13 +83,24 @@ class BodyState:
         return math.degrees(math.acos(float(np.clip(axis_z[2], -1.0, 1.0))))
 
 
-def body(position, size_m, orientation_wxyz=(1.0, 0.0, 0.0, 0.0)) -> BodyState:
+def body(
+    position, size_m, orientation_wxyz=(1.0, 0.0, 0.0, 0.0), *, rounded: bool = False
+) -> BodyState:
     """A BodyState from plain sequences (meters, wxyz)."""
     return BodyState(
         np.asarray(position, dtype=np.float64),
         np.asarray(orientation_wxyz, dtype=np.float64),
         np.asarray(size_m, dtype=np.float64),
+        rounded,
     )
+
+
+ROUNDED_CATEGORIES = frozenset({"fruit", "ball", "sphere"})
+
+
+def is_rounded(obj) -> bool:
+    """Scene objects whose shape is closer to an ellipsoid than to their extents box."""
+    return obj.category in ROUNDED_CATEGORIES
 
 
 @dataclass(frozen=True)
@@ -112,7 +128,9 @@ class WorldView:
         bodies = {scene.support.name: support_body(scene)}
         for obj in scene.objects:
             pose = obj.initial_pose
-            bodies[obj.name] = body(pose.position, obj.size_m, pose.orientation_wxyz)
+            bodies[obj.name] = body(
+                pose.position, obj.size_m, pose.orientation_wxyz, rounded=is_rounded(obj)
+            )
         return WorldView(bodies=bodies, support=scene.support.name, types=object_types(scene))
 
     def bottom(self, name: str) -> float:

@@ -389,3 +389,18 @@ def test_the_scene_view_has_its_initial_poses():
     assert view.top("table") == pytest.approx(scene.support.top_z)
     assert holds("On(blue_block, table)", view)
     assert holds("HandEmpty()", view)
+
+
+def test_a_tilted_round_body_reaches_only_as_low_as_its_ellipsoid():
+    from scipy.spatial.transform import Rotation
+
+    from services.planner.taskspec.vocabulary import body as make_body
+
+    x, y, z, w = Rotation.from_euler("x", 30, degrees=True).as_quat()
+    size = (0.07, 0.07, 0.063)
+    box = make_body((0.0, 0.0, 0.05), size, (w, x, y, z))
+    fruit = make_body((0.0, 0.0, 0.05), size, (w, x, y, z), rounded=True)
+    # A sphere-like fruit's lowest point stays about one radius below its centre when tilted;
+    # the box corner would reach ~1.5 cm lower and read as sunk into its support.
+    assert fruit.aabb()[0][2] == pytest.approx(0.05 - 0.0324, abs=5e-4)
+    assert box.aabb()[0][2] < fruit.aabb()[0][2] - 0.01
