@@ -178,7 +178,29 @@ def load_robot(client: BulletClient, robot: RobotConfig, base_pose: Pose) -> int
     return body
 
 
-class World:
+class OwnsBulletClient:
+    """Lifetime of an object holding its own pybullet client in `self._p`: close() is
+    idempotent and the object is a context manager."""
+
+    _p: BulletClient
+
+    def close(self) -> None:
+        """Disconnect this object's client (idempotent)."""
+        client = getattr(self, "_p", None)
+        if client is not None and client._client >= 0:
+            try:
+                client.disconnect()
+            finally:
+                client._client = -1
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class World(OwnsBulletClient):
     """A pybullet world built from a scene. The arm starts at the robot's home with the
     gripper open and objects at their initial poses. Non-movable objects are static bodies.
 
@@ -566,23 +588,6 @@ class World:
         buffer = np.asarray(depth, dtype=np.float64).reshape(h, w)
         depth_m = _FAR * _NEAR / (_FAR - (_FAR - _NEAR) * buffer)
         return CameraImage(rgb, depth_m, np.asarray(seg, dtype=np.int32).reshape(h, w))
-
-    # --- lifetime ----------------------------------------------------------------------------
-
-    def close(self) -> None:
-        """Disconnect this world's client (idempotent)."""
-        client = getattr(self, "_p", None)
-        if client is not None and client._client >= 0:
-            try:
-                client.disconnect()
-            finally:
-                client._client = -1
-
-    def __enter__(self) -> World:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def _descends_from(link: int, ancestor: int, parents: dict[int, int]) -> bool:

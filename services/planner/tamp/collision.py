@@ -17,14 +17,20 @@ from scipy.spatial.transform import Rotation
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription
 from services.planner.sim.capture_camera import pose_to_matrix
-from services.planner.sim.world import World, add_object, add_support, wxyz_to_xyzw
+from services.planner.sim.world import (
+    OwnsBulletClient,
+    World,
+    add_object,
+    add_support,
+    wxyz_to_xyzw,
+)
 
 Array = npt.NDArray[np.float64]
 # A name ignores every contact of that body; a pair ignores contacts between the two bodies.
 Ignore = Iterable[str | tuple[str, str]]
 
 
-class CollisionChecker:
+class CollisionChecker(OwnsBulletClient):
     """Validity of arm configurations in a scene (or a World's current object poses).
 
     The gripper is rigid at `gripper_positions` (default open). Self-collision skips links
@@ -310,21 +316,6 @@ class CollisionChecker:
                 ee_from_object[:3, 3].tolist(),
                 Rotation.from_matrix(ee_from_object[:3, :3]).as_quat().tolist(),
             )
-
-    def close(self) -> None:
-        """Disconnect this checker's client (idempotent)."""
-        client = getattr(self, "_p", None)
-        if client is not None and client._client >= 0:
-            try:
-                client.disconnect()
-            finally:
-                client._client = -1
-
-    def __enter__(self) -> CollisionChecker:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def pose_to_matrix_xyz(xyz: Sequence[float], wxyz: Sequence[float]) -> Array:
