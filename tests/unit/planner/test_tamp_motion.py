@@ -36,7 +36,7 @@ def make_problem(robot_name: str, *, wall: bool):
 @pytest.mark.parametrize("wall", [False, True])
 def test_planned_path_is_collision_free_when_rechecked_densely(robot_name, wall):
     checker, start, goal = make_problem(robot_name, wall=wall)
-    result = plan_joint_path(checker, start, goal, rng_seed=3)
+    result = plan_joint_path(checker, start, goal, rng_seed=3, time_limit_s=10.0)
     assert result.success, result.reason
     assert result.status == ("planned" if wall else "straight_line")
     np.testing.assert_allclose(result.path[0], start)
@@ -50,7 +50,7 @@ def test_planned_path_is_collision_free_when_rechecked_densely(robot_name, wall)
 def test_start_in_collision_returns_a_reason():
     checker, start, goal = make_problem("xarm7", wall=False)
     checker.add_box("block_at_home", [0.05, 0.05, 0.05], checker.tcp_pose(start)[:3, 3])
-    result = plan_joint_path(checker, start, goal, rng_seed=0)
+    result = plan_joint_path(checker, start, goal, rng_seed=0, time_limit_s=10.0)
     assert not result.success and result.status == "invalid_start" and result.path is None
     assert result.reason.startswith("start in collision: robot/")
     assert "block_at_home" in result.reason
@@ -85,8 +85,8 @@ def test_held_object_moves_with_the_tcp():
 def test_same_seed_gives_the_same_path():
     checker, start, goal = make_problem("panda", wall=True)
     # No time cap hit on simplification: seeded shortcutting is then reproducible.
-    a = plan_joint_path(checker, start, goal, rng_seed=7, simplify_time_s=30.0)
-    b = plan_joint_path(checker, start, goal, rng_seed=7, simplify_time_s=30.0)
+    a = plan_joint_path(checker, start, goal, rng_seed=7, simplify_time_s=30.0, time_limit_s=10.0)
+    b = plan_joint_path(checker, start, goal, rng_seed=7, simplify_time_s=30.0, time_limit_s=10.0)
     assert a.success and b.success
     np.testing.assert_array_equal(a.path, b.path)
 
@@ -94,7 +94,7 @@ def test_same_seed_gives_the_same_path():
 @pytest.mark.parametrize("robot_name", ["xarm7", "panda"])
 def test_time_parameterisation_respects_limits_and_reaches_goal(robot_name):
     checker, start, goal = make_problem(robot_name, wall=True)
-    path = plan_joint_path(checker, start, goal, rng_seed=1).path
+    path = plan_joint_path(checker, start, goal, rng_seed=1, time_limit_s=10.0).path
     vmax = np.asarray(checker.robot.joint_velocity_limits)
     amax = np.full(len(vmax), 4.0)
     traj = time_parameterize(path, vmax, amax, dt=0.01)
