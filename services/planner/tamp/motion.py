@@ -101,6 +101,9 @@ def shortcut(
     return _drop_duplicates(path)
 
 
+RECHECK_FACTOR = 4
+
+
 def plan_joint_path(
     checker: CollisionChecker,
     q_start: npt.ArrayLike,
@@ -117,7 +120,8 @@ def plan_joint_path(
     """A collision-free joint path q_start -> q_goal (radians) for checker's arm.
 
     resolution: the largest per-joint step (rad) between checked configurations, for the
-    planner's motion checks, the shortcuts and the returned, re-checked path. rng_seed seeds
+    planner's motion checks, the shortcuts and the returned path, which is re-checked
+    RECHECK_FACTOR times finer before it is returned. rng_seed seeds
     OMPL and the shortcutting. held_object / grasp_T / ignore: as CollisionChecker.is_valid.
     """
     t0 = time.perf_counter()
@@ -148,8 +152,15 @@ def plan_joint_path(
         if why is not None:
             return fail(status, f"{label} in collision: {why}")
 
-    if _segment_free(valid, q_start, q_goal, resolution):
-        path = densify(np.stack([q_start, q_goal]), resolution)
+    def first_contact(waypoints: Array) -> str | None:
+        """Re-checks a path RECHECK_FACTOR times finer than the planner checked it: thin
+        obstacles (a 1 cm wall) can sit between the planner's samples."""
+        fine = densify(waypoints, resolution / RECHECK_FACTOR)
+        return next((w for q in fine if (w := checker.collision_reason(q, **kwargs))), None)
+
+    straight = np.stack([q_start, q_goal])
+    if _segment_free(valid, q_start, q_goal, resolution) and first_contact(straight) is None:
+        path = densify(straight, resolution)
         return MotionResult(
             True, "straight_line", path, time.perf_counter() - t0, 0.0, "", checker.calls - calls0
         )
@@ -175,7 +186,7 @@ def plan_joint_path(
         )
         simplify_s += time.perf_counter() - t1
         path = densify(waypoints, resolution)
-        why = next((w for q in path if (w := checker.collision_reason(q, **kwargs))), None)
+        why = first_contact(waypoints)
         if why is None:
             return MotionResult(
                 True,
