@@ -163,7 +163,12 @@ def add_object(
 def load_robot(client: BulletClient, robot: RobotConfig, base_pose: Pose) -> int:
     """The robot URDF with a fixed base whose link frame (not inertial frame) is `base_pose`."""
     body = client.loadURDF(str(robot.urdf), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE)
-    # loadURDF places the base's inertial frame; move it so the link frame lands on the pose.
+    place_robot_base(client, body, base_pose)
+    return body
+
+
+def place_robot_base(client: BulletClient, body: int, base_pose: Pose) -> None:
+    """loadURDF places the base's inertial frame; move it so the link frame lands on the pose."""
     inertial_pos, inertial_orn = client.getDynamicsInfo(body, -1)[3:5]
     world_from_link = pose_to_matrix(base_pose)
     local = np.eye(4)
@@ -175,7 +180,6 @@ def load_robot(client: BulletClient, robot: RobotConfig, base_pose: Pose) -> int
         world_from_inertial[:3, 3].tolist(),
         Rotation.from_matrix(world_from_inertial[:3, :3]).as_quat().tolist(),
     )
-    return body
 
 
 class OwnsBulletClient:

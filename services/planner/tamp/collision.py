@@ -16,12 +16,12 @@ from scipy.spatial.transform import Rotation
 
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription
-from services.planner.sim.capture_camera import pose_to_matrix
 from services.planner.sim.world import (
     OwnsBulletClient,
     World,
     add_object,
     add_support,
+    place_robot_base,
     wxyz_to_xyzw,
 )
 
@@ -133,18 +133,7 @@ class CollisionChecker(OwnsBulletClient):
             | p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
         )
         body = c.loadURDF(str(self.robot.urdf), useFixedBase=True, flags=flags)
-        # As world.load_robot: loadURDF places the inertial frame; put the link frame on the pose.
-        inertial_pos, inertial_orn = c.getDynamicsInfo(body, -1)[3:5]
-        world_from_link = pose_to_matrix(self.scene.robot.base_pose)
-        local = np.eye(4)
-        local[:3, :3] = Rotation.from_quat(inertial_orn).as_matrix()
-        local[:3, 3] = inertial_pos
-        world_from_inertial = world_from_link @ local
-        c.resetBasePositionAndOrientation(
-            body,
-            world_from_inertial[:3, 3].tolist(),
-            Rotation.from_matrix(world_from_inertial[:3, :3]).as_quat().tolist(),
-        )
+        place_robot_base(c, body, self.scene.robot.base_pose)
         return body
 
     def _excluded_self_pairs(
