@@ -120,13 +120,31 @@ class _ReconcilerThread(threading.Thread):
 _reconciler: _ReconcilerThread | None = None
 
 
-@signals.worker_ready.connect
-def _start_reconciler(**_kwargs) -> None:
+def _start_reconciler_here() -> None:
     global _reconciler
     interval = get_settings().reconcile_interval_s
     if interval > 0 and _reconciler is None:
         _reconciler = _ReconcilerThread(interval)
         _reconciler.start()
+
+
+# The reconciler thread runs where no fork() follows: in each prefork pool child, or in the
+# worker itself for solo/thread pools. A thread in the prefork parent could hold a lock (the
+# DB pool's, a socket's) at the moment a replacement child is forked, and that child then hung
+# on its first query (seen when a poison shard made the pool re-fork children).
+@signals.worker_process_init.connect
+def _start_reconciler_in_pool_child(**_kwargs) -> None:
+    global _reconciler
+    _reconciler = None  # a thread object inherited through fork is not running here
+    _start_reconciler_here()
+
+
+@signals.worker_ready.connect
+def _start_reconciler_without_prefork(sender=None, **_kwargs) -> None:
+    pool = getattr(sender, "pool", None)
+    if pool is not None and type(pool).__module__.endswith("prefork"):
+        return
+    _start_reconciler_here()
 
 
 @signals.worker_shutdown.connect
