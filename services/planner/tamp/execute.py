@@ -33,13 +33,15 @@ _FULLY_CLOSED = 0.02
 class Segment:
     """One operator's joint trajectory. gripper: open fraction (1 open, 0 closed) commanded
     during the segment. close_at_end: True closes the gripper after it (a grasp, checked for
-    an empty hand), False opens it, None leaves it. obj: the object the segment acts on."""
+    an empty hand), False opens it, None leaves it. obj: the object the segment acts on.
+    step: the index of the skeleton step it executes (-1 when not from a skeleton)."""
 
     operator: str
     trajectory: Trajectory
     gripper: float
     close_at_end: bool | None = None
     obj: str | None = None
+    step: int = -1
 
     def __post_init__(self) -> None:
         if self.operator not in OPERATORS:
@@ -51,8 +53,10 @@ class Segment:
 @dataclass(frozen=True)
 class Execution:
     """The outcome of execute_segments. status: "succeeded" or "empty_grasp". frames: a
-    SimFrame every record_every steps, operators: the operator label of each frame.
-    joint_targets: (steps, n) commanded arm joints (radians), one row per sim step."""
+    SimFrame every record_every steps, operators: the operator label of each frame, steps:
+    its skeleton step, frame_targets (frames, n) the arm target commanded at each frame and
+    frame_gripper (frames,) the gripper command (open fraction). joint_targets: (steps, n)
+    commanded arm joints (radians), one row per sim step."""
 
     success: bool
     status: str
@@ -60,6 +64,9 @@ class Execution:
     frames: list[SimFrame] = field(default_factory=list)
     operators: list[str] = field(default_factory=list)
     joint_targets: Array = field(default_factory=lambda: np.zeros((0, 0)))
+    steps: list[int] = field(default_factory=list)
+    frame_targets: Array = field(default_factory=lambda: np.zeros((0, 0)))
+    frame_gripper: Array = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True)
@@ -76,19 +83,35 @@ def execute_segments(
     record_every: int = 10,
     settle_steps: int = 240,
     hold_steps: int = 24,
+    release_steps: int | None = None,
 ) -> Execution:
     """Run `segments` open loop in `world`: at every sim step command the arm to the
     trajectory's q at that time (linear interpolation of its samples), then hold the last q
     for hold_steps; a gripper change after a segment runs settle_steps more (labelled with
     that segment). After a closing segment an empty hand aborts with status "empty_grasp".
-    A final settle_steps follow the last segment. Frames start at t = 0."""
-    if record_every < 1 or settle_steps < 0 or hold_steps < 0:
-        raise ValueError("record_every must be >= 1, settle_steps and hold_steps >= 0")
+    A final settle_steps follow the last segment. release_steps (default settle_steps)
+    replaces settle_steps after an opening: fingers open faster than they close on an
+    object. Frames start at t = 0."""
+    release_steps = settle_steps if release_steps is None else release_steps
+    if record_every < 1 or min(settle_steps, hold_steps, release_steps) < 0:
+        raise ValueError("record_every must be >= 1, settle/hold/release steps >= 0")
     dt = world.time_step_s
     frames: list[SimFrame] = []
     operators: list[str] = []
+    step_of: list[int] = []
+    frame_targets: list[Array] = []
+    frame_gripper: list[float] = []
     targets: list[Array] = []
     steps = 0
+    gripper_cmd = 1.0
+    label_step = -1
+
+    def mark(label: str, q: Array, t: float) -> None:
+        frames.append(record_frame(world, t))
+        operators.append(label)
+        step_of.append(label_step)
+        frame_targets.append(np.asarray(q, dtype=np.float64))
+        frame_gripper.append(gripper_cmd)
 
     def advance(q: Array, label: str) -> None:
         nonlocal steps
@@ -97,19 +120,30 @@ def execute_segments(
         targets.append(np.asarray(q, dtype=np.float64))
         steps += 1
         if steps % record_every == 0:
-            frames.append(record_frame(world, steps * dt))
-            operators.append(label)
+            mark(label, q, steps * dt)
 
     def result(success: bool, status: str, reason: str = "") -> Execution:
         n = len(world.robot.arm_joints)
         joint_targets = np.array(targets) if targets else np.zeros((0, n))
-        return Execution(success, status, reason, frames, operators, joint_targets)
+        return Execution(
+            success,
+            status,
+            reason,
+            frames,
+            operators,
+            joint_targets,
+            step_of,
+            np.array(frame_targets) if frame_targets else np.zeros((0, n)),
+            np.array(frame_gripper),
+        )
 
     if segments:
-        frames.append(record_frame(world, 0.0))
-        operators.append(segments[0].operator)
+        label_step = segments[0].step
+        mark(segments[0].operator, world.get_arm(), 0.0)
     for seg in segments:
         traj = seg.trajectory
+        label_step = seg.step
+        gripper_cmd = seg.gripper
         world.set_gripper(seg.gripper)
         n_steps = int(np.ceil(traj.duration_s / dt))
         for k in range(1, n_steps + 1):
@@ -121,8 +155,9 @@ def execute_segments(
             advance(last, seg.operator)
         if seg.close_at_end is None:
             continue
-        world.set_gripper(0.0 if seg.close_at_end else 1.0)
-        for _ in range(settle_steps):
+        gripper_cmd = 0.0 if seg.close_at_end else 1.0
+        world.set_gripper(gripper_cmd)
+        for _ in range(settle_steps if seg.close_at_end else release_steps):
             advance(last, seg.operator)
         if seg.close_at_end:
             held = pinched_objects(world)

@@ -88,7 +88,7 @@ def _perpendicular(v: Array) -> Array:
     return u / np.linalg.norm(u, axis=1, keepdims=True)
 
 
-def _first_hits(
+def cast_rays(
     origins: Array,
     directions: Array,
     triangles: Array,
@@ -166,7 +166,7 @@ def sample_antipodal_grasps(
     # Start just inside the surface so the ray does not hit its own triangle.
     eps = 1e-6 * max(float(mesh.scale), 1e-3)
     origins = points - normals * eps
-    dist, hit_face = _first_hits(origins, -normals, mesh.triangles, eps)
+    dist, hit_face = cast_rays(origins, -normals, mesh.triangles, eps)
     rays = np.flatnonzero(np.isfinite(dist))
     if len(rays) == 0:
         return _empty(True)
@@ -241,4 +241,4 @@ def top_down_grasps(
     )
 
 
-__all__ = ["GraspSet", "sample_antipodal_grasps", "top_down_grasps"]
+__all__ = ["GraspSet", "cast_rays", "sample_antipodal_grasps", "top_down_grasps"]

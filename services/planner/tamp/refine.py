@@ -1,0 +1,226 @@
+"""Refining a particle candidate into executable segments: the approach, lift, carry-height
+and retreat configurations around each Pick / Place configuration (IK seeded from the
+particle), exact pybullet validity checks, OMPL paths for the free and holding moves,
+straight joint lines for approach / lift / lower / retreat, and time parameterisation.
+Robot base frame, meters, radians."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from services.planner.sim.world import World
+from services.planner.tamp.collision import CollisionChecker
+from services.planner.tamp.execute import Segment
+from services.planner.tamp.motion import densify, plan_joint_path
+from services.planner.tamp.particles import Candidate, Manipulation, matrix_pose, pose_matrix
+from services.planner.tamp.timing import Trajectory, time_parameterize
+
+Array = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MotionParams:
+    """Offsets (meters) of the auxiliary poses, speed as fractions of the robot's joint
+    velocity limits, joint acceleration (rad/s^2) and OMPL budgets."""
+
+    approach_m: float = 0.10
+    lift_m: float = 0.10
+    hover_m: float = 0.08
+    retreat_m: float = 0.08
+    velocity_fraction: float = 0.5
+    holding_velocity_fraction: float = 0.3
+    acceleration_rad_s2: float = 2.0
+    time_limit_s: float = 1.0
+    line_step_rad: float = 0.02
+    return_home: bool = True
+
+    def __post_init__(self) -> None:
+        if min(self.approach_m, self.lift_m, self.hover_m, self.retreat_m) < 0:
+            raise ValueError("offsets must be >= 0")
+        if not (0 < self.velocity_fraction <= 1 and 0 < self.holding_velocity_fraction <= 1):
+            raise ValueError("velocity fractions must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """refine_candidate's outcome: segments on success, else `failure` (a category such as
+    "ik", "collision", "motion") and `reason`. segment_planning_s: OMPL time of each
+    planned segment; timings: seconds in ik, checks, motion, timing."""
+
+    success: bool
+    segments: tuple[Segment, ...] = ()
+    failure: str = ""
+    reason: str = ""
+    segment_planning_s: tuple[float, ...] = ()
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def _offset(T: Array, world_dz: float = 0.0, along_approach: float = 0.0) -> Array:
+    out = T.copy()
+    out[:3, 3] += T[:3, 2] * along_approach
+    out[2, 3] += world_dz
+    return out
+
+
+def refine_candidate(
+    world: World,
+    checker: CollisionChecker,
+    manipulations: Sequence[Manipulation],
+    candidate: Candidate,
+    *,
+    params: MotionParams,
+    rng_seed: int,
+    home_step: int,
+) -> RefineResult:
+    """Segments for `candidate` from the world's current arm and object poses (the checker
+    mirrors them and is restored before returning). home_step: the step index the final
+    homing MoveFree is labelled with."""
+    robot = world.robot
+    v_max = np.asarray(robot.joint_velocity_limits, dtype=np.float64)
+    a_max = np.full_like(v_max, params.acceleration_rad_s2)
+    support = world.scene.support.name
+    saved = {name: checker.object_pose(name) for name in world.object_names}
+    timings = {"ik": 0.0, "checks": 0.0, "motion": 0.0, "timing": 0.0}
+    planned: list[float] = []
+    segments: list[Segment] = []
+    q_now = world.get_arm()
+
+    def fail(kind: str, reason: str) -> RefineResult:
+        for name, pose in saved.items():
+            checker.set_object_pose(name, *pose)
+        return RefineResult(False, (), kind, reason, tuple(planned), timings)
+
+    def ik(T: Array, seed: Array, what: str) -> Array | str:
+        t0 = time.perf_counter()
+        pos, wxyz = matrix_pose(T)
+        res = world.inverse_kinematics(pos, wxyz, seed=seed)
+        timings["ik"] += time.perf_counter() - t0
+        if not res.success:
+            return f"no IK for {what} (error {res.position_error_m:.4f} m)"
+        return res.joint_positions
+
+    def line_ok(a: Array, b: Array, what: str, **kw) -> str | None:
+        t0 = time.perf_counter()
+        try:
+            for q in densify(np.stack([a, b]), params.line_step_rad):
+                why = checker.collision_reason(q, **kw)
+                if why is not None:
+                    return f"{what}: {why}"
+            return None
+        finally:
+            timings["checks"] += time.perf_counter() - t0
+
+    def timed(path: Array, fraction: float) -> Trajectory:
+        t0 = time.perf_counter()
+        out = time_parameterize(path, v_max * fraction, a_max, dt=world.time_step_s)
+        timings["timing"] += time.perf_counter() - t0
+        return out
+
+    def plan(a: Array, b: Array, what: str, seed: int, **kw):
+        t0 = time.perf_counter()
+        res = plan_joint_path(checker, a, b, rng_seed=seed, time_limit_s=params.time_limit_s, **kw)
+        timings["motion"] += time.perf_counter() - t0
+        planned.append(res.planning_s + res.simplify_s)
+        if not res.success:
+            return f"{what}: {res.status}: {res.reason}"
+        return res.path
+
+    def line(a: Array, b: Array) -> Array:
+        return densify(np.stack([a, b]), params.line_step_rad)
+
+    fast, slow = params.velocity_fraction, params.holding_velocity_fraction
+    for i, (m, choice) in enumerate(zip(manipulations, candidate.choices, strict=True)):
+        obj = m.obj
+        world_obj = pose_matrix(*checker.object_pose(obj))
+        T_grasp = world_obj @ choice.obj_from_tcp
+        T_place = pose_matrix(*choice.placement) @ choice.obj_from_tcp
+        grasp_T = np.linalg.inv(choice.obj_from_tcp)  # TCP-from-object
+        q_pick, q_place = choice.q_pick, choice.q_place
+        aux = {
+            "pre-grasp": (_offset(T_grasp, along_approach=-params.approach_m), q_pick),
+            "lift": (_offset(T_grasp, world_dz=params.lift_m), q_pick),
+            "above placement": (_offset(T_place, world_dz=params.hover_m), q_place),
+            "retreat": (_offset(T_place, along_approach=-params.retreat_m), q_place),
+        }
+        q: dict[str, Array] = {}
+        for name, (T, seed) in aux.items():
+            out = ik(T, seed, f"{name} of {obj}")
+            if isinstance(out, str):
+                return fail("ik", out)
+            q[name] = out
+        touch = (("robot", obj),)
+        held = {"held_object": obj, "grasp_T": grasp_T}
+        t0 = time.perf_counter()
+        why = (
+            checker.collision_reason(q["pre-grasp"])
+            or checker.collision_reason(q_pick, ignore=touch)
+            or checker.collision_reason(q_place, ignore=((obj, m.target),), **held)
+        )
+        timings["checks"] += time.perf_counter() - t0
+        if why:
+            return fail("collision", f"{obj}: {why}")
+        for problem in (
+            line_ok(q["pre-grasp"], q_pick, f"approach {obj}", ignore=touch),
+            line_ok(q_pick, q["lift"], f"lift {obj}", ignore=((obj, support),), **held),
+        ):
+            if problem:
+                return fail("collision", problem)
+        step_free = m.pick_step - 1
+        path = plan(q_now, q["pre-grasp"], f"MoveFree to {obj}", rng_seed + 10 * i)
+        if isinstance(path, str):
+            return fail("motion", path)
+        segments.append(Segment("MoveFree", timed(path, fast), 1.0, None, obj, step_free))
+        segments.append(
+            Segment("Pick", timed(line(q["pre-grasp"], q_pick), fast), 1.0, True, obj, m.pick_step)
+        )
+        segments.append(
+            Segment("Pick", timed(line(q_pick, q["lift"]), fast), 0.0, None, obj, m.pick_step)
+        )
+        # Carry from the lifted pose: the object travels with the hand.
+        checker.set_object_pose(obj, *matrix_pose(checker.tcp_pose(q["lift"]) @ grasp_T))
+        path = plan(
+            q["lift"], q["above placement"], f"MoveHolding {obj}", rng_seed + 10 * i + 1, **held
+        )
+        if isinstance(path, str):
+            return fail("motion", path)
+        problem = line_ok(
+            q["above placement"], q_place, f"lower {obj}", ignore=((obj, m.target),), **held
+        )
+        if problem:
+            return fail("collision", problem)
+        checker.set_object_pose(obj, *choice.placement)
+        problem = line_ok(q_place, q["retreat"], f"retreat from {obj}", ignore=touch)
+        if problem:
+            return fail("collision", problem)
+        segments.append(Segment("MoveHolding", timed(path, slow), 0.0, None, obj, m.place_step - 1))
+        segments.append(
+            Segment(
+                "Place",
+                timed(line(q["above placement"], q_place), slow),
+                0.0,
+                False,
+                obj,
+                m.place_step,
+            )
+        )
+        segments.append(
+            Segment("Place", timed(line(q_place, q["retreat"]), fast), 1.0, None, obj, m.place_step)
+        )
+        q_now = q["retreat"]
+    if params.return_home:
+        home = np.asarray(robot.home, dtype=np.float64)
+        path = plan(q_now, home, "MoveFree home", rng_seed + 999)
+        if isinstance(path, str):
+            return fail("motion", path)
+        segments.append(Segment("MoveFree", timed(path, fast), 1.0, None, None, home_step))
+    for name, pose in saved.items():
+        checker.set_object_pose(name, *pose)
+    return RefineResult(True, tuple(segments), "", "", tuple(planned), timings)
+
+
+__all__ = ["MotionParams", "RefineResult", "refine_candidate"]
