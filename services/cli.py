@@ -323,6 +323,23 @@ def taskspec(
     )
 
 
+@app.command()
+def plan(
+    manifest: Annotated[Path, typer.Option(exists=True, dir_okay=False)],
+    demos: Annotated[int, typer.Option(min=1, help="source demonstrations wanted")] = 50,
+    out: Annotated[Path, typer.Option(help="output directory")] = Path("build/plan"),
+    seed: Annotated[int | None, typer.Option(help="overrides generation.seed")] = None,
+    shards: Annotated[int | None, typer.Option(min=1, help="default: one per 10 demos")] = None,
+    workers: Annotated[int, typer.Option(min=1, help="parallel processes")] = 1,
+) -> None:
+    """Plan source demonstrations for the manifest's task (TAMP: skeletons, particles, OMPL,
+    pybullet); writes OUT/demos/*.npz and OUT/report.json. Exit 0: all demos, 1: some,
+    2: none (the reasons are printed)."""
+    from services.planner.tamp.shards import plan_main
+
+    raise typer.Exit(plan_main(manifest, demos, out, seed=seed, shards=shards, workers=workers))
+
+
 @capture.command("synth")
 def capture_synth(
     scene_path: Annotated[

@@ -22,6 +22,7 @@ log = logging.getLogger(__name__)
 BUILTIN_STAGE_MODULES = (
     "services.workers.stages.ingest",
     "services.workers.stages.taskspec",
+    "services.workers.stages.tamp",
 )
 
 

@@ -31,7 +31,8 @@ Array = npt.NDArray[np.float64]
 _DEFAULT_COUPLING = {"panda": "equal"}
 _GEAR_CONSTRAINT = {"erp": 0.8, "maxForce": 1000.0}
 _FINGER_FRICTION = {"lateralFriction": 1.5, "spinningFriction": 0.02, "frictionAnchor": True}
-_OBJECT_FRICTION = {"lateralFriction": 1.0, "spinningFriction": 0.002, "rollingFriction": 0.0}
+# Some rolling resistance: a peach on a dished plate otherwise rocks for ever.
+_OBJECT_FRICTION = {"lateralFriction": 1.0, "spinningFriction": 0.002, "rollingFriction": 0.002}
 RESERVED_BODY_NAMES = ("robot", "ground")
 _NEAR, _FAR = 0.02, 20.0
 

@@ -256,6 +256,22 @@ def randomise_objects(
     return False
 
 
+def rubric_consistent(skeletons: tuple[Skeleton, ...], spec: TaskSpec) -> tuple[Skeleton, ...]:
+    """The skeletons whose picks follow the order of the rubric's grasp stages (the rubric
+    is evaluated in order, so a plan that moves the peach before the banana cannot pass a
+    banana-then-peach rubric), in their original order."""
+    order = list(
+        dict.fromkeys(stage.args[0] for stage in spec.rubric.stages if stage.checker == "grasped")
+    )
+    out = []
+    for skeleton in skeletons:
+        picks = [s.arg("obj") for s in skeleton.steps if s.operator == "Pick"]
+        ranked = [o for o in picks if o in order]
+        if ranked == [o for o in order if o in ranked]:
+            out.append(skeleton)
+    return tuple(out)
+
+
 class SourceDemoGenerator:
     """Generates source demos for one scene and task spec; holds the pybullet world, the
     collision checker and the particle optimiser across episodes. Use as a context manager."""
@@ -283,8 +299,12 @@ class SourceDemoGenerator:
             limit=params.max_skeletons,
         )
         self.skeleton_s = time.perf_counter() - t0
-        self.skeletons: tuple[Skeleton, ...] = search.skeletons
+        self.skeletons: tuple[Skeleton, ...] = rubric_consistent(search.skeletons, spec)
         self.skeleton_reason = search.reason
+        if search.skeletons and not self.skeletons:
+            self.skeleton_reason = (
+                f"none of {len(search.skeletons)} skeletons picks objects in the rubric's order"
+            )
         self.world = World(scene)
         try:
             self._start = self.world.get_state()
@@ -433,6 +453,36 @@ def generate_source_demos(
     return out, report
 
 
+def replay_demo(world: World, demo: SourceDemo, *, settle_steps: int = 0) -> list:
+    """Re-execute a recorded demo open loop in `world`: objects at demo.initial_poses, the
+    arm at its first recorded configuration, then per frame interval the commanded arm
+    target interpolated linearly and the recorded gripper command. Returns the SimFrames
+    (one per recorded frame, same times) for rubric evaluation."""
+    from services.planner.taskspec.recording import record_frame
+
+    if tuple(world.object_names) != tuple(demo.object_names):
+        raise ValueError(f"demo objects {demo.object_names} != world {world.object_names}")
+    state = world.get_state()
+    state.object_poses[:] = demo.initial_poses
+    state.object_velocities[:] = 0.0
+    world.set_state(state)
+    world.set_arm(demo.arm_q[0])
+    world.command_arm(demo.arm_q[0])
+    world.set_gripper(float(demo.gripper_command[0]))
+    per_frame = SIM_HZ // demo.fps
+    frames = [record_frame(world, float(demo.t[0]))]
+    for i in range(1, len(demo)):
+        world.set_gripper(float(demo.gripper_command[i]))
+        a, b = demo.arm_target[i - 1], demo.arm_target[i]
+        for k in range(1, per_frame + 1):
+            world.command_arm(a + (b - a) * (k / per_frame))
+            world.step(1)
+        frames.append(record_frame(world, float(demo.t[i])))
+    if settle_steps:
+        world.step(settle_steps)
+    return frames
+
+
 def no_plan_message(spec: TaskSpec, report: TampReport) -> str:
     """The job failure text when the planner found nothing."""
     goals = ", ".join(str(g) for g in spec.goals)
@@ -451,4 +501,5 @@ __all__ = [
     "generate_source_demos",
     "no_plan_message",
     "randomise_objects",
+    "replay_demo",
 ]

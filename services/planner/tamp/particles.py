@@ -59,13 +59,14 @@ class ParticleParams:
     top_down_yaws: int = 6
     top_down_depth_fraction: float = 0.45
     min_grasp_depth_m: float = 0.012
+    upright_tilt_deg: float = 8.0
     grasp_weight: float = 5.0
     release_clearance_m: float = 0.008
     placement_margin_m: float = 0.01
     min_tcp_height_m: float = 0.012
     home_fraction: float = 0.5
     init_noise_rad: float = 0.35
-    candidates: int = 6
+    candidates: int = 12
     enough_satisfied: int = 64
 
     def __post_init__(self) -> None:
@@ -229,11 +230,11 @@ def rest_heights(
 
 
 def sample_grasps(
-    obj: SceneObject, params: ParticleParams, rng: np.random.Generator
+    obj: SceneObject, params: ParticleParams, rng: np.random.Generator, *, upright: bool = True
 ) -> tuple[Array, Array, Array]:
     """Grasp candidates for `obj`: object-from-TCP (N, 4, 4), widths (N,) m, scores (N,).
-    Top-down grasps (both finger orders) for objects narrow enough, plus antipodal grasps on
-    the collision mesh."""
+    Top-down grasps (both finger orders) for upright objects narrow enough, plus antipodal
+    grasps on the collision mesh (the only kind for an object resting tilted)."""
     mats, widths, scores = [], [], []
     size = np.asarray(obj.size_m, dtype=np.float64)
     axis, heights = top_surface(obj)
@@ -241,7 +242,7 @@ def sample_grasps(
     # Top-down grasps assume the object fills its box under the centre (a block, a can);
     # a curved banana's box centre can be empty, so it gets mesh grasps only.
     solid_centre = heights[mid - 1 : mid + 1, mid - 1 : mid + 1].min() > size[2] * 0.25
-    if solid_centre and min(size[0], size[1]) <= params.max_grasp_width_m:
+    if upright and solid_centre and min(size[0], size[1]) <= params.max_grasp_width_m:
         top = top_down_grasps(
             size,
             params.top_down_yaws,
@@ -393,8 +394,9 @@ class ParticleOptimiser:
         per: list[dict] = []
         for m in manips:
             obj = scene.object(m.obj)
-            mats, widths, scores = sample_grasps(obj, prm, rng)
             world_obj = pose_matrix(*poses[m.obj])
+            upright = world_obj[2, 2] > math.cos(math.radians(prm.upright_tilt_deg))
+            mats, widths, scores = sample_grasps(obj, prm, rng, upright=upright)
             tcp_world = world_obj[None] @ mats
             # Fingers must stay above the support and approach from above the horizon.
             ok = (tcp_world[:, 2, 3] > scene.support.top_z + prm.min_tcp_height_m) & (

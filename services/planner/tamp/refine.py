@@ -32,11 +32,12 @@ class MotionParams:
     lift_m: float = 0.10
     hover_m: float = 0.08
     retreat_m: float = 0.08
-    velocity_fraction: float = 0.5
-    holding_velocity_fraction: float = 0.3
+    velocity_fraction: float = 0.6
+    holding_velocity_fraction: float = 0.4
     acceleration_rad_s2: float = 2.0
     time_limit_s: float = 1.0
     line_step_rad: float = 0.02
+    aux_position_tolerance_m: float = 0.005
     return_home: bool = True
 
     def __post_init__(self) -> None:
@@ -98,7 +99,10 @@ def refine_candidate(
     def ik(T: Array, seed: Array, what: str) -> Array | str:
         t0 = time.perf_counter()
         pos, wxyz = matrix_pose(T)
-        res = world.inverse_kinematics(pos, wxyz, seed=seed)
+        # Auxiliary poses (approach, lift, hover, retreat) need no millimetre accuracy.
+        res = world.inverse_kinematics(
+            pos, wxyz, seed=seed, position_tolerance_m=params.aux_position_tolerance_m
+        )
         timings["ik"] += time.perf_counter() - t0
         if not res.success:
             return f"no IK for {what} (error {res.position_error_m:.4f} m)"

@@ -60,6 +60,22 @@ class TaskSpec:
         }
 
 
+def task_spec_from_json(data: dict[str, Any], scene: SceneDescription) -> TaskSpec:
+    """A TaskSpec written by TaskSpec.to_json, re-validated against `scene` (goals parse and
+    name scene objects; the rubric compiles). Raises TaskSpecError when it does not."""
+    if not isinstance(data, dict):
+        raise TaskSpecError.at("spec", "must be a JSON object")
+    goals = validate_goals(list(data.get("goals") or []), scene)
+    rubric = compile_rubric(data.get("rubric"), scene)
+    return TaskSpec(
+        instruction=str(data.get("instruction", "")),
+        goals=tuple(goals),
+        initial_state=tuple(initial_state(scene)),
+        rubric=rubric,
+        translator=str(data.get("translator", "")),
+    )
+
+
 def build_task_spec(
     instruction: str,
     scene: SceneDescription,
@@ -246,6 +262,7 @@ __all__ = [
     "build_task_spec",
     "check_rubric_covers_goals",
     "load_scene",
+    "task_spec_from_json",
     "taskspec_main",
     "validate_goals",
 ]
