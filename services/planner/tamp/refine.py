@@ -32,9 +32,10 @@ class MotionParams:
     lift_m: float = 0.10
     hover_m: float = 0.08
     retreat_m: float = 0.08
-    velocity_fraction: float = 0.6
+    velocity_fraction: float = 0.7
     holding_velocity_fraction: float = 0.4
-    acceleration_rad_s2: float = 2.0
+    acceleration_rad_s2: float = 3.0
+    holding_acceleration_rad_s2: float = 1.5
     time_limit_s: float = 1.0
     line_step_rad: float = 0.02
     aux_position_tolerance_m: float = 0.005
@@ -84,6 +85,7 @@ def refine_candidate(
     robot = world.robot
     v_max = np.asarray(robot.joint_velocity_limits, dtype=np.float64)
     a_max = np.full_like(v_max, params.acceleration_rad_s2)
+    a_hold = np.full_like(v_max, params.holding_acceleration_rad_s2)
     support = world.scene.support.name
     saved = {name: checker.object_pose(name) for name in world.object_names}
     timings = {"ik": 0.0, "checks": 0.0, "motion": 0.0, "timing": 0.0}
@@ -119,9 +121,13 @@ def refine_candidate(
         finally:
             timings["checks"] += time.perf_counter() - t0
 
-    def timed(path: Array, fraction: float) -> Trajectory:
+    def timed(path: Array, holding: bool) -> Trajectory:
         t0 = time.perf_counter()
-        out = time_parameterize(path, v_max * fraction, a_max, dt=world.time_step_s)
+        # A held object slips under hard accelerations: carrying moves are gentler.
+        fraction = params.holding_velocity_fraction if holding else params.velocity_fraction
+        out = time_parameterize(
+            path, v_max * fraction, a_hold if holding else a_max, dt=world.time_step_s
+        )
         timings["timing"] += time.perf_counter() - t0
         return out
 
@@ -137,7 +143,7 @@ def refine_candidate(
     def line(a: Array, b: Array) -> Array:
         return densify(np.stack([a, b]), params.line_step_rad)
 
-    fast, slow = params.velocity_fraction, params.holding_velocity_fraction
+    fast, slow = False, True  # timed(..., holding)
     for i, (m, choice) in enumerate(zip(manipulations, candidate.choices, strict=True)):
         obj = m.obj
         world_obj = pose_matrix(*checker.object_pose(obj))
@@ -149,7 +155,7 @@ def refine_candidate(
             "pre-grasp": (_offset(T_grasp, along_approach=-params.approach_m), q_pick),
             "lift": (_offset(T_grasp, world_dz=params.lift_m), q_pick),
             "above placement": (_offset(T_place, world_dz=params.hover_m), q_place),
-            "retreat": (_offset(T_place, along_approach=-params.retreat_m), q_place),
+            "retreat": (_offset(T_place, world_dz=params.retreat_m), q_place),
         }
         q: dict[str, Array] = {}
         for name, (T, seed) in aux.items():
@@ -183,7 +189,7 @@ def refine_candidate(
             Segment("Pick", timed(line(q["pre-grasp"], q_pick), fast), 1.0, True, obj, m.pick_step)
         )
         segments.append(
-            Segment("Pick", timed(line(q_pick, q["lift"]), fast), 0.0, None, obj, m.pick_step)
+            Segment("Pick", timed(line(q_pick, q["lift"]), slow), 0.0, None, obj, m.pick_step)
         )
         # Carry from the lifted pose: the object travels with the hand.
         checker.set_object_pose(obj, *matrix_pose(checker.tcp_pose(q["lift"]) @ grasp_T))
