@@ -340,6 +340,36 @@ def plan(
     raise typer.Exit(plan_main(manifest, demos, out, seed=seed, shards=shards, workers=workers))
 
 
+@app.command()
+def augment(
+    source: Annotated[Path, typer.Option(exists=True, file_okay=False, help="dream plan --out")],
+    manifest: Annotated[Path, typer.Option(exists=True, dir_okay=False)],
+    accepted: Annotated[int, typer.Option(min=1, help="accepted demos wanted")] = 100,
+    out: Annotated[Path, typer.Option(help="output directory")] = Path("build/augment"),
+    seed: Annotated[int | None, typer.Option(help="overrides generation.seed")] = None,
+    trials_per_shard: Annotated[int, typer.Option(min=1)] = 50,
+    workers: Annotated[int, typer.Option(min=1, help="parallel processes")] = 1,
+    max_trials: Annotated[int | None, typer.Option(help="default: 4 x accepted")] = None,
+) -> None:
+    """MimicGen-style augmentation of source demos: writes the first ACCEPTED accepted
+    trials (trial order) to OUT/accepted/*.npz and OUT/report.json. Exit 0: enough
+    accepted, 1: fewer (budget spent), 2: bad input."""
+    from services.planner.augment.shards import augment_main
+
+    raise typer.Exit(
+        augment_main(
+            source,
+            manifest,
+            accepted,
+            out,
+            seed=seed,
+            trials_per_shard=trials_per_shard,
+            workers=workers,
+            max_trials=max_trials,
+        )
+    )
+
+
 @capture.command("synth")
 def capture_synth(
     scene_path: Annotated[

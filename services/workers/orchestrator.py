@@ -5,6 +5,7 @@ caller (Celery task, API route or embedded executor) enqueues them after commit.
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 from dataclasses import dataclass
@@ -16,15 +17,19 @@ from sqlalchemy.orm import Session
 
 from services.core.costs import CostItem
 from services.core.dag import (
+    ELASTIC_STAGES,
     TERMINAL_JOB_STATES,
     TERMINAL_STAGE_STATES,
     DagNode,
     JobState,
     StageState,
+    augment_extension,
 )
 from services.store import repo
 from services.store.db import is_postgres
 from services.store.models import Job, StageRun, utcnow
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -175,6 +180,19 @@ def advance_job(
         ).all()
     )
     done = {n.stage for n in nodes if done_counts.get(n.stage, 0) >= n.shards}
+    extended: list[ShardRef] = []
+    for node in nodes:
+        if node.stage in ELASTIC_STAGES and node.stage in done:
+            verdict = _extend_elastic(session, job, node, now)
+            if isinstance(verdict, str):
+                if not in_flight:
+                    _fail_job(session, job, verdict, now)
+                return []
+            if verdict:
+                done.discard(node.stage)
+                extended += verdict
+    if extended:
+        return extended
     if len(done) == len(nodes):
         job.status = JobState.SUCCEEDED
         job.finished_at = now
@@ -212,6 +230,53 @@ def advance_job(
     if unavailable is not None and not ready and not in_flight:
         _fail_job(session, job, _failure_reason(unavailable), now)
     return ready
+
+
+def _extend_elastic(
+    session: Session, job: Job, node: DagNode, now: datetime
+) -> list[ShardRef] | str:
+    """For an elastic stage whose shards all succeeded: add and queue more shards when its
+    accepted total is short of the target (returns them), [] when it is met, or the reason
+    the job fails (trial budget spent). The job's DAG records the new shard count."""
+    rows = session.scalars(
+        select(StageRun).where(
+            StageRun.job_id == job.id,
+            StageRun.stage == node.stage,
+            StageRun.state == StageState.SUCCEEDED,
+        )
+    ).all()
+    accepted = sum(int((r.metrics or {}).get("accepted", 0)) for r in rows)
+    trials = sum(int((r.metrics or {}).get("trials", 0)) for r in rows)
+    target = int(job.manifest.get("generation", {}).get("target_demos", 0)) or accepted
+    verdict = augment_extension(target=target, shards=node.shards, accepted=accepted, trials=trials)
+    if isinstance(verdict, str) or verdict == 0:
+        return verdict if isinstance(verdict, str) else []
+    refs = []
+    for shard in range(node.shards, node.shards + verdict):
+        row = StageRun(
+            job_id=job.id,
+            stage=node.stage,
+            shard=shard,
+            queue=str(node.queue),
+            state=StageState.QUEUED,
+            enqueued_at=now,
+        )
+        session.add(row)
+        session.flush()
+        refs.append(_ref(row))
+    job.dag = [
+        {**d, "shards": node.shards + verdict} if d["stage"] == node.stage else d for d in job.dag
+    ]
+    log.info(
+        "job %s: %s accepted %d of %d trials (target %d); adding %d shard(s)",
+        job.id,
+        node.stage,
+        accepted,
+        trials,
+        target,
+        verdict,
+    )
+    return refs
 
 
 def _failure_reason(row: StageRun) -> str:

@@ -23,6 +23,7 @@ BUILTIN_STAGE_MODULES = (
     "services.workers.stages.ingest",
     "services.workers.stages.taskspec",
     "services.workers.stages.tamp",
+    "services.workers.stages.augment",
 )
 
 

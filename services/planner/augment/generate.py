@@ -181,7 +181,6 @@ class Augmenter:
         self.world = World(scene)
         try:
             self.checker = CollisionChecker(self.world)
-            self._snapshot = self.world.save_physics()
             if tuple(self.world.object_names) != tuple(self.sources[0].object_names):
                 raise ValueError("source demos were recorded in another scene")
         except BaseException:
@@ -211,8 +210,11 @@ class Augmenter:
         report.trials += 1
         prm = self.params
         rng = np.random.default_rng([seed, AUGMENT_SALT, index])
-        world = self.world
-        world.restore_physics(self._snapshot)
+        # A fresh physics world per trial: Bullet's restoreState leaves solver and contact
+        # caches that differ with what ran before (1e-4 m after settling), and trial i must
+        # come out the same whichever shard runs it, after whichever trials.
+        self.world.close()
+        self.world = world = World(self.scene)
         if not randomise_objects(world, rng, prm.min_object_gap_m):
             report.reject("randomisation", "no non-overlapping layout")
             return None

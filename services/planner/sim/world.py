@@ -424,18 +424,6 @@ class World(OwnsBulletClient):
             gripper_targets=self._gripper_targets.copy(),
         )
 
-    def save_physics(self) -> tuple[int, WorldState]:
-        """Snapshot the whole physics state, contact warm-starting caches included (what
-        set_state alone cannot restore), for restore_physics: episodes that start from it run
-        the same whatever ran before them in this world."""
-        return int(self._p.saveState()), self.get_state()
-
-    def restore_physics(self, snapshot: tuple[int, WorldState]) -> None:
-        """Return to a save_physics() snapshot, control targets included."""
-        state_id, state = snapshot
-        self._p.restoreState(stateId=state_id)
-        self.set_state(state)
-
     def set_state(self, state: WorldState) -> None:
         """Restore a get_state() snapshot (joints, objects, control targets)."""
         c, robot = self._p, self._robot_id

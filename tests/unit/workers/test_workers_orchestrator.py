@@ -526,3 +526,54 @@ def test_renew_lease_only_for_the_holder_of_a_running_shard(rt, submit):
     with rt.session() as s:
         row = s.get(StageRun, ref.stage_run_id)
         assert row.lease_expires_at - row.started_at > timedelta(seconds=1.5 * LEASE_S)
+
+
+# --- the elastic augment stage ---------------------------------------------------------------
+
+ELASTIC = frozenset({"augment", "b"})
+
+
+def finish_with(rt, rid: int, metrics: dict) -> list[ShardRef]:
+    with rt.session() as s:
+        assert claim(s, rid).outcome == "run"
+    with rt.session() as s:
+        return orch.complete_shard(
+            s,
+            stage_run_id=rid,
+            worker_id="w1",
+            attempt=current_attempt(s, rid),
+            artifacts=[],
+            metrics=metrics,
+            costs=machine_costs(1.0, 0.5, "cpu"),
+            wall_s=1.0,
+            cpu_s=0.5,
+            available=ELASTIC,
+        )
+
+
+def test_augment_gets_more_shards_until_the_target_is_accepted(rt, submit):
+    dag = [node("augment"), node("b", after=("augment",))]
+    job_id, ready = submit(rt, dag, target_demos=150)
+    (first,) = ready
+    added = finish_with(rt, first.stage_run_id, {"trials": 100, "accepted": 80})
+    assert [(r.stage, r.shard) for r in added] == [("augment", 1)]
+    job, rows = snapshot(rt, job_id)
+    assert rows[("augment", 1)].state == "queued" and rows[("b", 0)].state == "pending"
+    assert next(d for d in job.dag if d["stage"] == "augment")["shards"] == 2
+    ready = finish_with(rt, added[0].stage_run_id, {"trials": 100, "accepted": 75})
+    assert [(r.stage, r.shard) for r in ready] == [("b", 0)]
+
+
+def test_augment_fails_the_job_when_the_trial_budget_is_spent(rt, submit):
+    dag = [node("augment"), node("b", after=("augment",))]
+    job_id, ready = submit(rt, dag, target_demos=50)
+    added = finish_with(rt, ready[0].stage_run_id, {"trials": 100, "accepted": 5})
+    assert len(added) == 1  # the budget (4 x 50 = 200 trials) leaves room for one more
+    assert finish_with(rt, added[0].stage_run_id, {"trials": 100, "accepted": 5}) == []
+    job, rows = snapshot(rt, job_id)
+    assert job.status == "failed"
+    assert job.error == (
+        "augmentation accepted 10 of 200 trials (5.0%), fewer than the 50 demos asked for; "
+        "the trial budget (200) is spent"
+    )
+    assert rows[("b", 0)].state == "cancelled"
