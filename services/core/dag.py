@@ -97,20 +97,28 @@ class PipelineStage:
 # Work per shard; chosen so a shard is minutes, not hours, on one core.
 SOURCE_DEMOS_PER_TAMP_SHARD = 10
 TARGET_DEMOS_PER_AUGMENT_SHARD = 100
-# Augment shard a runs trials [a * T, (a + 1) * T); the stage is elastic: the orchestrator adds
-# shards until enough trials were accepted or MAX_TRIALS_PER_TARGET x target were run.
+# Augment shard a runs trials [a * T, (a + 1) * T) (T: generation.augment_trials_per_shard, by
+# default TRIALS_PER_AUGMENT_SHARD); the stage is elastic: the orchestrator adds shards until
+# enough trials were accepted or MAX_TRIALS_PER_TARGET x target were run.
 TRIALS_PER_AUGMENT_SHARD = 100
 MAX_TRIALS_PER_TARGET = 4
 ELASTIC_STAGES = frozenset({"augment"})
 
 
-def augment_extension(*, target: int, shards: int, accepted: int, trials: int) -> int | str:
+def augment_extension(
+    *,
+    target: int,
+    shards: int,
+    accepted: int,
+    trials: int,
+    trials_per_shard: int = TRIALS_PER_AUGMENT_SHARD,
+) -> int | str:
     """What the elastic augment stage needs after its `shards` finished `trials` trials
     with `accepted` accepted: 0 when target is met, a number of shards to add (sized by
     the acceptance rate so far, within the trial budget), or the reason to fail the job."""
     if accepted >= target:
         return 0
-    budget = max(MAX_TRIALS_PER_TARGET * target, TRIALS_PER_AUGMENT_SHARD)
+    budget = max(MAX_TRIALS_PER_TARGET * target, trials_per_shard)
     if trials >= budget:
         rate = accepted / trials if trials else 0.0
         return (
@@ -118,8 +126,8 @@ def augment_extension(*, target: int, shards: int, accepted: int, trials: int) -
             f"{target} demos asked for; the trial budget ({budget}) is spent"
         )
     rate = max(accepted / trials if trials else 0.0, 0.05)
-    need = math.ceil((target - accepted) / rate / TRIALS_PER_AUGMENT_SHARD)
-    room = math.ceil((budget - trials) / TRIALS_PER_AUGMENT_SHARD)
+    need = math.ceil((target - accepted) / rate / trials_per_shard)
+    room = math.ceil((budget - trials) / trials_per_shard)
     return max(1, min(need, room))
 
 

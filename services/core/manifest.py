@@ -164,6 +164,10 @@ class Generation(_Model):
     height: Annotated[int, Field(ge=16, le=4096)] = 480
     fps: Annotated[int, Field(ge=1, le=240)] = 20
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
+    augment_trials_per_shard: Annotated[int, Field(ge=1, le=100_000)] = Field(
+        default=100,
+        description="augmentation trials per augment shard (trial i always gets the same seed)",
+    )
     ingest: FrameSamplingParams = FrameSamplingParams()
     until: StageName | None = Field(
         default=None, description="stop after this stage (the job then holds only its ancestors)"

@@ -20,6 +20,7 @@ from services.core.dag import (
     ELASTIC_STAGES,
     TERMINAL_JOB_STATES,
     TERMINAL_STAGE_STATES,
+    TRIALS_PER_AUGMENT_SHARD,
     DagNode,
     JobState,
     StageState,
@@ -247,8 +248,16 @@ def _extend_elastic(
     ).all()
     accepted = sum(int((r.metrics or {}).get("accepted", 0)) for r in rows)
     trials = sum(int((r.metrics or {}).get("trials", 0)) for r in rows)
-    target = int(job.manifest.get("generation", {}).get("target_demos", 0)) or accepted
-    verdict = augment_extension(target=target, shards=node.shards, accepted=accepted, trials=trials)
+    generation = job.manifest.get("generation", {})
+    target = int(generation.get("target_demos", 0)) or accepted
+    verdict = augment_extension(
+        target=target,
+        shards=node.shards,
+        accepted=accepted,
+        trials=trials,
+        trials_per_shard=int(generation.get("augment_trials_per_shard", 0))
+        or TRIALS_PER_AUGMENT_SHARD,
+    )
     if isinstance(verdict, str) or verdict == 0:
         return verdict if isinstance(verdict, str) else []
     refs = []

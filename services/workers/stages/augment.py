@@ -1,5 +1,5 @@
 """Adapter of the `augment` stage: shard a downloads every tamp shard's source demos, runs
-trials [a * T, (a + 1) * T) (T = TRIALS_PER_AUGMENT_SHARD) and uploads
+trials [a * T, (a + 1) * T) (T = generation.augment_trials_per_shard) and uploads
 jobs/{job}/augment/{a}/{trials/*.npz, report.json, params.json}. Its metrics (trials,
 accepted) let the orchestrator add shards until the job's target is accepted."""
 
@@ -15,7 +15,6 @@ from services.workers.registry import ShardContext, ShardOutcome, register_stage
 def run_augment(ctx: ShardContext) -> ShardOutcome:
     import torch
 
-    from services.core.dag import TRIALS_PER_AUGMENT_SHARD
     from services.core.scene import SceneDescription
     from services.planner.augment.shards import run_augment_shard
     from services.planner.tamp.shards import load_demos
@@ -34,10 +33,11 @@ def run_augment(ctx: ShardContext) -> ShardOutcome:
     sources = load_demos(source_dir)
     if not sources:
         raise StageError("augment: the tamp stage left no source demonstrations")
-    first = ctx.shard * TRIALS_PER_AUGMENT_SHARD
+    per_shard = ctx.manifest.generation.augment_trials_per_shard
+    first = ctx.shard * per_shard
 
     def progress(accepted: int, trials: int) -> None:
-        ctx.progress(trials / TRIALS_PER_AUGMENT_SHARD, f"{accepted} accepted of {trials} trials")
+        ctx.progress(trials / per_shard, f"{accepted} accepted of {trials} trials")
 
     out = ctx.workdir / "augment"
     report = run_augment_shard(
@@ -47,7 +47,7 @@ def run_augment(ctx: ShardContext) -> ShardOutcome:
         out,
         seed=ctx.manifest.generation.seed,
         first_trial=first,
-        trials=TRIALS_PER_AUGMENT_SHARD,
+        trials=per_shard,
         progress=progress,
     )
     ctx.store.delete_prefix(ctx.key() + "/")

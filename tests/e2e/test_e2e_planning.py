@@ -1,0 +1,74 @@
+"""The planning half of a job through the real orchestrator (embedded: SQLite, local store):
+ingest -> taskspec -> tamp -> augment on the shipped BlockIntoBowl manifest, with the
+reconstruction stages left out of this test's DAG (their own tests cover them). The tamp
+shard's demos and the augment shards' accepted trials land under their deterministic keys,
+the elastic augment stage grows until the target is accepted, and the job records it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from services.core.dag import DagNode, Queue
+from services.core.manifest import parse_manifest
+from services.store.models import Job, StageRun
+from services.workers.executor import local_tenant_id, open_embedded, run_job_to_completion
+from services.workers.submission import UploadedVideo, submit_job
+
+pytestmark = pytest.mark.e2e
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "block_into_bowl"
+DAG = [
+    DagNode("ingest", Queue.INGEST, (), 1),
+    DagNode("taskspec", Queue.TASKSPEC, ("ingest",), 1),
+    DagNode("tamp", Queue.TAMP, ("taskspec",), 1),
+    DagNode("augment", Queue.AUGMENT, ("tamp",), 1),
+]
+
+
+def test_a_job_plans_source_demos_and_augments_them(tmp_path, small_video):
+    data = json.loads((EXAMPLE / "manifest.json").read_text())
+    data["generation"].update(
+        {"source_demos": 2, "target_demos": 4, "augment_trials_per_shard": 3, "seed": 4}
+    )
+    manifest = parse_manifest(data)
+    rt = open_embedded(tmp_path / "rt")
+    ready: list = []
+    result = submit_job(
+        rt,
+        tenant_id=local_tenant_id(rt),
+        manifest=manifest,
+        video=UploadedVideo.from_path(small_video),
+        enqueue=ready.extend,
+        dag=DAG,
+    )
+    job = run_job_to_completion(rt, result.job_id, ready, show_progress=False)
+    assert (job.status, job.error) == ("succeeded", None)
+    with rt.session() as s:
+        job = s.get(Job, result.job_id)
+        rows = s.scalars(select(StageRun).where(StageRun.job_id == job.id)).all()
+        augment = sorted((r for r in rows if r.stage == "augment"), key=lambda r: r.shard)
+        tamp = next(r for r in rows if r.stage == "tamp")
+        dag_shards = {d["stage"]: d["shards"] for d in job.dag}
+    assert tamp.metrics["demos"] == 2 and tamp.metrics["success_rate"] > 0
+    # 3 trials per shard cannot give 4 accepted: the orchestrator added shards.
+    assert len(augment) >= 2 and dag_shards["augment"] == len(augment)
+    assert sum(r.metrics["accepted"] for r in augment) >= 4
+    assert [r.metrics["first_trial"] for r in augment] == [3 * i for i in range(len(augment))]
+    store = rt.store
+    keys = store.list(f"jobs/{job.id}/tamp/0/")
+    assert sum(k.endswith(".npz") for k in keys) == 2
+    assert f"jobs/{job.id}/tamp/0/report.json" in keys
+    accepted = sorted(
+        k for i in range(len(augment)) for k in store.list(f"jobs/{job.id}/augment/{i}/trials/")
+    )
+    assert len(accepted) >= 4
+    # An accepted trial is a full trajectory in the source-demo schema.
+    path = tmp_path / "t.npz"
+    store.get_file(accepted[0], path)
+    with np.load(path) as npz:
+        assert npz["arm_q"].shape[1] == 7 and len(npz["t"]) == len(npz["operator"]) > 20
