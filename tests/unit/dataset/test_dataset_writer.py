@@ -1,0 +1,91 @@
+"""LeRobot writing and assembly (services/dataset): shard datasets written with lerobot's
+writer load back with LeRobotDataset, keep state rows exactly, merge in shard order, and a
+rewrite replaces instead of appending."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.dataset.assemble import merge_shard_datasets
+from services.dataset.writer import (
+    EpisodeRecord,
+    dataset_features,
+    state_and_action,
+    write_dataset,
+)
+
+W, H = 64, 48
+JOINTS = [f"joint{i}" for i in range(1, 8)]
+
+
+def episode(tag: int, frames: int = 6) -> EpisodeRecord:
+    rng = np.random.default_rng(tag)
+    arm = rng.normal(size=(frames, 7))
+    state, action = state_and_action(arm, np.linspace(1, 0, frames), arm + 0.01, np.ones(frames))
+    state[:, 0] = tag  # episode identity in the data
+
+    def images():
+        for i in range(frames):
+            img = np.full((H, W, 3), (tag * 40 + i * 5) % 255, np.uint8)
+            yield img, img[::-1].copy()
+
+    return EpisodeRecord(state, action, images(), "put the blue block into the red bowl")
+
+
+def write(root: Path, tags: list[int]) -> tuple[int, int]:
+    return write_dataset(
+        root,
+        "dream/test",
+        fps=20,
+        robot_type="xarm7",
+        features=dataset_features(W, H, JOINTS),
+        episodes=[episode(t) for t in tags],
+    )
+
+
+def test_state_and_action_rows():
+    arm = np.arange(12, dtype=float).reshape(4, 3)
+    state, action = state_and_action(arm, np.ones(4), arm * 10, np.zeros(4))
+    np.testing.assert_array_equal(state[:, :3], arm)
+    np.testing.assert_array_equal(action[:3, :3], arm[1:] * 10)  # the next frame's target
+    np.testing.assert_array_equal(action[3, :3], arm[3] * 10)
+    with pytest.raises(ValueError, match="ee_pose"):
+        state_and_action(arm, np.ones(4), arm, np.zeros(4), action_space="ee")
+
+
+def test_shards_merge_in_order_and_load_with_lerobot(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    assert write(tmp_path / "s0", [1, 2]) == (2, 12)
+    assert write(tmp_path / "s1", [3]) == (1, 6)
+    summary = merge_shard_datasets([tmp_path / "s0", tmp_path / "s1"], "dream/x", tmp_path / "all")
+    assert (summary.episodes, summary.frames, summary.fps) == (3, 18, 20)
+    ds = LeRobotDataset("dream/x", root=tmp_path / "all")
+    assert ds.num_episodes == 3 and ds.num_frames == 18
+    firsts = [float(ds[i * 6]["observation.state"][0]) for i in range(3)]
+    assert firsts == [1.0, 2.0, 3.0]
+    item = ds[7]
+    expected = episode(2).state[1]
+    np.testing.assert_allclose(item["observation.state"].numpy(), expected, rtol=1e-6)
+    assert tuple(item["observation.images.front"].shape) == (3, H, W)
+    assert item["task"] == "put the blue block into the red bowl"
+
+    # One shard holding the same episodes gives the same episode order and data.
+    write(tmp_path / "one", [1, 2, 3])
+    single = LeRobotDataset("dream/test", root=tmp_path / "one")
+    for i in range(18):
+        np.testing.assert_array_equal(
+            single[i]["observation.state"].numpy(), ds[i]["observation.state"].numpy()
+        )
+
+
+def test_a_rewrite_replaces_the_shard(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    write(tmp_path / "s", [1, 2])
+    write(tmp_path / "s", [5])
+    ds = LeRobotDataset("dream/test", root=tmp_path / "s")
+    assert ds.num_episodes == 1 and float(ds[0]["observation.state"][0]) == 5.0
