@@ -89,3 +89,38 @@ def test_a_rewrite_replaces_the_shard(tmp_path):
     write(tmp_path / "s", [5])
     ds = LeRobotDataset("dream/test", root=tmp_path / "s")
     assert ds.num_episodes == 1 and float(ds[0]["observation.state"][0]) == 5.0
+
+
+def test_lerobot_train_runs_offline_on_a_written_dataset(tmp_path):
+    """ACT for two optimiser steps on CPU, no hub, no pretrained backbone."""
+    import os
+    import subprocess
+    import sys
+
+    write(tmp_path / "ds", [1, 2])
+    train = Path(sys.executable).with_name("lerobot-train")
+    env = os.environ | {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    proc = subprocess.run(
+        [
+            str(train),
+            "--dataset.repo_id=dream/test",
+            f"--dataset.root={tmp_path / 'ds'}",
+            "--policy.type=act",
+            "--policy.device=cpu",
+            "--policy.pretrained_backbone_weights=null",
+            "--policy.push_to_hub=false",
+            "--steps=2",
+            "--batch_size=2",
+            "--num_workers=0",
+            "--save_checkpoint=false",
+            "--wandb.enable=false",
+            f"--output_dir={tmp_path / 'train'}",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    log = proc.stdout + proc.stderr
+    assert "2/2" in log and "End of training" in log, log[-2000:]
