@@ -1,0 +1,347 @@
+"""Per-frame composition of a rendered observation: the robot-free background, the robot's
+per-link splats posed by forward kinematics and the object splats posed by the recorded
+object poses, concatenated into one Gaussian set and rasterised for the fixed camera (the
+manifest's calibration) and the wrist camera (FK of its link + hand-eye). Where no
+reconstruction is given, splats come from meshes (URDF visual meshes for the links, asset
+meshes for objects, a box for the support): the documented fallback. Robot base frame,
+meters, wxyz, OpenCV cameras."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import trimesh
+
+from services.core.manifest import Cameras, Intrinsics, Pose
+from services.core.robot import RobotConfig
+from services.core.scene import SceneDescription, SceneObject
+from services.renderer.camera import Camera
+from services.renderer.gaussians import (
+    GaussianSet,
+    concat_gaussians,
+    subset,
+    transform_gaussians,
+)
+from services.renderer.mesh_gaussians import mesh_to_gaussians
+from services.renderer.raster import render
+
+Array = npt.NDArray[np.float64]
+SH_C0 = 0.28209479177387814
+DEFAULT_LINK_RGB = (0.82, 0.82, 0.80)
+
+
+def pose_matrix(position: Sequence[float], wxyz: Sequence[float]) -> Array:
+    from scipy.spatial.transform import Rotation
+
+    w, x, y, z = wxyz
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+    out[:3, 3] = position
+    return out
+
+
+def recolor(g: GaussianSet, rgb: Sequence[float], *, multiply: bool = False) -> GaussianSet:
+    """The same Gaussians with their view-independent colour set to (or, with multiply,
+    tinted by) rgb in [0, 1]."""
+    sh = g.sh.clone()
+    colour = sh[:, 0] * SH_C0 + 0.5
+    tint = torch.as_tensor(rgb, dtype=sh.dtype)
+    colour = colour * tint if multiply else tint.expand_as(colour)
+    sh[:, 0] = (colour - 0.5) / SH_C0
+    return GaussianSet(g.means, g.log_scales, g.rotations, g.opacity_logits, sh)
+
+
+@dataclass(frozen=True)
+class RobotRig:
+    """Per-link Gaussians in each link's own frame, posable by FK."""
+
+    links: Mapping[str, GaussianSet]
+
+    def posed(self, link_poses: Mapping[str, Array]) -> GaussianSet:
+        """All links' Gaussians in the base frame; link_poses: link -> base_from_link 4x4."""
+        parts = [transform_gaussians(g, link_poses[name]) for name, g in self.links.items()]
+        return concat_gaussians(parts)
+
+    def __len__(self) -> int:
+        return sum(len(g.means) for g in self.links.values())
+
+
+def _urdf_visual_colours(urdf: Path) -> dict[str, list[tuple[float, float, float] | None]]:
+    """link -> per-<visual> rgb from its <material><color rgba> (None where absent); named
+    materials defined at the top level are resolved."""
+    root = ET.parse(urdf).getroot()
+    named = {}
+    for m in root.findall("material"):
+        c = m.find("color")
+        if c is not None and m.get("name"):
+            named[m.get("name")] = tuple(float(v) for v in c.get("rgba", "1 1 1 1").split()[:3])
+    out: dict[str, list] = {}
+    for link in root.findall("link"):
+        colours = []
+        for visual in link.findall("visual"):
+            if visual.find("geometry/mesh") is None:
+                continue
+            m = visual.find("material")
+            rgb = None
+            if m is not None:
+                c = m.find("color")
+                if c is not None:
+                    rgb = tuple(float(v) for v in c.get("rgba", "1 1 1 1").split()[:3])
+                else:
+                    rgb = named.get(m.get("name", ""))
+            colours.append(rgb)
+        out[link.get("name")] = colours
+    return out
+
+
+def _descendants(urdf: Path, link: str) -> set[str]:
+    """Links below `link` in the URDF's kinematic tree (not `link` itself)."""
+    root = ET.parse(urdf).getroot()
+    children: dict[str, list[str]] = {}
+    for joint in root.findall("joint"):
+        parent, child = joint.find("parent"), joint.find("child")
+        if parent is not None and child is not None:
+            children.setdefault(parent.get("link"), []).append(child.get("link"))
+    out: set[str] = set()
+    frontier = list(children.get(link, []))
+    while frontier:
+        name = frontier.pop()
+        if name not in out:
+            out.add(name)
+            frontier.extend(children.get(name, []))
+    return out
+
+
+def robot_rig_from_meshes(
+    config: RobotConfig,
+    *,
+    spacing_m: float = 0.004,
+    hand_spacing_m: float = 0.0015,
+    tangent_sigma_ratio: float = 0.6,
+    seed: int = 0,
+) -> RobotRig:
+    """The fallback rig: every link's URDF visual meshes sampled into Gaussians (colour from
+    the mesh, else the URDF material, else light grey). Discs are kept small (std 0.6 x the
+    spacing), and links beyond the wrist camera's link (the gripper, a few cm from that
+    camera) are sampled at hand_spacing_m, so silhouettes stay on the links' outlines."""
+    from services.planner.robots.link_meshes import robot_link_meshes
+
+    colours = _urdf_visual_colours(config.urdf)
+    hand = _descendants(config.urdf, config.wrist_camera_link or config.ee_link)
+    per_link: dict[str, list[GaussianSet]] = {}
+    seen: dict[str, int] = {}
+    rng = np.random.default_rng(seed)
+    for lm in robot_link_meshes(config):
+        k = seen.get(lm.link, 0)
+        seen[lm.link] = k + 1
+        mesh = trimesh.load(lm.path, force="mesh")
+        mesh.apply_scale(lm.scale)
+        mesh.apply_transform(lm.link_T_visual)
+        g = mesh_to_gaussians(
+            mesh,
+            spacing_m=hand_spacing_m if lm.link in hand else spacing_m,
+            seed=rng,
+            tangent_sigma_ratio=tangent_sigma_ratio,
+        )
+        has_colour = getattr(mesh.visual, "kind", None) in ("texture", "vertex", "face")
+        rgb = colours.get(lm.link, [])
+        rgb = rgb[k] if k < len(rgb) else None
+        if not has_colour or rgb is not None:
+            g = recolor(g, rgb or DEFAULT_LINK_RGB)
+        per_link.setdefault(lm.link, []).append(g)
+    return RobotRig({name: concat_gaussians(parts) for name, parts in per_link.items()})
+
+
+def object_gaussians(obj: SceneObject, *, spacing_m: float = 0.004, seed: int = 0) -> GaussianSet:
+    """An object's Gaussians in its own frame at its metric size, coloured as the simulator
+    shows it (an untextured asset takes the object's colour; a textured scan of another
+    colour is tinted)."""
+    from services.planner.assets import get_asset, rgba
+
+    asset = get_asset(obj.asset)
+    mesh = trimesh.load(asset.visual_mesh, force="mesh")
+    mesh.apply_scale(asset.scale_for(obj.size_m))
+    g = mesh_to_gaussians(mesh, spacing_m=spacing_m, seed=seed)
+    wanted = obj.color or asset.default_color
+    textured = getattr(mesh.visual, "kind", None) == "texture"
+    if asset.texture_color is None and not textured:
+        return recolor(g, rgba(wanted)[:3])
+    if wanted not in (None, asset.texture_color):
+        return recolor(g, rgba(wanted)[:3], multiply=True)
+    return g
+
+
+def support_gaussians(
+    scene: SceneDescription, *, spacing_m: float = 0.01, rgb=(0.55, 0.42, 0.30), seed: int = 0
+) -> GaussianSet:
+    """The fallback background: the support's top slab as Gaussians (base frame)."""
+    sup = scene.support
+    box = trimesh.creation.box(extents=sup.size_m)
+    box.apply_translation([sup.center_xy[0], sup.center_xy[1], sup.top_z - sup.size_m[2] / 2])
+    return recolor(mesh_to_gaussians(box, spacing_m=spacing_m, seed=seed), rgb)
+
+
+def camera_from(intrinsics: Intrinsics, world_from_camera: Array) -> Camera:
+    return Camera(
+        fx=intrinsics.fx,
+        fy=intrinsics.fy,
+        cx=intrinsics.cx,
+        cy=intrinsics.cy,
+        width=intrinsics.width,
+        height=intrinsics.height,
+        world_from_camera=np.asarray(world_from_camera, dtype=np.float64),
+    )
+
+
+@dataclass(frozen=True)
+class SceneSplats:
+    """What a frame is composed of: the static background (base frame), the robot rig and
+    each object's Gaussians (object frame)."""
+
+    background: GaussianSet
+    rig: RobotRig
+    objects: Mapping[str, GaussianSet]
+
+
+class FrameComposer:
+    """Poses the rig and objects per frame and renders the fixed and wrist cameras."""
+
+    def __init__(
+        self,
+        splats: SceneSplats,
+        robot: RobotConfig,
+        cameras: Cameras,
+        *,
+        size: tuple[int, int] | None = None,
+        backend: str = "auto",
+        background_rgb: Sequence[float] = (0.0, 0.0, 0.0),
+        near_m: float = 0.02,
+    ) -> None:
+        from services.planner.robots.kinematics import RobotKinematics
+
+        self.splats, self.robot, self.backend = splats, robot, backend
+        self.kin = RobotKinematics(robot)
+        self.background_rgb = tuple(background_rgb)
+        self.near_m = near_m
+        fixed = cameras.fixed
+        self.front = camera_from(fixed.intrinsics, pose_matrix(*_pose(fixed.extrinsics)))
+        self.wrist_intrinsics = cameras.wrist.intrinsics if cameras.wrist else None
+        self.hand_eye = (
+            pose_matrix(*_pose(cameras.wrist.hand_eye)) if cameras.wrist is not None else None
+        )
+        self.wrist_link = robot.wrist_camera_link or robot.ee_link
+        if size is not None:
+            self.front = self.front.scaled(*size)
+        self.size = size
+
+    def link_poses(self, q: Sequence[float], gripper_opening: float) -> dict[str, Array]:
+        closed = np.asarray(self.robot.gripper_closed, dtype=np.float64)
+        opened = np.asarray(self.robot.gripper_open, dtype=np.float64)
+        grip = closed + float(np.clip(gripper_opening, 0, 1)) * (opened - closed)
+        poses = self.kin.link_poses(
+            torch.tensor([list(q)], dtype=torch.float64),
+            torch.tensor([grip.tolist()], dtype=torch.float64),
+        )
+        return {name: t[0].numpy() for name, t in poses.items()}
+
+    def compose(
+        self,
+        q: Sequence[float],
+        gripper_opening: float,
+        object_poses: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+        *,
+        robot: bool = True,
+        background: bool = True,
+    ) -> tuple[GaussianSet, dict[str, Array]]:
+        links = self.link_poses(q, gripper_opening)
+        parts = []
+        if background:
+            parts.append(self.splats.background)
+        if robot:
+            parts.append(self.splats.rig.posed(links))
+        for name, g in self.splats.objects.items():
+            if name in object_poses:
+                parts.append(transform_gaussians(g, pose_matrix(*object_poses[name])))
+        return concat_gaussians(parts), links
+
+    def wrist_camera(self, links: Mapping[str, Array]) -> Camera | None:
+        if self.hand_eye is None or self.wrist_intrinsics is None:
+            return None
+        cam = camera_from(self.wrist_intrinsics, links[self.wrist_link] @ self.hand_eye)
+        return cam.scaled(*self.size) if self.size is not None else cam
+
+    def render_frame(
+        self,
+        q: Sequence[float],
+        gripper_opening: float,
+        object_poses: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+        """(front, wrist) uint8 (H, W, 3) images of one frame (wrist black when the
+        manifest has no wrist camera)."""
+        g, links = self.compose(q, gripper_opening, object_poses)
+        front = self._image(g, self.front)
+        wrist_cam = self.wrist_camera(links)
+        wrist = self._image(g, wrist_cam) if wrist_cam is not None else np.zeros_like(front)
+        return front, wrist
+
+    def _image(self, g: GaussianSet, camera: Camera) -> npt.NDArray[np.uint8]:
+        out = self.render_view(g, camera)
+        return (out.rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+
+    def render_view(self, g: GaussianSet, camera: Camera):
+        """Render g from camera, leaving out Gaussians nearer than near_m (a real wrist camera
+        sees nothing of the gripper parts touching its lens, nor does pybullet's)."""
+        z = camera_depths(g, camera)
+        if bool((z < self.near_m).any()):
+            g = subset(g, z >= self.near_m)
+        with torch.no_grad():
+            return render(g, camera, backend=self.backend, background=self.background_rgb)
+
+
+def camera_depths(g: GaussianSet, camera: Camera) -> torch.Tensor:
+    """(N,) z of each Gaussian mean in the camera frame (meters)."""
+    T = torch.as_tensor(camera.camera_from_world, dtype=g.means.dtype)
+    return g.means @ T[2, :3] + T[2, 3]
+
+
+def _pose(pose: Pose) -> tuple[Sequence[float], Sequence[float]]:
+    return pose.position, pose.orientation_wxyz
+
+
+def fallback_scene_splats(
+    scene: SceneDescription,
+    robot: RobotConfig,
+    *,
+    link_spacing_m: float = 0.004,
+    object_spacing_m: float = 0.004,
+    support_spacing_m: float = 0.01,
+    seed: int = 0,
+) -> SceneSplats:
+    """Splats from meshes alone (no reconstruction): support slab, URDF links, assets."""
+    return SceneSplats(
+        background=support_gaussians(scene, spacing_m=support_spacing_m, seed=seed),
+        rig=robot_rig_from_meshes(robot, spacing_m=link_spacing_m, seed=seed),
+        objects={
+            o.name: object_gaussians(o, spacing_m=object_spacing_m, seed=seed + i)
+            for i, o in enumerate(scene.objects)
+        },
+    )
+
+
+__all__ = [
+    "FrameComposer",
+    "RobotRig",
+    "SceneSplats",
+    "camera_from",
+    "fallback_scene_splats",
+    "object_gaussians",
+    "recolor",
+    "robot_rig_from_meshes",
+    "support_gaussians",
+]
