@@ -1,0 +1,266 @@
+"""Marker-free alignment benchmark on one synthetic capture (block_into_bowl, xarm7): SfM time
+and registered fraction (incremental vs global mapper), then align_scene_to_robot; each
+estimate's error against the ground truth and their disagreement. Baseline in the same run:
+the anchoring closed form from the two still poses alone (no reprojection refinement).
+Also: the capture intrinsics estimated instead of given, the fixed still alone (its pose
+fixes all but the scale, which the robot appearance recovers), and the robot-appearance
+method with no stills (FPFH + RANSAC on points voted by oracle masks). Writes JSON; never
+asserts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+import numpy as np
+
+from services.core.geometry import Sim3, invert_rigid, sim3_error, sim3_from_camera_pairs
+from services.core.manifest import FrameSamplingParams, Intrinsics, parse_manifest
+from services.planner.sim.capture import synthesize_capture
+from services.reconstruction.frames import sample_frames
+from services.reconstruction.robot_align import (
+    ModelObservations,
+    PosedRobotSurface,
+    align_by_robot_appearance,
+    align_scene_to_robot,
+    projected_robot_masks,
+)
+from services.reconstruction.sfm import SfmParams, SfmResult, run_sfm
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "block_into_bowl" / "manifest.json"
+
+
+def truth_sim3(sfm: SfmResult, ground_truth: dict, source_index: dict[str, int]) -> Sim3:
+    """robot_base_from_sfm fitted to every registered frame's SfM pose vs its true pose."""
+    model = sfm.load_model()
+    in_sfm, in_robot = [], []
+    for image in model.images.values():
+        if image.has_pose:
+            cam_from_sfm = np.eye(4)
+            cam_from_sfm[:3, :] = image.cam_from_world().matrix()
+            in_sfm.append(invert_rigid(cam_from_sfm))
+            frame = ground_truth["frames"][source_index[image.name]]
+            in_robot.append(np.array(frame["robot_base_from_camera"]))
+    return sim3_from_camera_pairs(np.stack(in_sfm), np.stack(in_robot))
+
+
+def sfm_summary(result: SfmResult) -> dict:
+    report = result.report
+    total = report.timings_s.get("total_s", 0.0)
+    return {
+        "success": result.success,
+        "reason": result.reason,
+        "frames": report.frames,
+        "registered": report.registered,
+        "registered_fraction": report.registered_fraction,
+        "points": report.points,
+        "mean_reprojection_error_px": report.mean_reprojection_error_px,
+        "mean_track_length": report.mean_track_length,
+        "camera": report.camera,
+        "timings_s": report.timings_s,
+        "seconds_per_frame": total / max(report.frames, 1),
+    }
+
+
+def error_of(estimate: Sim3 | None, truth: Sim3, points: np.ndarray) -> dict | None:
+    return None if estimate is None else sim3_error(estimate, truth, points=points).to_dict()
+
+
+def align_summary(sfm, manifest, capture: Path, truth: Sim3, points: np.ndarray) -> dict:
+    t0 = time.perf_counter()
+    result = align_scene_to_robot(
+        sfm,
+        manifest,
+        {"fixed": capture / "fixed_camera.png", "wrist": capture / "wrist_camera.png"},
+    )
+    wall = time.perf_counter() - t0
+    anchor, robot = result.anchor, result.robot
+    return {
+        "status": result.status,
+        "reason": result.reason,
+        "method": result.method,
+        "seconds": wall,
+        "final_error": error_of(result.robot_base_from_sfm, truth, points),
+        "baseline_anchoring_closed_form_error": error_of(
+            anchor.closed_form if anchor else None, truth, points
+        ),
+        "anchoring_error": error_of(anchor.robot_base_from_sfm if anchor else None, truth, points),
+        "robot_appearance_error": error_of(robot.robot_base_from_sfm, truth, points),
+        "disagreement": None if result.disagreement is None else result.disagreement.to_dict(),
+        "anchoring": None if anchor is None else anchor.to_dict(),
+        "robot_appearance": robot.to_dict(),
+        "gates": [g.to_dict() for g in result.gates],
+        "timings_s": result.timings_s,
+    }
+
+
+def fixed_only_summary(sfm, manifest, capture: Path, truth: Sim3, points: np.ndarray) -> dict:
+    t0 = time.perf_counter()
+    result = align_scene_to_robot(sfm, manifest, {"fixed": capture / "fixed_camera.png"})
+    return {
+        "status": result.status,
+        "reason": result.reason,
+        "method": result.method,
+        "seconds": time.perf_counter() - t0,
+        "error": error_of(result.robot_base_from_sfm, truth, points),
+        "spread": result.robot.spread,
+    }
+
+
+def no_stills_summary(sfm, manifest, truth: Sim3, points: np.ndarray) -> dict:
+    """The robot-appearance method without any stills: masks from the posed model at the
+    true pose (an oracle segmentation), FPFH + RANSAC, then scaled ICP."""
+    surface = PosedRobotSurface.from_manifest(manifest)
+    observations = ModelObservations.from_model(sfm.load_model())
+    t0 = time.perf_counter()
+    result = align_by_robot_appearance(
+        observations, surface, masks=projected_robot_masks(surface, truth, 2.0)
+    )
+    return {
+        "status": result.status,
+        "reason": result.reason,
+        "seconds": time.perf_counter() - t0,
+        "coarse_error": error_of(result.initial, truth, points),
+        "error": error_of(result.robot_base_from_sfm, truth, points),
+        "rounds": list(result.rounds),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--frames", type=int, default=120, help="video frames rendered")
+    parser.add_argument("--sampled", type=int, default=48, help="frames ingest keeps")
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--plain-robot", action="store_true", help="no texture on the arm")
+    parser.add_argument("--skip-global", action="store_true")
+    parser.add_argument("--skip-estimated", action="store_true")
+    parser.add_argument("--skip-no-stills", action="store_true")
+    parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench" / "align.json")
+    args = parser.parse_args()
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="dream-bench-align-") as tmp:
+        work = Path(tmp)
+        capture = work / "capture"
+        shot = synthesize_capture(
+            EXAMPLE,
+            capture,
+            seed=args.seed,
+            frames=args.frames,
+            size=(args.width, args.height),
+            textured_robot=not args.plain_robot,
+        )
+        ground_truth = json.loads((capture / "ground_truth.json").read_text())
+        manifest = parse_manifest(json.loads((capture / "manifest.json").read_text()))
+        t0 = time.perf_counter()
+        report = sample_frames(
+            capture / "capture.mp4",
+            work / "frames",
+            FrameSamplingParams(frame_count=args.sampled),
+        )
+        ingest_s = time.perf_counter() - t0
+        source_index = {f.file: f.source_frame_index for f in report.frames}
+        intrinsics = Intrinsics(**ground_truth["frames"][0]["intrinsics"])
+        surface_points = PosedRobotSurface.from_manifest(manifest).sample(
+            2000, np.random.default_rng(0)
+        )
+
+        runs = {}
+        sfm = run_sfm(work / "frames", work / "sfm", intrinsics=intrinsics)
+        runs["incremental"] = sfm_summary(sfm)
+        if not args.skip_global:
+            runs["global"] = sfm_summary(
+                run_sfm(
+                    work / "frames",
+                    work / "sfm_global",
+                    intrinsics=intrinsics,
+                    params=SfmParams(mapper="global"),
+                )
+            )
+        truth = truth_sim3(sfm, ground_truth, source_index)
+        alignment = align_summary(sfm, manifest, capture, truth, surface_points)
+
+        estimated = None
+        if not args.skip_estimated:
+            sfm_est = run_sfm(work / "frames", work / "sfm_estimated")
+            truth_est = truth_sim3(sfm_est, ground_truth, source_index)
+            estimated = {
+                "sfm": sfm_summary(sfm_est),
+                "alignment": align_summary(sfm_est, manifest, capture, truth_est, surface_points),
+            }
+        fixed_only = fixed_only_summary(sfm, manifest, capture, truth, surface_points)
+        no_stills = None
+        if not args.skip_no_stills:
+            no_stills = no_stills_summary(sfm, manifest, truth, surface_points)
+
+    result = {
+        "benchmark": "align",
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "load_average_at_end": list(os.getloadavg()),
+        },
+        "config": vars(args) | {"out": str(args.out), "example": EXAMPLE.parent.name},
+        "capture": shot.summary() | {"robot_textured": not args.plain_robot},
+        "ingest": {"seconds": ingest_s, "kept": len(report.frames)},
+        "sfm": runs,
+        "alignment": alignment,
+        "estimated_intrinsics": estimated,
+        "fixed_still_only": fixed_only,
+        "robot_appearance_without_stills": no_stills,
+        "total_seconds": time.perf_counter() - started,
+        "notes": [
+            "truth: the similarity fitted to all registered SfM camera poses vs their true "
+            "poses (ground_truth.json); errors are sim3_error(estimate, truth): translation "
+            "of the robot base origin, rotation angle, scale ratio, and the max/rms "
+            "displacement of 2000 points on the posed robot surface",
+            "baseline: the anchoring closed form from the two still poses alone; "
+            "anchoring_error: after the joint reprojection refinement; final: the estimate "
+            "align_scene_to_robot returns",
+            "robot_appearance_without_stills uses oracle masks (the posed model projected "
+            "at the true pose): it measures FPFH + RANSAC + ICP, not a segmentation backend",
+        ],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    rows = [
+        ("baseline (closed form)", alignment["baseline_anchoring_closed_form_error"]),
+        ("anchoring (refined)", alignment["anchoring_error"]),
+        ("robot appearance", alignment["robot_appearance_error"]),
+        ("final", alignment["final_error"]),
+    ]
+    if estimated:
+        rows.append(("final, estimated intr.", estimated["alignment"]["final_error"]))
+    rows.append(("fixed still only", fixed_only["error"]))
+    if no_stills:
+        rows.append(("robot, no stills (oracle)", no_stills["error"]))
+    print(f"{'estimate':28s} {'mm':>8s} {'deg':>8s} {'scale %':>8s}")
+    for name, err in rows:
+        if err is None:
+            print(f"{name:28s} {'-':>8s}")
+            continue
+        print(
+            f"{name:28s} {err['translation_mm']:8.2f} {err['rotation_deg']:8.3f} "
+            f"{err['scale_error_percent']:8.3f}"
+        )
+    for name, run in runs.items():
+        print(
+            f"sfm {name}: {run['registered']}/{run['frames']} registered, "
+            f"{run['timings_s'].get('total_s', 0):.1f} s ({run['seconds_per_frame']:.2f} s/frame)"
+        )
+    print(f"wrote {args.out} in {result['total_seconds']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

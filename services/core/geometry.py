@@ -1,0 +1,336 @@
+"""Pure SE(3)/SIM(3) math with numpy: the `Sim3` similarity, Umeyama's closed form, the
+similarity between two frames from camera poses known in both, and the error between two
+similarities. Poses are 4x4 `frame_from_camera` matrices; quaternions are wxyz."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+Array = npt.NDArray[np.float64]
+
+# How far from orthonormal (max abs entry of R^T R - I) a rotation may be before it is refused.
+_ROTATION_TOLERANCE = 1e-6
+
+
+def project_to_rotation(matrix: npt.ArrayLike) -> Array:
+    """The rotation (3x3, det +1) closest to `matrix` in the Frobenius norm (SVD)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (3, 3):
+        raise ValueError(f"need a 3x3 matrix, got shape {m.shape}")
+    u, _, vt = np.linalg.svd(m)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    return u @ d @ vt
+
+
+def rotation_angle_deg(rotation: npt.ArrayLike) -> float:
+    """The angle (degrees, in [0, 180]) of a 3x3 rotation about its axis."""
+    r = np.asarray(rotation, dtype=np.float64)
+    # arccos of the trace loses precision near 0; atan2 of (sin, cos) does not.
+    cos = (np.trace(r) - 1.0) / 2.0
+    sin = np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2.0
+    return math.degrees(math.atan2(sin, cos))
+
+
+def rotation_from_wxyz(q: Sequence[float]) -> Array:
+    """3x3 rotation of a quaternion (w, x, y, z); normalised first, so any non-zero q works."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_to_wxyz(rotation: npt.ArrayLike) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) with w >= 0 of a 3x3 rotation."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_quat()
+    q = np.array([w, x, y, z])
+    if q[0] < 0:
+        q = -q
+    return tuple(float(v) for v in q)  # type: ignore[return-value]
+
+
+def pose_from_wxyz(position: Sequence[float], orientation_wxyz: Sequence[float]) -> Array:
+    """4x4 rigid transform from a position (meters) and a quaternion (w, x, y, z)."""
+    out = np.eye(4)
+    out[:3, :3] = rotation_from_wxyz(orientation_wxyz)
+    out[:3, 3] = position
+    return out
+
+
+def invert_rigid(pose: npt.ArrayLike) -> Array:
+    """Inverse of a 4x4 rigid transform, without a general matrix inverse."""
+    t = np.asarray(pose, dtype=np.float64)
+    out = np.eye(4)
+    out[:3, :3] = t[:3, :3].T
+    out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Sim3:
+    """A similarity x -> scale * rotation @ x + translation, mapping a source frame into a
+    target frame (name it `target_from_source`). scale is unitless (> 0), rotation a 3x3
+    rotation matrix, translation (3,) in the target frame's units (meters when the target
+    is the robot base frame)."""
+
+    scale: float
+    rotation: Array
+    translation: Array
+
+    def __post_init__(self) -> None:
+        rotation = np.array(self.rotation, dtype=np.float64)
+        translation = np.array(self.translation, dtype=np.float64).reshape(-1)
+        if rotation.shape != (3, 3):
+            raise ValueError(f"rotation must be 3x3, got shape {rotation.shape}")
+        if translation.shape != (3,):
+            raise ValueError(f"translation must have 3 entries, got {translation.shape}")
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"scale must be positive and finite, got {self.scale}")
+        if not (np.isfinite(rotation).all() and np.isfinite(translation).all()):
+            raise ValueError("rotation and translation must be finite")
+        off = np.abs(rotation.T @ rotation - np.eye(3)).max()
+        if off > _ROTATION_TOLERANCE or np.linalg.det(rotation) < 0:
+            raise ValueError(f"rotation is not a proper rotation (|R^T R - I| = {off:.2e})")
+        rotation.setflags(write=False)
+        translation.setflags(write=False)
+        object.__setattr__(self, "scale", float(self.scale))
+        object.__setattr__(self, "rotation", rotation)
+        object.__setattr__(self, "translation", translation)
+
+    @classmethod
+    def identity(cls) -> Sim3:
+        return cls(1.0, np.eye(3), np.zeros(3))
+
+    @classmethod
+    def from_matrix(cls, matrix: npt.ArrayLike) -> Sim3:
+        """From a 4x4 matrix [[s R, t], [0, 1]]; the rotation is re-orthonormalised."""
+        m = np.asarray(matrix, dtype=np.float64)
+        if m.shape != (4, 4):
+            raise ValueError(f"need a 4x4 matrix, got shape {m.shape}")
+        det = np.linalg.det(m[:3, :3])
+        if det <= 0:
+            raise ValueError("the 3x3 block must have a positive determinant")
+        scale = det ** (1.0 / 3.0)
+        return cls(scale, project_to_rotation(m[:3, :3] / scale), m[:3, 3])
+
+    def matrix(self) -> Array:
+        """The 4x4 homogeneous matrix [[s R, t], [0, 1]]."""
+        out = np.eye(4)
+        out[:3, :3] = self.scale * self.rotation
+        out[:3, 3] = self.translation
+        return out
+
+    def inverse(self) -> Sim3:
+        """source_from_target."""
+        r_inv = self.rotation.T
+        return Sim3(1.0 / self.scale, r_inv, -(r_inv @ self.translation) / self.scale)
+
+    def compose(self, other: Sim3) -> Sim3:
+        """self ∘ other: apply `other` first (a_from_b.compose(b_from_c) = a_from_c)."""
+        return Sim3(
+            self.scale * other.scale,
+            self.rotation @ other.rotation,
+            self.scale * (self.rotation @ other.translation) + self.translation,
+        )
+
+    def __matmul__(self, other: Sim3) -> Sim3:
+        return self.compose(other)
+
+    def apply(self, points: npt.ArrayLike) -> Array:
+        """Map points (N, 3) or (3,) from the source frame into the target frame."""
+        p = np.asarray(points, dtype=np.float64)
+        if p.shape[-1] != 3:
+            raise ValueError(f"points must have 3 coordinates, got shape {p.shape}")
+        return self.scale * (p @ self.rotation.T) + self.translation
+
+    def apply_to_pose(self, source_from_camera: npt.ArrayLike) -> Array:
+        """A camera pose (4x4 rigid, source frame) expressed in the target frame: the centre
+        is mapped by the similarity, the orientation rotated; the result stays rigid."""
+        pose = np.asarray(source_from_camera, dtype=np.float64)
+        out = np.eye(4)
+        out[:3, :3] = self.rotation @ pose[:3, :3]
+        out[:3, 3] = self.apply(pose[:3, 3])
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: scale, rotation (3x3 rows), translation, orientation_wxyz, matrix."""
+        return {
+            "scale": self.scale,
+            "rotation": self.rotation.tolist(),
+            "translation": self.translation.tolist(),
+            "orientation_wxyz": list(rotation_to_wxyz(self.rotation)),
+            "matrix": self.matrix().tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Sim3:
+        return cls(float(data["scale"]), np.asarray(data["rotation"]), data["translation"])
+
+    def __repr__(self) -> str:
+        angle = rotation_angle_deg(self.rotation)
+        t = ", ".join(f"{v:.4f}" for v in self.translation)
+        return f"Sim3(scale={self.scale:.6f}, rotation={angle:.3f} deg, translation=[{t}])"
+
+
+def _as_points(name: str, points: npt.ArrayLike) -> Array:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError(f"{name} must be finite")
+    return p
+
+
+def _as_weights(weights: npt.ArrayLike | None, n: int) -> Array:
+    if weights is None:
+        return np.full(n, 1.0 / n)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.shape != (n,) or (w < 0).any() or not w.sum() > 0:
+        raise ValueError(f"weights must be {n} non-negative values with a positive sum")
+    return w / w.sum()
+
+
+def umeyama(
+    src: npt.ArrayLike,
+    dst: npt.ArrayLike,
+    *,
+    with_scale: bool = True,
+    weights: npt.ArrayLike | None = None,
+) -> Sim3:
+    """The similarity dst_from_src minimising sum w_i |s R src_i + t - dst_i|^2 (Umeyama 1991),
+    over (N, 3) point pairs with N >= 3 in any consistent units; with_scale=False fixes s = 1.
+
+    Raises ValueError when the points cannot determine it: fewer than 3 pairs, or src all
+    at one point or on one line (the rotation about that line is then free)."""
+    s_pts, d_pts = _as_points("src", src), _as_points("dst", dst)
+    if s_pts.shape != d_pts.shape:
+        raise ValueError(f"src {s_pts.shape} and dst {d_pts.shape} must have the same shape")
+    if len(s_pts) < 3:
+        raise ValueError(f"umeyama needs at least 3 point pairs, got {len(s_pts)}")
+    w = _as_weights(weights, len(s_pts))
+    mu_s, mu_d = w @ s_pts, w @ d_pts
+    xs, xd = s_pts - mu_s, d_pts - mu_d
+    var_s = float(w @ (xs * xs).sum(1))
+    spread = np.linalg.svd(xs * np.sqrt(w)[:, None], compute_uv=False)
+    if var_s <= 0 or spread[1] <= 1e-9 * spread[0]:
+        raise ValueError("src points are coincident or collinear: the similarity is not defined")
+    cov = (xd * w[:, None]).T @ xs
+    u, sigma, vt = np.linalg.svd(cov)
+    d = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2] = -1.0
+    rotation = u @ np.diag(d) @ vt
+    scale = float((sigma * d).sum() / var_s) if with_scale else 1.0
+    if scale <= 0:
+        raise ValueError("the best similarity has a non-positive scale (reflected data)")
+    return Sim3(scale, rotation, mu_d - scale * rotation @ mu_s)
+
+
+def mean_rotation(rotations: npt.ArrayLike, weights: npt.ArrayLike | None = None) -> Array:
+    """The chordal L2 mean of (N, 3, 3) rotations: the rotation closest to their weighted sum."""
+    r = np.asarray(rotations, dtype=np.float64)
+    if r.ndim != 3 or r.shape[1:] != (3, 3) or len(r) == 0:
+        raise ValueError(f"rotations must have shape (N, 3, 3) with N >= 1, got {r.shape}")
+    w = _as_weights(weights, len(r))
+    return project_to_rotation(np.einsum("n,nij->ij", w, r))
+
+
+def sim3_from_camera_pairs(
+    poses_in_a: Sequence[npt.ArrayLike] | npt.ArrayLike,
+    poses_in_b: Sequence[npt.ArrayLike] | npt.ArrayLike,
+    *,
+    weights: npt.ArrayLike | None = None,
+) -> Sim3:
+    """The similarity b_from_a from N >= 2 cameras whose poses (4x4 `frame_from_camera`, OpenCV
+    or any axes, the same camera in both lists) are known in frame a (e.g. the SfM model,
+    arbitrary scale) and in frame b (e.g. the robot base frame, meters).
+
+    Rotation: the chordal mean of R_b,i R_a,i^T (every camera's orientation votes). Scale and
+    translation: least squares over the camera centres given that rotation,
+    min sum w_i |s R c_a,i + t - c_b,i|^2. Raises ValueError for fewer than 2 cameras or
+    centres that coincide in frame a (the scale is then undetermined)."""
+    a = np.asarray(poses_in_a, dtype=np.float64)
+    b = np.asarray(poses_in_b, dtype=np.float64)
+    if a.ndim != 3 or a.shape[1:] != (4, 4) or a.shape != b.shape:
+        raise ValueError(f"need two (N, 4, 4) pose stacks, got {a.shape} and {b.shape}")
+    if len(a) < 2:
+        raise ValueError(f"need at least 2 camera pairs to fix the scale, got {len(a)}")
+    w = _as_weights(weights, len(a))
+    # Orientations: each camera gives R_b = R R_a, hence R = R_b R_a^T.
+    rotation = mean_rotation(np.einsum("nij,nkj->nik", b[:, :3, :3], a[:, :3, :3]), w)
+    c_a, c_b = a[:, :3, 3], b[:, :3, 3]
+    mu_a, mu_b = w @ c_a, w @ c_b
+    xa, xb = (c_a - mu_a) @ rotation.T, c_b - mu_b
+    spread = float(w @ (xa * xa).sum(1))
+    if spread <= 1e-18 * max(1.0, float(np.abs(c_a).max())) ** 2:
+        raise ValueError("camera centres coincide in frame a: the scale is undetermined")
+    scale = float(w @ (xa * xb).sum(1)) / spread
+    if scale <= 0:
+        raise ValueError("camera centres are mirrored between the frames (negative scale)")
+    return Sim3(scale, rotation, mu_b - scale * rotation @ mu_a)
+
+
+@dataclass(frozen=True)
+class Sim3Error:
+    """How far an estimate is from a reference similarity, both target_from_source, measured
+    in the target frame: relative = estimate ∘ reference^-1 maps the target frame onto
+    itself. translation_m: how far it moves the target origin (meters when the target is
+    the robot base frame); rotation_deg: its rotation angle; scale_error: |s_est / s_ref - 1|
+    (a fraction: 0.005 is 0.5 %); max/rms_displacement_m: over the given points (target
+    frame), None when none were given."""
+
+    translation_m: float
+    rotation_deg: float
+    scale_error: float
+    max_displacement_m: float | None = None
+    rms_displacement_m: float | None = None
+
+    @property
+    def translation_mm(self) -> float:
+        return 1000.0 * self.translation_m
+
+    @property
+    def scale_error_percent(self) -> float:
+        return 100.0 * self.scale_error
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {
+            "translation_mm": self.translation_mm,
+            "rotation_deg": self.rotation_deg,
+            "scale_error_percent": self.scale_error_percent,
+        }
+        if self.max_displacement_m is not None:
+            out["max_displacement_mm"] = 1000.0 * self.max_displacement_m
+            out["rms_displacement_mm"] = 1000.0 * (self.rms_displacement_m or 0.0)
+        return out
+
+
+def sim3_error(
+    estimate: Sim3, reference: Sim3, *, points: npt.ArrayLike | None = None
+) -> Sim3Error:
+    """The error of `estimate` against `reference` (see Sim3Error); `points` (N, 3) in the
+    target frame, e.g. the robot's surface, add the displacement they undergo."""
+    relative = estimate.compose(reference.inverse())
+    max_d = rms_d = None
+    if points is not None:
+        p = _as_points("points", points)
+        moved = np.linalg.norm(relative.apply(p) - p, axis=1)
+        max_d, rms_d = float(moved.max()), float(np.sqrt((moved**2).mean()))
+    return Sim3Error(
+        translation_m=float(np.linalg.norm(relative.translation)),
+        rotation_deg=rotation_angle_deg(relative.rotation),
+        scale_error=abs(relative.scale - 1.0),
+        max_displacement_m=max_d,
+        rms_displacement_m=rms_d,
+    )

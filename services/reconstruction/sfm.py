@@ -1,0 +1,419 @@
+"""Structure from motion with pycolmap on the ingested frames: SIFT extraction, sequential
+matching, incremental (or global) mapping, with the capture camera's intrinsics fixed when
+known. Returns an SfmResult whose report says how well it went; infeasible is data."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from services.core.errors import InvalidInput
+from services.core.manifest import Intrinsics
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+SfmStatus = Literal["ok", "too_few_frames", "no_model", "too_few_registered"]
+
+
+def require_pycolmap():
+    """The pycolmap module, or an install hint when this install lacks it."""
+    try:
+        import pycolmap
+    except ModuleNotFoundError as e:  # the API-only install has no reconstruction extras
+        raise ModuleNotFoundError(
+            "structure from motion needs pycolmap: pip install 'pycolmap==4.2.1'"
+        ) from e
+    return pycolmap
+
+
+@dataclass(frozen=True)
+class SfmParams:
+    """How run_sfm reconstructs.
+
+    mapper: "incremental" (COLMAP) or "global" (GLOMAP-style, in pycolmap). Measured on
+        48 frames at 640x480 (bench/align.py): incremental maps in 3.6-4.0 s, global in 5.8-7.1 s,
+        both registering every frame, so incremental stays the default.
+    sequential_overlap: each frame is matched with this many following frames.
+    loop_detection: also match by vocabulary-tree retrieval (needs a vocabulary tree file).
+    max_image_size: frames are downscaled to this longest side (pixels) for extraction.
+    max_num_features: SIFT features kept per frame.
+    camera_model: COLMAP model estimated when no intrinsics are given.
+    refine_intrinsics: also refine given intrinsics in bundle adjustment (default: fixed).
+    min_registered_images: fewer registered frames than this is infeasible.
+    num_threads: CPU threads for extraction (and matching and mapping unless deterministic).
+    deterministic: match and map on one thread. Measured with pycolmap 4.2.1: with two
+        matching threads the surviving matches change from run to run (a few points and
+        millimetres of camera drift); single-threaded, the same frames give the same points
+        and poses within about 1e-4 model units (0.03 mm here). Extraction is reproducible
+        on any thread count; matching and mapping are about a third of the time.
+    seed: the mapper's random seed.
+    """
+
+    mapper: Literal["incremental", "global"] = "incremental"
+    sequential_overlap: int = 8
+    loop_detection: bool = False
+    max_image_size: int = 1600
+    max_num_features: int = 8192
+    camera_model: str = "SIMPLE_RADIAL"
+    refine_intrinsics: bool = False
+    min_registered_images: int = 3
+    num_threads: int = 2
+    deterministic: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.mapper not in ("incremental", "global"):
+            raise ValueError(f"mapper must be 'incremental' or 'global', got {self.mapper!r}")
+        if not 1 <= self.sequential_overlap <= 200:
+            raise ValueError("sequential_overlap must be between 1 and 200")
+        if not 64 <= self.max_image_size <= 8192:
+            raise ValueError("max_image_size must be between 64 and 8192")
+        if not 64 <= self.max_num_features <= 65536:
+            raise ValueError("max_num_features must be between 64 and 65536")
+        if self.min_registered_images < 2:
+            raise ValueError("min_registered_images must be at least 2")
+        if self.num_threads < 1:
+            raise ValueError("num_threads must be positive")
+        if not 0 <= self.seed < 2**31:
+            raise ValueError("seed must be in [0, 2**31)")
+
+
+@dataclass(frozen=True)
+class SfmReport:
+    """What the reconstruction achieved. Fractions in [0, 1]; reprojection error in pixels;
+    track length in observations per 3-D point; timings in seconds; `camera` holds the
+    capture camera's pinhole intrinsics in the OpenCV convention (pixel centres at integer
+    coordinates) as used (given) or estimated, or None without a model."""
+
+    frames: int
+    registered: int
+    registered_fraction: float
+    models: int
+    points: int
+    observations: int
+    mean_reprojection_error_px: float | None
+    mean_track_length: float | None
+    camera: dict[str, Any] | None
+    timings_s: dict[str, float]
+    params: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class SfmResult:
+    """run_sfm's outcome: success with `model_path` (a COLMAP sparse model folder), or
+    status/reason saying why not. `database_path` holds the features and matches either
+    way (anchoring matches deployment stills against it)."""
+
+    success: bool
+    status: SfmStatus
+    reason: str
+    report: SfmReport
+    out_dir: Path
+    database_path: Path
+    model_path: Path | None = None
+    image_dir: Path | None = None
+    image_names: tuple[str, ...] = field(default_factory=tuple)
+
+    def load_model(self):
+        """The pycolmap.Reconstruction at model_path (raises when there is none)."""
+        if self.model_path is None:
+            raise ValueError(f"SfM produced no model: {self.reason}")
+        return require_pycolmap().Reconstruction(str(self.model_path))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "success": self.success,
+            "status": self.status,
+            "reason": self.reason,
+            "report": self.report.to_dict(),
+            "out_dir": str(self.out_dir),
+            "database_path": str(self.database_path),
+            "model_path": None if self.model_path is None else str(self.model_path),
+            "image_dir": None if self.image_dir is None else str(self.image_dir),
+            "image_names": list(self.image_names),
+        }
+
+
+def colmap_pinhole_params(intrinsics: Intrinsics, width: int, height: int) -> list[float]:
+    """COLMAP camera parameters (PINHOLE fx, fy, cx, cy, or OPENCV / FULL_OPENCV with the
+    distortion) for frames of width x height pixels, from manifest intrinsics given in the
+    OpenCV convention for intrinsics.width x intrinsics.height frames.
+
+    The frames may have been downscaled at ingest: a pixel position scales as
+    u' + 0.5 = (u + 0.5) * s in the continuous convention COLMAP uses, where the first
+    pixel's centre is at 0.5, so cx_colmap = (cx + 0.5) * s."""
+    sx, sy = width / intrinsics.width, height / intrinsics.height
+    if abs(sx - sy) > 0.01 * max(sx, sy):
+        raise InvalidInput(
+            f"frames are {width}x{height} but the intrinsics are for "
+            f"{intrinsics.width}x{intrinsics.height}: the aspect ratio differs",
+            errors=[{"path": "intrinsics", "message": "aspect ratio differs from the frames"}],
+        )
+    params = [
+        intrinsics.fx * sx,
+        intrinsics.fy * sy,
+        (intrinsics.cx + 0.5) * sx,
+        (intrinsics.cy + 0.5) * sy,
+    ]
+    return params + list(intrinsics.distortion)
+
+
+def _camera_model_for(intrinsics: Intrinsics) -> tuple[str, int]:
+    """(COLMAP model name, number of distortion parameters it takes)."""
+    n = len(intrinsics.distortion)
+    if n == 0:
+        return "PINHOLE", 0
+    if n == 4:
+        return "OPENCV", 4
+    if n <= 8:
+        return "FULL_OPENCV", 8
+    raise InvalidInput("distortion takes at most 8 coefficients")
+
+
+def camera_to_intrinsics(camera) -> dict[str, Any]:
+    """A pycolmap camera as OpenCV-convention intrinsics (fx, fy, cx, cy in pixels with
+    pixel centres at integer coordinates, plus the model's extra parameters)."""
+    fx, fy = float(camera.focal_length_x), float(camera.focal_length_y)
+    return {
+        "model": camera.model_name if hasattr(camera, "model_name") else str(camera.model),
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "fx": fx,
+        "fy": fy,
+        "cx": float(camera.principal_point_x) - 0.5,
+        "cy": float(camera.principal_point_y) - 0.5,
+        "params": [float(v) for v in camera.params],
+    }
+
+
+def list_frames(frames_dir: Path) -> list[str]:
+    """Image files directly in frames_dir, sorted by name (ingest names them in time order)."""
+    return sorted(
+        p.name for p in frames_dir.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+    )
+
+
+def run_sfm(
+    frames_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    intrinsics: Intrinsics | None = None,
+    params: SfmParams | None = None,
+) -> SfmResult:
+    """Reconstruct the frames in frames_dir (image files, sorted by name = time order) into
+    out_dir: database.db, sparse/<k>/ (COLMAP models; the largest is the result) and
+    sfm_report.json. `intrinsics` (OpenCV convention, pixels, for the capture video) are used
+    for every frame, rescaled to the frames' size, and kept fixed unless
+    params.refine_intrinsics; without them the camera is estimated (params.camera_model).
+
+    Returns a result with success False (status too_few_frames / no_model /
+    too_few_registered) when the frames cannot be reconstructed. Raises InvalidInput only on
+    misuse: no such folder, or intrinsics that do not fit the frames."""
+    pycolmap = require_pycolmap()
+    params = params or SfmParams()
+    frames_dir, out_dir = Path(frames_dir), Path(out_dir)
+    if not frames_dir.is_dir():
+        raise InvalidInput(f"no frames folder at {frames_dir}")
+    names = list_frames(frames_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    database = out_dir / "database.db"
+    sparse = out_dir / "sparse"
+    # A rerun overwrites: COLMAP would otherwise append features to the old database.
+    database.unlink(missing_ok=True)
+    shutil.rmtree(sparse, ignore_errors=True)
+    sparse.mkdir()
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+
+    def fail(status: SfmStatus, reason: str, **report: Any) -> SfmResult:
+        timings["total_s"] = time.perf_counter() - started
+        result = SfmResult(
+            success=False,
+            status=status,
+            reason=reason,
+            report=_report(names, params, timings, **report),
+            out_dir=out_dir,
+            database_path=database,
+            image_dir=frames_dir,
+            image_names=tuple(names),
+        )
+        _write_report(out_dir, result)
+        return result
+
+    if len(names) < params.min_registered_images:
+        return fail(
+            "too_few_frames",
+            f"only {len(names)} frame(s) to reconstruct from; need at least "
+            f"{params.min_registered_images} (the capture is too short or too blurry)",
+        )
+
+    reader = pycolmap.ImageReaderOptions()
+    if intrinsics is not None:
+        from PIL import Image
+
+        with Image.open(frames_dir / names[0]) as first:
+            width, height = first.size
+        model, _ = _camera_model_for(intrinsics)
+        reader.camera_model = model
+        values = colmap_pinhole_params(intrinsics, width, height)
+        if model == "FULL_OPENCV":
+            values += [0.0] * (12 - len(values))
+        reader.camera_params = ",".join(repr(float(v)) for v in values)
+    else:
+        reader.camera_model = params.camera_model
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = params.num_threads
+    extraction.use_gpu = False
+    extraction.max_image_size = params.max_image_size
+    extraction.sift.max_num_features = params.max_num_features
+    t0 = time.perf_counter()
+    pycolmap.extract_features(
+        database,
+        frames_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
+    timings["extract_s"] = time.perf_counter() - t0
+
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = params.sequential_overlap
+    pairing.loop_detection = params.loop_detection
+    serial_threads = 1 if params.deterministic else params.num_threads
+    pairing.num_threads = serial_threads
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = serial_threads
+    matching.use_gpu = False
+    t0 = time.perf_counter()
+    pycolmap.match_sequential(
+        database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
+    )
+    timings["match_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    models = _map(pycolmap, database, frames_dir, sparse, params, intrinsics is not None)
+    timings["map_s"] = time.perf_counter() - t0
+    if not models:
+        return fail(
+            "no_model",
+            "SfM could not initialise a model: the frames share too few matched features "
+            "(featureless, blurry, or too little overlap between neighbouring frames)",
+        )
+    best_key, best = max(models.items(), key=lambda kv: (kv[1].num_reg_images(), -kv[0]))
+    model_path = sparse / str(best_key)
+    if not (model_path / "cameras.bin").exists():  # the global mapper may not write them
+        model_path.mkdir(parents=True, exist_ok=True)
+        best.write(str(model_path))
+    registered = best.num_reg_images()
+    stats = _model_stats(best, len(models))
+    if registered < params.min_registered_images:
+        return fail(
+            "too_few_registered",
+            f"only {registered} of {len(names)} frames registered; need at least "
+            f"{params.min_registered_images}",
+            **stats,
+        )
+    timings["total_s"] = time.perf_counter() - started
+    result = SfmResult(
+        success=True,
+        status="ok",
+        reason=f"{registered} of {len(names)} frames registered",
+        report=_report(names, params, timings, **stats),
+        out_dir=out_dir,
+        database_path=database,
+        model_path=model_path,
+        image_dir=frames_dir,
+        image_names=tuple(names),
+    )
+    _write_report(out_dir, result)
+    return result
+
+
+def _map(pycolmap, database: Path, images: Path, sparse: Path, params: SfmParams, fixed: bool):
+    """{index: Reconstruction} from the chosen mapper (empty when nothing initialised)."""
+    refine = params.refine_intrinsics or not fixed
+    threads = 1 if params.deterministic else params.num_threads
+    if params.mapper == "global":
+        options = pycolmap.GlobalPipelineOptions()
+        options.num_threads = threads
+        options.random_seed = params.seed
+        options.mapper.num_threads = threads
+        options.mapper.random_seed = params.seed
+        ba = options.mapper.bundle_adjustment
+        ba.refine_focal_length = refine
+        ba.refine_principal_point = False
+        ba.refine_extra_params = refine
+        # No CUDA in the CPU workers; pycolmap would otherwise probe for a GPU solver.
+        ba.ceres.use_gpu = False
+        options.mapper.global_positioning.use_gpu = False
+        return pycolmap.global_mapping(database, images, sparse, options=options)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.ba_refine_focal_length = refine
+    # A phone's principal point is poorly observable; COLMAP keeps it fixed by default too.
+    options.ba_refine_principal_point = False
+    options.ba_refine_extra_params = refine
+    options.num_threads = threads
+    options.random_seed = params.seed
+    return pycolmap.incremental_mapping(database, images, sparse, options=options)
+
+
+def _model_stats(model, n_models: int) -> dict[str, Any]:
+    camera = next(iter(model.cameras.values()), None)
+    n_points = int(model.num_points3D())
+    return {
+        "registered": int(model.num_reg_images()),
+        "models": n_models,
+        "points": n_points,
+        "observations": int(model.compute_num_observations()),
+        "mean_reprojection_error_px": float(model.compute_mean_reprojection_error())
+        if n_points
+        else None,
+        "mean_track_length": float(model.compute_mean_track_length()) if n_points else None,
+        "camera": camera_to_intrinsics(camera) if camera is not None else None,
+    }
+
+
+def _report(
+    names: list[str], params: SfmParams, timings: dict[str, float], **stats: Any
+) -> SfmReport:
+    registered = int(stats.get("registered", 0))
+    return SfmReport(
+        frames=len(names),
+        registered=registered,
+        registered_fraction=registered / len(names) if names else 0.0,
+        models=int(stats.get("models", 0)),
+        points=int(stats.get("points", 0)),
+        observations=int(stats.get("observations", 0)),
+        mean_reprojection_error_px=stats.get("mean_reprojection_error_px"),
+        mean_track_length=stats.get("mean_track_length"),
+        camera=stats.get("camera"),
+        timings_s={k: round(v, 3) for k, v in timings.items()},
+        params=dataclasses.asdict(params),
+    )
+
+
+def _write_report(out_dir: Path, result: SfmResult) -> None:
+    data = result.to_dict()
+    (out_dir / "sfm_report.json").write_text(
+        json.dumps(data, indent=2, default=_json_default) + "\n", encoding="utf-8"
+    )
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)

@@ -1,0 +1,210 @@
+"""Unit tests of services/core/geometry.py: Sim3 algebra, Umeyama, the similarity from camera
+pairs and the error metrics, on seeded random transforms."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from services.core.geometry import (
+    Sim3,
+    invert_rigid,
+    mean_rotation,
+    pose_from_wxyz,
+    project_to_rotation,
+    rotation_angle_deg,
+    rotation_from_wxyz,
+    rotation_to_wxyz,
+    sim3_error,
+    sim3_from_camera_pairs,
+    umeyama,
+)
+
+
+def random_sim3(rng: np.random.Generator, scale_range=(0.2, 5.0)) -> Sim3:
+    return Sim3(
+        float(rng.uniform(*scale_range)),
+        Rotation.random(random_state=rng).as_matrix(),
+        rng.uniform(-2.0, 2.0, 3),
+    )
+
+
+def random_poses(rng: np.random.Generator, n: int) -> np.ndarray:
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.random(n, random_state=rng).as_matrix()
+    poses[:, :3, 3] = rng.uniform(-1.5, 1.5, (n, 3))
+    return poses
+
+
+def test_sim3_matrix_inverse_and_compose_agree_with_4x4_algebra():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = random_sim3(rng), random_sim3(rng)
+        np.testing.assert_allclose((a @ b).matrix(), a.matrix() @ b.matrix(), atol=1e-12)
+        np.testing.assert_allclose(a.inverse().matrix(), np.linalg.inv(a.matrix()), atol=1e-10)
+        np.testing.assert_allclose(Sim3.from_matrix(a.matrix()).matrix(), a.matrix(), atol=1e-12)
+        p = rng.normal(size=(7, 3))
+        homogeneous = (a.matrix() @ np.c_[p, np.ones(7)].T).T[:, :3]
+        np.testing.assert_allclose(a.apply(p), homogeneous, atol=1e-12)
+        np.testing.assert_allclose(a.inverse().apply(a.apply(p)), p, atol=1e-10)
+
+
+def test_apply_to_pose_maps_the_centre_and_rotates_the_axes():
+    rng = np.random.default_rng(1)
+    sim = random_sim3(rng)
+    pose = random_poses(rng, 1)[0]
+    out = sim.apply_to_pose(pose)
+    np.testing.assert_allclose(out[:3, 3], sim.apply(pose[:3, 3]), atol=1e-12)
+    np.testing.assert_allclose(out[:3, :3], sim.rotation @ pose[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(out[:3, :3].T @ out[:3, :3], np.eye(3), atol=1e-12)
+
+
+def test_sim3_refuses_malformed_values():
+    with pytest.raises(ValueError, match="scale"):
+        Sim3(0.0, np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match="proper rotation"):
+        Sim3(1.0, np.diag([1.0, 1.0, -1.0]), np.zeros(3))
+    with pytest.raises(ValueError, match="proper rotation"):
+        Sim3(1.0, 1.01 * np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match="translation"):
+        Sim3(1.0, np.eye(3), np.zeros(4))
+
+
+def test_sim3_round_trips_through_its_dict():
+    sim = random_sim3(np.random.default_rng(2))
+    again = Sim3.from_dict(sim.to_dict())
+    np.testing.assert_allclose(again.matrix(), sim.matrix(), atol=1e-12)
+    w, x, y, z = sim.to_dict()["orientation_wxyz"]
+    assert w >= 0
+    np.testing.assert_allclose(rotation_from_wxyz((w, x, y, z)), sim.rotation, atol=1e-12)
+
+
+def test_quaternion_helpers_round_trip_and_match_scipy():
+    rng = np.random.default_rng(3)
+    for r in Rotation.random(10, random_state=rng):
+        q = rotation_to_wxyz(r.as_matrix())
+        np.testing.assert_allclose(rotation_from_wxyz(q), r.as_matrix(), atol=1e-12)
+    pose = pose_from_wxyz((0.1, 0.2, 0.3), (math.cos(0.25), 0, 0, math.sin(0.25)))
+    np.testing.assert_allclose(pose[:3, 3], (0.1, 0.2, 0.3))
+    assert rotation_angle_deg(pose[:3, :3]) == pytest.approx(math.degrees(0.5))
+    np.testing.assert_allclose(invert_rigid(pose), np.linalg.inv(pose), atol=1e-12)
+
+
+def test_rotation_angle_is_accurate_for_tiny_and_half_turns():
+    for angle in (1e-7, 1e-3, 1.0, math.pi - 1e-6, math.pi):
+        r = Rotation.from_rotvec([0.3 * angle, -0.4 * angle, 0.866 * angle]).as_matrix()
+        norm = np.linalg.norm([0.3, -0.4, 0.866])
+        assert rotation_angle_deg(r) == pytest.approx(math.degrees(angle * norm), rel=1e-6)
+
+
+def test_project_to_rotation_returns_the_nearest_proper_rotation():
+    rng = np.random.default_rng(4)
+    r = Rotation.random(random_state=rng).as_matrix()
+    noisy = r + 1e-3 * rng.normal(size=(3, 3))
+    fixed = project_to_rotation(noisy)
+    np.testing.assert_allclose(fixed.T @ fixed, np.eye(3), atol=1e-12)
+    assert np.linalg.det(fixed) == pytest.approx(1.0)
+    assert rotation_angle_deg(fixed.T @ r) < 0.2
+
+
+def test_umeyama_recovers_a_random_similarity_exactly():
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        truth = random_sim3(rng)
+        src = rng.normal(size=(30, 3))
+        found = umeyama(src, truth.apply(src))
+        np.testing.assert_allclose(found.matrix(), truth.matrix(), atol=1e-9)
+        rigid = umeyama(
+            src, Sim3(1.0, truth.rotation, truth.translation).apply(src), with_scale=False
+        )
+        assert rigid.scale == 1.0
+        np.testing.assert_allclose(rigid.rotation, truth.rotation, atol=1e-9)
+
+
+def test_umeyama_weights_silence_an_outlier():
+    rng = np.random.default_rng(6)
+    truth = random_sim3(rng)
+    src = rng.normal(size=(12, 3))
+    dst = truth.apply(src)
+    dst[0] += 5.0
+    weights = np.ones(12)
+    weights[0] = 0.0
+    assert sim3_error(umeyama(src, dst), truth).translation_m > 0.01
+    found = umeyama(src, dst, weights=weights)
+    assert sim3_error(found, truth).translation_m < 1e-9
+
+
+def test_umeyama_refuses_data_that_cannot_fix_a_similarity():
+    with pytest.raises(ValueError, match="at least 3"):
+        umeyama(np.zeros((2, 3)), np.zeros((2, 3)))
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="collinear"):
+        umeyama(line, line)
+    with pytest.raises(ValueError, match="same shape"):
+        umeyama(np.zeros((4, 3)), np.zeros((5, 3)))
+
+
+def test_sim3_from_camera_pairs_recovers_the_frame_change():
+    rng = np.random.default_rng(7)
+    for n in (2, 3, 10):
+        b_from_a = random_sim3(rng)
+        in_a = random_poses(rng, n)
+        in_b = np.stack([b_from_a.apply_to_pose(p) for p in in_a])
+        found = sim3_from_camera_pairs(in_a, in_b)
+        np.testing.assert_allclose(found.matrix(), b_from_a.matrix(), atol=1e-9)
+
+
+def test_sim3_from_camera_pairs_averages_noise_over_cameras():
+    rng = np.random.default_rng(8)
+    b_from_a = random_sim3(rng, scale_range=(0.2, 0.4))  # SfM units are arbitrary
+    in_a = random_poses(rng, 40)
+    in_b = np.stack([b_from_a.apply_to_pose(p) for p in in_a])
+    in_b[:, :3, 3] += rng.normal(scale=0.001, size=(40, 3))  # 1 mm centre noise
+    for k in range(40):
+        in_b[k, :3, :3] = (
+            Rotation.from_rotvec(rng.normal(scale=1e-3, size=3)).as_matrix() @ in_b[k, :3, :3]
+        )
+    error = sim3_error(sim3_from_camera_pairs(in_a, in_b), b_from_a)
+    assert error.translation_mm < 1.0
+    assert error.rotation_deg < 0.05
+    assert error.scale_error_percent < 0.1
+
+
+def test_sim3_from_camera_pairs_refuses_underdetermined_input():
+    poses = random_poses(np.random.default_rng(9), 2)
+    with pytest.raises(ValueError, match="at least 2"):
+        sim3_from_camera_pairs(poses[:1], poses[:1])
+    same = np.stack([poses[0], poses[0]])
+    with pytest.raises(ValueError, match="coincide"):
+        sim3_from_camera_pairs(same, poses)
+    with pytest.raises(ValueError, match="pose stacks"):
+        sim3_from_camera_pairs(poses, poses[:, :3])
+
+
+def test_mean_rotation_of_symmetric_perturbations_is_the_centre():
+    centre = Rotation.from_rotvec([0.2, -0.1, 0.5])
+    tilt = Rotation.from_rotvec([0.05, 0.0, 0.0])
+    rotations = np.stack([(centre * tilt).as_matrix(), (centre * tilt.inv()).as_matrix()])
+    np.testing.assert_allclose(mean_rotation(rotations), centre.as_matrix(), atol=1e-12)
+
+
+def test_sim3_error_reads_known_offsets_in_the_target_frame():
+    rng = np.random.default_rng(10)
+    truth = random_sim3(rng)
+    assert sim3_error(truth, truth).translation_m == pytest.approx(0.0, abs=1e-12)
+    shift = Sim3(1.0, np.eye(3), [0.003, 0.004, 0.0])  # 5 mm in the target frame
+    error = sim3_error(shift @ truth, truth)
+    assert error.translation_mm == pytest.approx(5.0)
+    assert error.rotation_deg == pytest.approx(0.0, abs=1e-9)
+    turn = Sim3(1.01, Rotation.from_rotvec([0, 0, math.radians(2.0)]).as_matrix(), np.zeros(3))
+    points = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    error = sim3_error(turn @ truth, truth, points=points)
+    assert error.rotation_deg == pytest.approx(2.0)
+    assert error.scale_error_percent == pytest.approx(1.0)
+    assert error.translation_m == pytest.approx(0.0, abs=1e-12)  # the origin did not move
+    expected = np.linalg.norm(turn.apply(points[0]) - points[0])
+    assert error.max_displacement_m == pytest.approx(expected)
+    assert set(error.to_dict()) >= {"translation_mm", "rotation_deg", "scale_error_percent"}

@@ -1,0 +1,264 @@
+"""Unit tests of services/reconstruction/gates.py: thresholds validate, each gate compares in
+the right direction, messages carry the measured value and the threshold, and the cross-check
+gates know when they could not be measured."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from services.core.geometry import Sim3, Sim3Error
+from services.reconstruction.anchor import AnchorResult, StillRegistration
+from services.reconstruction.gates import (
+    GateResult,
+    QualityGates,
+    check_reconstruction_gates,
+    failed_gates,
+)
+from services.reconstruction.robot_align import RobotAlignResult
+from services.reconstruction.sfm import SfmReport
+
+
+def make_report(registered: int = 40, frames: int = 40, reprojection: float | None = 0.5):
+    return SfmReport(
+        frames=frames,
+        registered=registered,
+        registered_fraction=registered / frames,
+        models=1,
+        points=5000,
+        observations=20000,
+        mean_reprojection_error_px=reprojection,
+        mean_track_length=4.0,
+        camera=None,
+        timings_s={},
+        params={},
+    )
+
+
+def make_anchor(success: bool = True, *, rms: float = 1.2, inliers=(200, 50), matches=(220, 80)):
+    stills = tuple(
+        StillRegistration(
+            name=name,
+            success=success,
+            status="ok" if success else "too_few_matches",
+            reason=f"{name} still " + ("registered" if success else "had 3 matches"),
+            matches=m,
+            inliers=i,
+        )
+        for name, i, m in zip(("fixed", "wrist"), inliers, matches, strict=True)
+    )
+    if not success:
+        return AnchorResult(False, "too_few_stills", "anchoring needs two stills", stills)
+    return AnchorResult(
+        True, "ok", "anchored", stills, Sim3.identity(), Sim3.identity(), reprojection_rms_px=rms
+    )
+
+
+def make_robot(
+    success: bool = True,
+    *,
+    residual_m: float = 0.002,
+    inlier_ratio: float = 0.9,
+    spread: dict | None = None,
+):
+    if not success:
+        return RobotAlignResult(False, "too_few_robot_points", "only 3 points on the robot")
+    return RobotAlignResult(
+        True,
+        "ok",
+        "aligned",
+        robot_base_from_sfm=Sim3.identity(),
+        residual_rms_m=residual_m,
+        inlier_ratio=inlier_ratio,
+        robot_points=400,
+        spread=spread,
+    )
+
+
+def by_name(results: list[GateResult]) -> dict[str, GateResult]:
+    return {g.name: g for g in results}
+
+
+def test_thresholds_are_validated():
+    QualityGates()
+    with pytest.raises(ValueError, match="min_registered_fraction"):
+        QualityGates(min_registered_fraction=1.5)
+    with pytest.raises(ValueError, match="max_disagreement_mm"):
+        QualityGates(max_disagreement_mm=0.0)
+
+
+def test_low_registered_fraction_fails_with_value_and_threshold():
+    gates = check_reconstruction_gates(QualityGates(), sfm=make_report(registered=21, frames=50))
+    gate = by_name(gates)["registered_fraction"]
+    assert not gate.passed
+    assert gate.value == pytest.approx(0.42)
+    assert gate.threshold == 0.8
+    assert gate.message.startswith("registered fraction 0.42 < 0.80")
+    assert "21 of 50 frames" in gate.message
+    assert by_name(gates)["reprojection_error_px"].passed
+
+
+def test_a_good_reconstruction_passes_every_gate():
+    disagreement = Sim3Error(translation_m=0.002, rotation_deg=0.2, scale_error=0.001)
+    gates = check_reconstruction_gates(
+        QualityGates(),
+        sfm=make_report(),
+        anchor=make_anchor(),
+        robot=make_robot(),
+        disagreement=disagreement,
+    )
+    assert failed_gates(gates) == []
+    names = [g.name for g in gates]
+    assert names == [
+        "registered_fraction",
+        "reprojection_error_px",
+        "alignment_estimate",
+        "anchor_inlier_ratio",
+        "anchor_reprojection_px",
+        "alignment_residual_mm",
+        "alignment_inlier_ratio",
+        "disagreement_mm",
+        "disagreement_deg",
+        "disagreement_scale_percent",
+    ]
+    assert by_name(gates)["disagreement_mm"].message == "alignment disagreement 2.0 mm <= 10.0 mm"
+    assert by_name(gates)["anchor_inlier_ratio"].value == pytest.approx(250 / 300)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "gate"),
+    [
+        ("translation_m", 0.05, "disagreement_mm"),
+        ("rotation_deg", 5.0, "disagreement_deg"),
+        ("scale_error", 0.05, "disagreement_scale_percent"),
+    ],
+)
+def test_disagreeing_estimates_fail_the_cross_check(field, value, gate):
+    disagreement = dataclasses.replace(
+        Sim3Error(translation_m=0.001, rotation_deg=0.1, scale_error=0.001), **{field: value}
+    )
+    gates = check_reconstruction_gates(
+        QualityGates(), anchor=make_anchor(), robot=make_robot(), disagreement=disagreement
+    )
+    assert [g.name for g in failed_gates(gates)] == [gate]
+    assert "disagree" in by_name(gates)[gate].message
+
+
+def test_an_uncertain_robot_estimate_widens_the_cross_check_and_says_so():
+    # A plain white arm: the robot estimate's bootstrap spread is 8 mm / 1.2 deg / 0.9 %.
+    spread = {"translation_mm": 8.0, "rotation_deg": 1.2, "scale_percent": 0.9}
+    robot = make_robot(spread=spread)
+    near = Sim3Error(translation_m=0.02, rotation_deg=3.0, scale_error=0.02)
+    gates = by_name(
+        check_reconstruction_gates(
+            QualityGates(), anchor=make_anchor(), robot=robot, disagreement=near
+        )
+    )
+    assert gates["disagreement_mm"].passed
+    assert gates["disagreement_mm"].threshold == pytest.approx(24.0)
+    assert "widened from 10.0 mm" in gates["disagreement_mm"].message
+    assert gates["disagreement_deg"].threshold == pytest.approx(3.6)
+    assert gates["disagreement_scale_percent"].threshold == pytest.approx(2.7)
+    far = Sim3Error(translation_m=0.03, rotation_deg=0.1, scale_error=0.001)
+    gates = by_name(
+        check_reconstruction_gates(
+            QualityGates(), anchor=make_anchor(), robot=robot, disagreement=far
+        )
+    )
+    assert not gates["disagreement_mm"].passed
+    assert gates["disagreement_mm"].message.startswith("alignment disagreement 30.0 mm > 24.0 mm")
+    # A tight spread keeps the floor.
+    tight = make_robot(spread={"translation_mm": 1.0, "rotation_deg": 0.1, "scale_percent": 0.1})
+    gates = by_name(
+        check_reconstruction_gates(
+            QualityGates(), anchor=make_anchor(), robot=tight, disagreement=far
+        )
+    )
+    assert gates["disagreement_mm"].threshold == 10.0
+
+
+def test_a_robot_estimate_used_alone_must_be_certain_enough():
+    shaky = make_robot(spread={"translation_mm": 9.0, "rotation_deg": 1.2, "scale_percent": 0.8})
+    gates = check_reconstruction_gates(
+        QualityGates(), anchor=make_anchor(success=False), robot=shaky, robot_is_final=True
+    )
+    failed = {g.name: g for g in failed_gates(gates)}
+    assert set(failed) == {"robot_spread_mm", "robot_spread_deg"}
+    assert failed["robot_spread_mm"].message.startswith("robot-appearance spread 9.0 mm > 5.0 mm")
+    assert "upload both deployment-camera stills" in failed["robot_spread_mm"].message
+    # As a cross-check next to anchoring, the same spread only widens the disagreement gates.
+    gates = check_reconstruction_gates(
+        QualityGates(), anchor=make_anchor(), robot=shaky, disagreement=Sim3Error(0.001, 0.1, 0.0)
+    )
+    assert failed_gates(gates) == []
+
+
+def test_the_cross_check_is_not_measured_with_one_estimate_and_fails_only_when_required():
+    gates = check_reconstruction_gates(
+        QualityGates(), anchor=make_anchor(), robot=make_robot(success=False)
+    )
+    cross = by_name(gates)["disagreement_mm"]
+    assert cross.passed and cross.value is None
+    assert "only one alignment estimate" in cross.message
+    strict = check_reconstruction_gates(
+        QualityGates(require_cross_check=True), anchor=make_anchor(), robot=make_robot(False)
+    )
+    assert {g.name for g in failed_gates(strict)} == {
+        "disagreement_mm",
+        "disagreement_deg",
+        "disagreement_scale_percent",
+    }
+
+
+def test_no_estimate_fails_with_both_methods_reasons():
+    gates = check_reconstruction_gates(
+        QualityGates(), anchor=make_anchor(success=False), robot=make_robot(success=False)
+    )
+    estimate = by_name(gates)["alignment_estimate"]
+    assert not estimate.passed
+    assert "0 of 2 alignment methods succeeded" in estimate.message
+    assert "anchoring needs two stills" in estimate.message
+    assert "only 3 points on the robot" in estimate.message
+
+
+def test_method_quality_gates_compare_in_the_right_direction():
+    gates = check_reconstruction_gates(
+        QualityGates(),
+        anchor=make_anchor(rms=4.5, inliers=(30, 10), matches=(200, 100)),
+        robot=make_robot(residual_m=0.009, inlier_ratio=0.3),
+        disagreement=Sim3Error(0.001, 0.1, 0.001),
+    )
+    failed = {g.name: g for g in failed_gates(gates)}
+    assert set(failed) == {
+        "anchor_inlier_ratio",
+        "anchor_reprojection_px",
+        "alignment_residual_mm",
+        "alignment_inlier_ratio",
+    }
+    assert failed["alignment_residual_mm"].message.startswith(
+        "robot alignment residual 9.0 mm > 6.0 mm"
+    )
+    assert failed["anchor_inlier_ratio"].message.startswith(
+        "deployment-still inlier ratio 0.13 < 0.30"
+    )
+
+
+def test_missing_reprojection_error_fails_its_gate():
+    gates = check_reconstruction_gates(QualityGates(), sfm=make_report(0, 40, None))
+    gate = by_name(gates)["reprojection_error_px"]
+    assert not gate.passed and gate.value is None
+    assert "no model" in gate.message
+
+
+def test_both_estimates_without_their_disagreement_is_misuse():
+    with pytest.raises(ValueError, match="disagreement"):
+        check_reconstruction_gates(QualityGates(), anchor=make_anchor(), robot=make_robot())
+
+
+def test_gate_results_are_json_ready():
+    gates = check_reconstruction_gates(QualityGates(), sfm=make_report())
+    data = [g.to_dict() for g in gates]
+    assert data[0]["name"] == "registered_fraction" and data[0]["kind"] == "min"
+    assert np.isfinite(data[0]["value"])
