@@ -24,6 +24,7 @@ BUILTIN_STAGE_MODULES = (
     "services.workers.stages.taskspec",
     "services.workers.stages.tamp",
     "services.workers.stages.augment",
+    "services.workers.stages.render",
 )
 
 

@@ -72,3 +72,74 @@ def test_a_job_plans_source_demos_and_augments_them(tmp_path, small_video):
     store.get_file(accepted[0], path)
     with np.load(path) as npz:
         assert npz["arm_q"].shape[1] == 7 and len(npz["t"]) == len(npz["operator"]) > 20
+
+
+DATASET_DAG = [
+    *DAG,
+    DagNode("render", Queue.RENDER, ("augment",), 1),
+    DagNode("assemble", Queue.ASSEMBLE, ("render",), 1),
+    DagNode("publish", Queue.ASSEMBLE, ("assemble",), 1),
+]
+
+
+def test_accepted_trials_become_a_published_lerobot_dataset(tmp_path, small_video):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from services.planner.tamp.demos import SourceDemo
+
+    data = json.loads((EXAMPLE / "manifest.json").read_text())
+    data["generation"].update(
+        {
+            "source_demos": 2,
+            "target_demos": 2,
+            "augment_trials_per_shard": 4,
+            "seed": 5,
+            "width": 96,
+            "height": 72,
+        }
+    )
+    rt = open_embedded(tmp_path / "rt")
+    ready: list = []
+    result = submit_job(
+        rt,
+        tenant_id=local_tenant_id(rt),
+        manifest=parse_manifest(data),
+        video=UploadedVideo.from_path(small_video),
+        enqueue=ready.extend,
+        dag=DATASET_DAG,
+    )
+    job = run_job_to_completion(rt, result.job_id, ready, show_progress=False)
+    assert (job.status, job.error) == ("succeeded", None)
+    store = rt.store
+    prefix = f"datasets/{local_tenant_id(rt)}/{job.id}/"
+    keys = store.list(prefix)
+    manifest = json.loads(store.get_bytes(prefix + "_dream_complete.json"))
+    assert manifest["episodes"] == 2 and len(manifest["files"]) == len(keys) - 1
+    root = tmp_path / "pulled"
+    for key in keys:
+        path = root / key[len(prefix) :]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        store.get_file(key, path)
+    ds = LeRobotDataset(f"dream/{job.id}", root=root)
+    assert ds.num_episodes == 2
+    # Episode 0 is the first accepted trial; its state rows are the recorded joints.
+    trials = sorted(
+        (k for k in store.list(f"jobs/{job.id}/augment/") if k.endswith(".npz")),
+        key=lambda k: int(k.rsplit("/", 1)[1][:-4]),
+    )
+    store.get_file(trials[0], tmp_path / "t0.npz")
+    first = SourceDemo.load(tmp_path / "t0.npz")
+    assert ds.num_frames == len(first) + len(SourceDemo.load(_get(store, trials[1], tmp_path)))
+    for i in (0, len(first) // 2, len(first) - 1):
+        state = ds[i]["observation.state"].numpy()
+        np.testing.assert_allclose(state[:7], first.arm_q[i], atol=1e-6)
+    frame = ds[0]
+    assert tuple(frame["observation.images.front"].shape) == (3, 72, 96)
+    assert tuple(frame["observation.images.wrist"].shape) == (3, 72, 96)
+    assert "README.md" in {f["path"] for f in manifest["files"]}
+
+
+def _get(store, key: str, tmp_path: Path) -> Path:
+    path = tmp_path / key.rsplit("/", 1)[1]
+    store.get_file(key, path)
+    return path
