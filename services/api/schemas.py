@@ -29,3 +29,24 @@ class ArtifactPublic(BaseModel):
 
 class ArtifactListPublic(BaseModel):
     items: list[ArtifactPublic]
+
+
+class DatasetFilePublic(BaseModel):
+    path: str
+    size: int
+    sha256: str
+    url: str
+
+
+class DatasetPublic(BaseModel):
+    """Where a finished job's LeRobot dataset lives: its prefix in the object store, counts,
+    and a presigned URL per file (valid until expires_at)."""
+
+    job_id: str
+    repo_id: str
+    prefix: str
+    episodes: int
+    frames: int
+    fps: int
+    files: list[DatasetFilePublic]
+    expires_at: datetime

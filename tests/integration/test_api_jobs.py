@@ -264,3 +264,56 @@ def test_job_status_shows_stage_summary_and_costs(api, make_tenant, small_video,
     assert job["costs"]["human_by_category"]["capture"] == pytest.approx(2.0, abs=0.1)
     _, rows = job_state(runtime, job["id"])
     assert sum(1 for r in rows if r.stage == "render") == 1  # target 8 demos -> one render shard
+
+
+def test_dataset_endpoint_and_pull(api, workers, make_tenant, runtime, small_video, tmp_path):
+    """GET /v1/jobs/{id}/dataset answers 409 until a completion manifest exists under
+    datasets/{tenant}/{job}/, then lists every file with a presigned URL; `dream dataset
+    pull` downloads and verifies them; other tenants get 404."""
+    import os
+    import sys
+    from pathlib import Path
+
+    tenant, bob = make_tenant(), make_tenant()
+    workers.start("ingest", "ingest-ds")
+    resp = _post(api, tenant, small_video, make_manifest(until="ingest"))
+    job_id = resp.json()["id"]
+    _wait_job(api, tenant, job_id)
+    url = f"{api.url}/v1/jobs/{job_id}/dataset"
+    early = httpx.get(url, headers=tenant.headers)
+    assert early.status_code == 409 and "no published dataset" in early.json()["detail"]
+    assert httpx.get(url, headers=bob.headers).status_code == 404
+
+    with runtime.session() as s:
+        tenant_id = s.get(Job, job_id).tenant_id
+    prefix = f"datasets/{tenant_id}/{job_id}/"
+    files = {"meta/info.json": b'{"fps": 20}', "data/chunk-000/file-000.parquet": b"x" * 1000}
+    listing = []
+    for path, data in files.items():
+        runtime.store.put_bytes(prefix + path, data)
+        listing.append(
+            {"path": path, "size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+        )
+    done = {"repo_id": f"dream/{job_id}", "episodes": 2, "frames": 40, "fps": 20, "files": listing}
+    runtime.store.put_bytes(prefix + "_dream_complete.json", json.dumps(done).encode())
+
+    body = httpx.get(url, headers=tenant.headers).json()
+    assert (body["repo_id"], body["episodes"], body["frames"]) == (f"dream/{job_id}", 2, 40)
+    assert {f["path"] for f in body["files"]} == set(files)
+    for f in body["files"]:
+        assert httpx.get(f["url"]).content == files[f["path"]]
+
+    dream = Path(sys.executable).with_name("dream")
+    out_dir = tmp_path / "pulled"
+    env = os.environ | {"DREAM_API_URL": api.url, "DREAM_API_KEY": tenant.key}
+    proc = subprocess.run(
+        [str(dream), "dataset", "pull", job_id, "--to", str(out_dir)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "2 episodes, 40 frames" in proc.stdout
+    for path, data in files.items():
+        assert (out_dir / path).read_bytes() == data

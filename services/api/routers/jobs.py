@@ -11,7 +11,13 @@ from starlette.concurrency import run_in_threadpool
 
 from services.api.deps import RuntimeDep, TenantDep
 from services.api.metrics import JOBS_SUBMITTED, UPLOAD_BYTES
-from services.api.schemas import ArtifactListPublic, ArtifactPublic, JobListPublic
+from services.api.schemas import (
+    ArtifactListPublic,
+    ArtifactPublic,
+    DatasetFilePublic,
+    DatasetPublic,
+    JobListPublic,
+)
 from services.api.uploads import parse_job_upload
 from services.core.dag import JobState
 from services.core.manifest import parse_manifest
@@ -208,3 +214,38 @@ def list_artifacts(
         for key, stage_name, shard, size, sha in artifacts
     ]
     return ArtifactListPublic(items=items)
+
+
+@router.get("/{job_id}/dataset", response_model=DatasetPublic)
+def get_dataset(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> DatasetPublic:
+    """The published dataset of a succeeded job; 409 while the job has none yet."""
+    import json
+
+    from services.core.errors import ObjectNotFound
+    from services.dataset.assemble import COMPLETION_MANIFEST
+
+    with rt.session() as s:
+        job = _own_job(s, tenant.id, job_id)
+        job_status = job.status
+    prefix = f"datasets/{tenant.id}/{job_id}/"
+    try:
+        manifest = json.loads(rt.store.get_bytes(prefix + COMPLETION_MANIFEST))
+    except ObjectNotFound:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"job is {job_status} and has no published dataset yet",
+        ) from None
+    expiry = rt.settings.presign_expiry_s
+    return DatasetPublic(
+        job_id=job_id,
+        repo_id=manifest["repo_id"],
+        prefix=prefix,
+        episodes=manifest["episodes"],
+        frames=manifest["frames"],
+        fps=manifest["fps"],
+        files=[
+            DatasetFilePublic(**f, url=rt.store.presigned_url(prefix + f["path"], expiry))
+            for f in manifest["files"]
+        ],
+        expires_at=datetime.now(UTC) + timedelta(seconds=expiry),
+    )
