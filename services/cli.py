@@ -203,18 +203,22 @@ def submit(
     key: str | None = None,
     idempotency_key: str | None = None,
     watch: bool = False,
+    fixed_still: Annotated[Path | None, typer.Option(exists=True, dir_okay=False)] = None,
+    wrist_still: Annotated[Path | None, typer.Option(exists=True, dir_okay=False)] = None,
 ) -> None:
-    """Upload a video + manifest to the API; with --watch, follow the job to the end."""
+    """Upload a video + manifest (+ the deployment-camera stills: by default
+    fixed_camera.png / wrist_camera.png next to the video) to the API; with --watch, follow
+    the job to the end."""
     headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
+    stills = _stills_for(video, fixed_still, wrist_still)
     with _client(api, key) as client, video.open("rb") as fh:
-        resp = client.post(
-            "/v1/jobs",
-            headers=headers,
-            files={
-                "video": (video.name, fh, "application/octet-stream"),
-                "manifest": ("manifest.json", manifest.read_bytes(), "application/json"),
-            },
-        )
+        files = {
+            "video": (video.name, fh, "application/octet-stream"),
+            "manifest": ("manifest.json", manifest.read_bytes(), "application/json"),
+        }
+        for name, data in stills.items():
+            files[name] = (f"{name}.png", data, "image/png")
+        resp = client.post("/v1/jobs", headers=headers, files=files)
         if resp.status_code != 202:
             _fail_http(resp)
         job = resp.json()
@@ -252,8 +256,12 @@ def run(
     target_demos: Annotated[int | None, typer.Option(help="overrides generation")] = None,
     workdir: Path = Path("dream-run"),
     quiet: bool = False,
+    fixed_still: Annotated[Path | None, typer.Option(exists=True, dir_okay=False)] = None,
+    wrist_still: Annotated[Path | None, typer.Option(exists=True, dir_okay=False)] = None,
 ) -> None:
-    """Run the whole job in this process (SQLite + a local directory); prints the outputs."""
+    """Run the whole job in this process (SQLite + a local directory); prints the outputs.
+    Deployment-camera stills default to fixed_camera.png / wrist_camera.png next to the
+    video."""
     from services.core.errors import InvalidInput
     from services.core.manifest import parse_manifest
     from services.workers.executor import run_embedded
@@ -266,7 +274,13 @@ def run(
     data.setdefault("generation", {}).update({k: v for k, v in overrides.items() if v is not None})
     try:
         parsed = parse_manifest(data)
-        result = run_embedded(video, parsed, workdir=workdir, show_progress=not quiet)
+        result = run_embedded(
+            video,
+            parsed,
+            workdir=workdir,
+            show_progress=not quiet,
+            stills=_stills_for(video, fixed_still, wrist_still),
+        )
     except InvalidInput as exc:
         _echo_invalid(exc)
         raise typer.Exit(2) from None
@@ -275,6 +289,20 @@ def run(
     typer.echo(f"outputs: {result.store_dir}/jobs/{result.job_id}/")
     typer.echo(f"records: {result.workdir / 'dream.db'}")
     raise typer.Exit(0 if result.status == "succeeded" else 1)
+
+
+def _stills_for(video: Path, fixed: Path | None, wrist: Path | None) -> dict[str, bytes]:
+    """The deployment-camera stills to upload: given paths, else the files `dream capture
+    synth` writes next to the video when they exist."""
+    out = {}
+    for name, given, default in (
+        ("fixed_still", fixed, "fixed_camera.png"),
+        ("wrist_still", wrist, "wrist_camera.png"),
+    ):
+        path = given or (video.parent / default)
+        if path.is_file():
+            out[name] = path.read_bytes()
+    return out
 
 
 def _echo_invalid(exc) -> None:

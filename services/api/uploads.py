@@ -17,6 +17,18 @@ from services.reconstruction.frames import SNIFF_BYTES, describe_bytes, sniff_vi
 
 # Multipart framing and the manifest ride on top of the video; allow this much beyond the limit.
 FRAMING_ALLOWANCE = 1024 * 1024
+# Optional deployment-camera stills (fixed and wrist camera at the capture joints): PNG or JPEG.
+STILL_PARTS = ("fixed_still", "wrist_still")
+MAX_STILL_BYTES = 20 * 1024 * 1024
+_IMAGE_MAGIC = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpeg"}
+
+
+def sniff_image(head: bytes) -> str | None:
+    """ "png" or "jpeg" from the first bytes, else None."""
+    for magic, kind in _IMAGE_MAGIC.items():
+        if head.startswith(magic):
+            return kind
+    return None
 
 
 class UploadTooLarge(DreamError):
@@ -30,6 +42,7 @@ class ParsedUpload:
     filename: str
     size: int
     sha256: str
+    stills: dict[str, bytes] = field(default_factory=dict)
 
 
 @dataclass
@@ -54,6 +67,7 @@ class _State:
         self.sniffed = False
         self.manifest = bytearray()
         self.manifest_seen = False
+        self.stills: dict[str, bytearray] = {}
         self.error: Exception | None = None
 
     # --- parser callbacks (errors are stored, then raised after write() returns) -------------
@@ -81,6 +95,10 @@ class _State:
             self.filename = self.part.filename or "video"
         elif self.part.name == "manifest":
             self.manifest_seen = True
+        elif self.part.name in STILL_PARTS:
+            if self.part.name in self.stills:
+                self.error = InvalidInput(f"more than one {self.part.name!r} part")
+            self.stills[self.part.name] = bytearray()
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         if self.error is not None:
@@ -103,10 +121,24 @@ class _State:
             self.manifest += chunk
             if len(self.manifest) > self.max_manifest:
                 self.error = UploadTooLarge(f"manifest is larger than {self.max_manifest} bytes")
+        elif self.part.name in STILL_PARTS:
+            buf = self.stills[self.part.name]
+            buf += chunk
+            if len(buf) > MAX_STILL_BYTES:
+                self.error = UploadTooLarge(
+                    f"{self.part.name} is larger than {MAX_STILL_BYTES} bytes"
+                )
 
     def on_part_end(self) -> None:
         if self.part.name == "video" and not self.sniffed and self.error is None:
             self._sniff()
+        if self.part.name in STILL_PARTS and self.error is None:
+            head = bytes(self.stills[self.part.name][:16])
+            if sniff_image(head) is None:
+                self.error = InvalidInput(
+                    f"{self.part.name} is not a PNG or JPEG image: found {describe_bytes(head)}",
+                    errors=[{"path": f"body.{self.part.name}", "message": "not an image"}],
+                )
 
     def _sniff(self) -> None:
         self.sniffed = True
@@ -141,14 +173,17 @@ async def parse_job_upload(
     max_manifest_bytes: int,
     tmp_dir: Path | None = None,
 ) -> ParsedUpload:
-    """Reads a multipart/form-data body with parts `video` (file) and `manifest` (JSON).
-    Raises UploadTooLarge, NotAVideoError or InvalidInput; the caller deletes video_path."""
+    """Reads a multipart/form-data body with parts `video` (file) and `manifest` (JSON), and
+    optionally `fixed_still` / `wrist_still` (PNG or JPEG of the deployment cameras at the
+    capture joints). Raises UploadTooLarge, NotAVideoError or InvalidInput; the caller
+    deletes video_path."""
     if content_length is not None:
         try:
             declared = int(content_length)
         except ValueError:
             raise InvalidInput("Content-Length is not a number") from None
-        if declared > max_video_bytes + max_manifest_bytes + FRAMING_ALLOWANCE:
+        limit = max_video_bytes + max_manifest_bytes + FRAMING_ALLOWANCE
+        if declared > limit + len(STILL_PARTS) * MAX_STILL_BYTES:
             raise UploadTooLarge(
                 f"request body of {declared} bytes exceeds the upload limit "
                 f"of {max_video_bytes} bytes"
@@ -191,6 +226,7 @@ async def parse_job_upload(
             state.filename,
             state.video_size,
             state.video_hash.hexdigest(),
+            {name: bytes(data) for name, data in state.stills.items()},
         )
     except BaseException as exc:
         state.discard()

@@ -108,7 +108,12 @@ def run_job_to_completion(
 
 
 def run_embedded(
-    video: Path, manifest: WorkspaceManifest, *, workdir: Path, show_progress: bool = True
+    video: Path,
+    manifest: WorkspaceManifest,
+    *,
+    workdir: Path,
+    show_progress: bool = True,
+    stills: dict[str, bytes] | None = None,
 ) -> EmbeddedRun:
     rt = open_embedded(workdir)
     tenant_id = local_tenant_id(rt)
@@ -120,6 +125,7 @@ def run_embedded(
         manifest=manifest,
         video=UploadedVideo.from_path(video),
         enqueue=ready.extend,
+        stills=stills,
     )
     run_job_to_completion(rt, result.job_id, ready, show_progress=show_progress)
     from services.workers.job_report import job_public

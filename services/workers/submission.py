@@ -7,7 +7,7 @@ import hashlib
 import json
 import logging
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,9 +82,12 @@ def submit_job(
     idempotency_key: str | None = None,
     enqueue: Callable[[list[ShardRef]], None],
     dag: list[DagNode] | None = None,
+    stills: Mapping[str, bytes] | None = None,
 ) -> SubmitResult:
-    """Creates a job from a validated manifest and a local video file. Raises NotAVideoError,
-    IdempotencyConflict, StorageError or BrokerUnavailable; on any failure nothing is kept."""
+    """Creates a job from a validated manifest and a local video file (and optional
+    deployment-camera stills: "fixed_still" / "wrist_still" -> PNG or JPEG bytes, stored
+    next to the video as stills/<name>). Raises NotAVideoError, IdempotencyConflict,
+    StorageError or BrokerUnavailable; on any failure nothing is kept."""
     fingerprint = request_fingerprint(manifest, video.sha256)
     if idempotency_key:
         existing = _idempotent_job(rt, tenant_id, idempotency_key, fingerprint)
@@ -96,6 +99,12 @@ def submit_job(
     nodes = dag if dag is not None else plan_job_dag(manifest.generation)
     upload_key = f"uploads/{tenant_id}/{job_id}/{_safe_filename(video.filename)}"
     rt.store.put_file(upload_key, video.path)
+    try:
+        for name, data in (stills or {}).items():
+            rt.store.put_bytes(still_key(upload_key, name), data)
+    except BaseException:
+        _discard_upload(rt, upload_key)
+        raise
     try:
         with rt.session() as s:
             _, ready = orchestrator.create_job(
@@ -150,9 +159,15 @@ def _idempotent_job(rt, tenant_id: str, key: str, fingerprint: str) -> str | Non
         return record.job_id
 
 
+def still_key(upload_key: str, name: str) -> str:
+    """Where a job's deployment-camera still `name` ("fixed_still", "wrist_still") lives."""
+    return f"{upload_key.rsplit('/', 1)[0]}/stills/{name}"
+
+
 def _discard_upload(rt, key: str) -> None:
     try:
         rt.store.delete(key)
+        rt.store.delete_prefix(f"{key.rsplit('/', 1)[0]}/stills/")
     except Exception as exc:  # the orphan stays; logged so an operator can remove it
         log.error("could not delete orphaned upload %s: %s", key, exc)
 

@@ -317,3 +317,45 @@ def test_dataset_endpoint_and_pull(api, workers, make_tenant, runtime, small_vid
     assert "2 episodes, 40 frames" in proc.stdout
     for path, data in files.items():
         assert (out_dir / path).read_bytes() == data
+
+
+def test_deployment_stills_are_stored_beside_the_video(api, make_tenant, runtime, small_video):
+    import io
+
+    from PIL import Image
+
+    from services.workers.submission import still_key
+
+    tenant = make_tenant()
+    png = io.BytesIO()
+    Image.new("RGB", (8, 6), (10, 20, 30)).save(png, format="PNG")
+    manifest = json.dumps(make_manifest(until="ingest"))
+    with open(small_video, "rb") as fh:
+        resp = httpx.post(
+            f"{api.url}/v1/jobs",
+            headers=tenant.headers,
+            files={
+                "video": (small_video.name, fh, "video/mp4"),
+                "manifest": ("manifest.json", manifest, "application/json"),
+                "fixed_still": ("fixed.png", png.getvalue(), "image/png"),
+            },
+            timeout=60,
+        )
+    assert resp.status_code == 202, resp.text
+    with runtime.session() as s:
+        upload_key = s.get(Job, resp.json()["id"]).upload_key
+    assert runtime.store.get_bytes(still_key(upload_key, "fixed_still")) == png.getvalue()
+    assert not runtime.store.exists(still_key(upload_key, "wrist_still"))
+
+    with open(small_video, "rb") as fh:
+        bad = httpx.post(
+            f"{api.url}/v1/jobs",
+            headers=tenant.headers,
+            files={
+                "video": (small_video.name, fh, "video/mp4"),
+                "manifest": ("manifest.json", manifest, "application/json"),
+                "wrist_still": ("wrist.png", b"GIF89a not a png", "image/png"),
+            },
+            timeout=60,
+        )
+    assert bad.status_code == 422 and "wrist_still is not a PNG or JPEG" in bad.text

@@ -49,6 +49,18 @@ _MULTIPART_BODY = {
                             "type": "string",
                             "description": "workspace manifest JSON (/v1/schemas/manifest)",
                         },
+                        "fixed_still": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "optional PNG/JPEG from the fixed camera at the "
+                            "capture joints (anchors the reconstruction to the robot)",
+                        },
+                        "wrist_still": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "optional PNG/JPEG from the wrist camera at the "
+                            "capture joints",
+                        },
                     },
                 }
             }
@@ -110,6 +122,7 @@ async def create_job(
             video=UploadedVideo(upload.video_path, upload.filename, upload.size, upload.sha256),
             idempotency_key=idempotency_key,
             enqueue=_enqueue_strict,
+            stills=upload.stills,
         )
     finally:
         upload.video_path.unlink(missing_ok=True)
