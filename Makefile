@@ -53,7 +53,10 @@ unit: venv
 DEMO_EXAMPLE ?= examples/block_into_bowl
 DEMO_FRAMES ?= 120
 DEMO_SOURCE_DEMOS ?= 10
-DEMO_TARGET_DEMOS ?= 50
+DEMO_TARGET_DEMOS ?= 10
+DEMO_WIDTH ?= 320
+DEMO_HEIGHT ?= 240
+DEMO_SPLAT_PRESET ?= demo
 
 demo: setup
 	@test -f $(DEMO_DIR)/capture/capture.mp4 || $(VENV)/bin/dream capture synth \
@@ -62,7 +65,8 @@ demo: setup
 	@rm -rf $(DEMO_DIR)/run
 	@$(VENV)/bin/dream run $(DEMO_DIR)/capture/capture.mp4 \
 		--manifest $(DEMO_DIR)/capture/manifest.json --workdir $(DEMO_DIR)/run \
-		--source-demos $(DEMO_SOURCE_DEMOS) --target-demos $(DEMO_TARGET_DEMOS)
+		--source-demos $(DEMO_SOURCE_DEMOS) --target-demos $(DEMO_TARGET_DEMOS) \
+		--width $(DEMO_WIDTH) --height $(DEMO_HEIGHT) --splat-preset $(DEMO_SPLAT_PRESET)
 
 bench: setup
 	@$(PY) bench/sim.py --out build/bench/sim.json

@@ -254,6 +254,9 @@ def run(
     until: Annotated[str | None, typer.Option(help="stop after this stage")] = None,
     source_demos: Annotated[int | None, typer.Option(help="overrides generation")] = None,
     target_demos: Annotated[int | None, typer.Option(help="overrides generation")] = None,
+    width: Annotated[int | None, typer.Option(help="rendered image width (generation)")] = None,
+    height: Annotated[int | None, typer.Option(help="rendered image height")] = None,
+    splat_preset: Annotated[str | None, typer.Option(help="demo | default | quality")] = None,
     workdir: Path = Path("dream-run"),
     quiet: bool = False,
     fixed_still: Annotated[Path | None, typer.Option(exists=True, dir_okay=False)] = None,
@@ -270,7 +273,14 @@ def run(
     data = json.loads(manifest.read_text())
     if instruction:
         data["instruction"] = instruction
-    overrides = {"until": until, "source_demos": source_demos, "target_demos": target_demos}
+    overrides = {
+        "until": until,
+        "source_demos": source_demos,
+        "target_demos": target_demos,
+        "width": width,
+        "height": height,
+        "splat_preset": splat_preset,
+    }
     data.setdefault("generation", {}).update({k: v for k, v in overrides.items() if v is not None})
     try:
         parsed = parse_manifest(data)

@@ -168,6 +168,10 @@ class Generation(_Model):
         default=100,
         description="augmentation trials per augment shard (trial i always gets the same seed)",
     )
+    splat_preset: Literal["demo", "default", "quality"] = Field(
+        default="default",
+        description="Gaussian-splat training budget (demo: minutes on a laptop CPU)",
+    )
     ingest: FrameSamplingParams = FrameSamplingParams()
     until: StageName | None = Field(
         default=None, description="stop after this stage (the job then holds only its ancestors)"

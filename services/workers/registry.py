@@ -25,6 +25,7 @@ BUILTIN_STAGE_MODULES = (
     "services.workers.stages.tamp",
     "services.workers.stages.augment",
     "services.workers.stages.render",
+    "services.workers.stages.reconstruction",
 )
 
 

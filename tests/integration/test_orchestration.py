@@ -112,21 +112,27 @@ def test_retry_reruns_failed_shards_only(api, runtime, workers, make_tenant, sma
 def test_job_needing_an_unbuilt_stage_fails_with_that_reason(
     runtime, workers, make_tenant, small_video
 ):
+    """Every pipeline stage is registered now, so the DAG names one that is not."""
     tenant = make_tenant()
-    workers.start("ingest,taskspec", "honest")
-    from services.core.dag import plan_job_dag
-    from services.core.manifest import Generation
+    workers.start("ingest,taskspec,render", "honest")
+    from services.core.dag import DagNode, Queue
     from tests.integration.helpers import submit_dag as submit
 
-    job_id = submit(runtime, tenant.tenant_id, small_video, plan_job_dag(Generation()))
-    job = wait_for(lambda: job_finished(runtime, job_id), timeout=90, what="full-pipeline job")
+    dag = [
+        DagNode("ingest", Queue.INGEST, (), 1),
+        DagNode("taskspec", Queue.TASKSPEC, ("ingest",), 1),
+        DagNode("not_built_yet", Queue.RENDER, ("ingest",), 1),
+        DagNode("after_it", Queue.RENDER, ("not_built_yet", "taskspec"), 1),
+    ]
+    job_id = submit(runtime, tenant.tenant_id, small_video, dag)
+    job = wait_for(lambda: job_finished(runtime, job_id), timeout=90, what="job")
     assert job.status == "failed"
-    assert job.error.startswith("stage reconstruct is not available")
+    assert job.error.startswith("stage not_built_yet is not available")
     _, rows = job_state(runtime, job_id)
     states = {r.stage: r.state for r in rows}
-    assert states["ingest"] == "succeeded" and states["reconstruct"] == "failed"
+    assert states["ingest"] == "succeeded" and states["not_built_yet"] == "failed"
     assert states["taskspec"] == "succeeded"  # ran beside the unavailable stage
-    assert states["render"] == "cancelled"
+    assert states["after_it"] == "cancelled"
 
 
 def test_broker_failure_leaves_no_job_and_no_upload(runtime, make_tenant, small_video):
