@@ -56,7 +56,7 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
     )
     from services.planner.robots import get_robot
     from services.planner.tamp.demos import SourceDemo
-    from services.renderer.compose import FrameComposer, fallback_scene_splats
+    from services.renderer.compose import FrameComposer
 
     torch.set_num_threads(1)
     scene, _spec = _load_scene_and_spec(ctx)
@@ -68,8 +68,7 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
         )
     gen = ctx.manifest.generation
     robot = get_robot(scene.robot.name)
-    # Reconstructed splats replace these once `decompose` publishes them (see README).
-    splats = fallback_scene_splats(scene, robot)
+    splats, source = _scene_splats(ctx, scene, robot)
     composer = FrameComposer(
         splats,
         robot,
@@ -130,8 +129,24 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
             "episodes": n_eps,
             "frames": n_frames,
             "first_episode": ctx.shard * EPISODES_PER_RENDER_SHARD,
+            "splats": source,
         },
     )
+
+
+def _scene_splats(ctx: ShardContext, scene, robot):
+    """The decomposed reconstruction (jobs/{job}/decompose/0/) when the job has one, else
+    splats from meshes (a DAG without reconstruction, e.g. in tests)."""
+    from services.renderer.compose import fallback_scene_splats
+
+    prefix = f"jobs/{ctx.job_id}/decompose/0/"
+    if ctx.store.list(prefix):
+        from services.reconstruction.decompose import load_decomposition
+
+        dest = ctx.workdir / "assets"
+        _download_prefix(ctx, prefix, dest)
+        return load_decomposition(dest), "reconstruction"
+    return fallback_scene_splats(scene, robot), "mesh fallback"
 
 
 @register_stage("assemble", "merge render shards into one LeRobot dataset with its card")
