@@ -298,6 +298,20 @@ def run(
     _print_job(result.report)
     typer.echo(f"outputs: {result.store_dir}/jobs/{result.job_id}/")
     typer.echo(f"records: {result.workdir / 'dream.db'}")
+    if result.status == "succeeded" and result.dataset_dir is not None:
+        from services.dataset.contact_sheet import write_contact_sheet
+
+        episodes, frames, sheet = write_contact_sheet(
+            result.dataset_dir,
+            f"dream/{result.job_id}",
+            result.workdir / "contact_sheet.png",
+        )
+        typer.echo(f"dataset: {result.dataset_dir} ({episodes} episodes, {frames} frames)")
+        typer.echo(f"contact sheet: {sheet}")
+        typer.echo(
+            f"train: lerobot-train --dataset.repo_id=dream/{result.job_id} "
+            f"--dataset.root={result.dataset_dir} --policy.type=act"
+        )
     raise typer.Exit(0 if result.status == "succeeded" else 1)
 
 

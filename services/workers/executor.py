@@ -60,6 +60,7 @@ class EmbeddedRun:
     workdir: Path
     store_dir: Path
     report: dict  # what GET /v1/jobs/{id} would return
+    dataset_dir: Path | None = None  # the published LeRobot dataset, when the job made one
 
 
 def run_job_to_completion(
@@ -133,11 +134,14 @@ def run_embedded(
     with rt.session() as s:
         job = s.get(Job, result.job_id)
         report = job_public(job, repo.list_costs(s, job_id=job.id)).model_dump(mode="json")
+    store_dir = rt.settings.store_dir.resolve()
+    dataset_dir = store_dir / "datasets" / tenant_id / job.id
     return EmbeddedRun(
         job.id,
         job.status,
         job.error,
         Path(workdir).resolve(),
-        rt.settings.store_dir.resolve(),
+        store_dir,
         report,
+        dataset_dir if (dataset_dir / "_dream_complete.json").is_file() else None,
     )

@@ -124,3 +124,21 @@ def test_lerobot_train_runs_offline_on_a_written_dataset(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     log = proc.stdout + proc.stderr
     assert "2/2" in log and "End of training" in log, log[-2000:]
+
+
+def test_contact_sheet_shows_first_middle_last_of_both_cameras(tmp_path):
+    from PIL import Image
+
+    from services.dataset.contact_sheet import write_contact_sheet
+
+    write(tmp_path / "ds", [1, 2])
+    episodes, frames, path = write_contact_sheet(
+        tmp_path / "ds", "dream/test", tmp_path / "sheet.png", episode=1
+    )
+    assert (episodes, frames) == (2, 12)
+    sheet = np.asarray(Image.open(path))
+    assert sheet.shape == (2 * H, 3 * W, 3)
+    # Episode 1 (tag 2): frame i is filled with (80 + 5 i) % 255; first, middle (2), last (5).
+    for col, i in enumerate((0, 2, 5)):
+        tile = sheet[:H, col * W : (col + 1) * W].astype(int)
+        assert abs(int(np.median(tile)) - (80 + 5 * i)) <= 6
