@@ -132,18 +132,21 @@ def symmetric_frame(
 
 
 def object_symmetry(scene: SceneDescription, name: str, kind: str) -> float | None:
-    """Heading symmetry used when carrying a segment relative to object `name`: None for a
-    place target (where it is matters, not its heading), pi/2 for a square footprint,
-    pi for other boxes, None (position only) for round things."""
+    """Heading symmetry used when carrying a segment relative to object `name`: None
+    (position only) for a place target (where it is matters, not its heading) and for round
+    things with a square footprint (a peach); pi/2 for other square footprints, pi for
+    elongated boxes; 2 pi (no folding: the heading is carried in full) for elongated
+    irregular things (a banana is not symmetric under a half turn)."""
     from services.planner.taskspec.vocabulary import is_rounded
 
-    obj = scene.object(name)
     if kind == "place":
         return None
-    if is_rounded(obj):
-        return None
+    obj = scene.object(name)
     sx, sy = obj.size_m[0], obj.size_m[1]
-    return math.pi / 2 if abs(sx - sy) < 0.005 else math.pi
+    square = abs(sx - sy) < 0.005
+    if square:
+        return None if is_rounded(obj) else math.pi / 2
+    return math.pi if obj.category == "block" else 2 * math.pi
 
 
 @dataclass(frozen=True)
@@ -311,18 +314,21 @@ class Augmenter:
             )
             carry = new_frame @ np.linalg.inv(source_frame)
             seg_q: list[Array] = []
-            seed_q = q_cur
             for k in range(sub.start, sub.stop):
                 ee = demo.ee_pose[k]
                 target = carry @ pose_matrix(ee[:3], ee[3:])
                 pos, wxyz = matrix_pose(target)
+                # The segment's first pose is seeded from the source's own joints there (the
+                # carried pose is near it); later poses from the previous solution.
+                seed_q = seg_q[-1] if seg_q else demo.arm_q[k]
                 ik = world.inverse_kinematics(pos, wxyz, seed=seed_q, refinements=2)
+                if not ik.success and not seg_q:
+                    ik = world.inverse_kinematics(pos, wxyz, seed=q_cur, refinements=4)
                 if not ik.success:
                     return Rejection("ik", f"{sub.kind} {sub.obj}: no IK at frame {k - sub.start}")
                 if seg_q and np.any(np.abs(ik.joint_positions - seg_q[-1]) > step_limit):
                     return Rejection("ik_discontinuity", f"{sub.kind} {sub.obj}: joint jump")
                 seg_q.append(ik.joint_positions)
-                seed_q = ik.joint_positions
             bridge = self._bridge(q_cur, seg_q[0], held, int(rng.integers(2**31)))
             if isinstance(bridge, str):
                 return Rejection("bridge", f"to {sub.kind} {sub.obj}: {bridge}")

@@ -13,6 +13,9 @@ import numpy as np
 from services.core.scene import SceneDescription
 from services.planner.taskspec.recording import SimFrame
 
+# The hand counts as moving sideways above this TCP displacement per frame (meters).
+HAND_MOVING_M = 0.002
+
 
 @dataclass(frozen=True)
 class PlausibilityParams:
@@ -71,15 +74,19 @@ def dragged_along_support(
     frames: Sequence[SimFrame], scene: SceneDescription, params: PlausibilityParams
 ) -> str | None:
     """A held object does not slide over the support: while pinched with its bottom within
-    drag_height_m of the support's top, its horizontal travel stays under drag_m."""
+    drag_height_m of the support's top and the hand moving sideways (more than
+    HAND_MOVING_M per frame), its horizontal travel stays under drag_m. A round object
+    rolling a little as the fingers close (hand still) is not dragging."""
     top = scene.support.top_z
+    tcp = np.array([f.tcp[0] for f in frames], dtype=np.float64)
+    hand_moving = np.linalg.norm(np.diff(tcp[:, :2], axis=0), axis=1) > HAND_MOVING_M
     for obj in scene.objects:
         pos = _positions(frames, obj.name)
         low = pos[:, 2] - obj.size_m[2] / 2 < top + params.drag_height_m
         held = np.array([obj.name in f.finger_contacts for f in frames])
         travel = 0.0
         for i in range(1, len(frames)):
-            if held[i] and held[i - 1] and low[i] and low[i - 1]:
+            if held[i] and held[i - 1] and low[i] and low[i - 1] and hand_moving[i - 1]:
                 travel += float(np.linalg.norm(pos[i, :2] - pos[i - 1, :2]))
         if travel > params.drag_m:
             return f"drag: {obj.name} slid {travel * 100:.1f} cm along the support while held"

@@ -138,7 +138,7 @@ def frames(block_xyz, bowl_xyz, *, pinched=None, arm=None, dt=0.05) -> list[SimF
                     "blue_block": (tuple(bp), (1.0, 0.0, 0.0, 0.0)),
                     "red_bowl": (tuple(wp), (1.0, 0.0, 0.0, 0.0)),
                 },
-                tcp=((0.0, 0.0, 0.3), (0.0, 1.0, 0.0, 0.0)),
+                tcp=((bp[0], bp[1], bp[2] + 0.02), (0.0, 1.0, 0.0, 0.0)),
                 gripper_opening=0.0 if held else 1.0,
                 finger_contacts=held,
                 joint_positions=(),
@@ -182,6 +182,10 @@ def test_dragging_along_the_support_is_rejected():
     why = dragged_along_support(frames(dragged, STILL_BOWL, pinched=[True] * N), scene, P)
     assert why is not None and why.startswith("drag: blue_block")
     assert dragged_along_support(frames(LIFT, STILL_BOWL, pinched=PINCHED), scene, P) is None
+    # Rolling a little under a still hand while the fingers close is not dragging.
+    rolled = frames(dragged, STILL_BOWL, pinched=[True] * N)
+    still = [f.__class__(**{**f.__dict__, "tcp": rolled[0].tcp}) for f in rolled]
+    assert dragged_along_support(still, scene, P) is None
 
 
 def test_joint_overspeed_is_rejected():
