@@ -45,6 +45,7 @@ class AugmentParams:
     make, as a fraction of (velocity limit / fps)."""
 
     yaw_weight_m: float = 0.05
+    source_tries: int = 3
     max_joint_step: float = 1.0
     bridge_velocity_fraction: float = 0.6
     bridge_holding_fraction: float = 0.35
@@ -277,20 +278,51 @@ class Augmenter:
 
     # --- internals ------------------------------------------------------------------------
 
-    def _nearest_source(self, s: int, poses) -> tuple[SourceDemo, Subtask]:
+    def _sources_by_distance(self, s: int, poses) -> list[int]:
+        """Source indices ordered by how near their subtask-s reference object sat to where
+        it is now (planar distance + yaw_weight_m per radian of heading for grasps)."""
         ref = self.template[s].ref
         i_ref = self.world.object_names.index(ref)
         pos, wxyz = poses[ref]
-        best, best_d = 0, math.inf
+        dist = []
         for k, demo in enumerate(self.sources):
             sub = self.subtasks[k][s]
             src = demo.object_poses[sub.start, i_ref]
             d = float(np.linalg.norm(src[:2] - pos[:2]))
             if self.template[s].kind == "grasp":
                 d += self.params.yaw_weight_m * abs(_wrap(_yaw(src[3:]) - _yaw(wxyz)))
-            if d < best_d:
-                best, best_d = k, d
-        return self.sources[best], self.subtasks[best][s]
+            dist.append(d)
+        return sorted(range(len(dist)), key=lambda k: (dist[k], k))
+
+    def _carry_segment(self, demo: SourceDemo, sub: Subtask, poses, q_cur, step_limit):
+        """(carry transform, joint targets per frame) for one source subtask, or a
+        Rejection when IK fails or jumps."""
+        world = self.world
+        i_ref = world.object_names.index(sub.ref)
+        src_ref = demo.object_poses[sub.start, i_ref]
+        source_frame = pose_matrix(src_ref[:3], src_ref[3:])
+        new_frame = symmetric_frame(
+            (src_ref[:3], src_ref[3:]),
+            poses[sub.ref],
+            object_symmetry(self.scene, sub.ref, sub.kind),
+        )
+        carry = new_frame @ np.linalg.inv(source_frame)
+        seg_q: list[Array] = []
+        for k in range(sub.start, sub.stop):
+            ee = demo.ee_pose[k]
+            pos, wxyz = matrix_pose(carry @ pose_matrix(ee[:3], ee[3:]))
+            # The segment's first pose is seeded from the source's own joints there (the
+            # carried pose is near it); later poses from the previous solution.
+            seed_q = seg_q[-1] if seg_q else demo.arm_q[k]
+            ik = world.inverse_kinematics(pos, wxyz, seed=seed_q, refinements=2)
+            if not ik.success and not seg_q:
+                ik = world.inverse_kinematics(pos, wxyz, seed=q_cur, refinements=4)
+            if not ik.success:
+                return Rejection("ik", f"{sub.kind} {sub.obj}: no IK at frame {k - sub.start}")
+            if seg_q and np.any(np.abs(ik.joint_positions - seg_q[-1]) > step_limit):
+                return Rejection("ik_discontinuity", f"{sub.kind} {sub.obj}: joint jump")
+            seg_q.append(ik.joint_positions)
+        return carry, seg_q
 
     def _build_plan(self, poses, rng):
         """Per-frame (q targets (T, n), gripper (T,), operator (T,), step (T,)) for the
@@ -303,32 +335,16 @@ class Augmenter:
         held: tuple[str, Array] | None = None  # (object, TCP-from-object)
         step_limit = prm.max_joint_step * self.v_max / self.fps
         for s in range(len(self.template)):
-            demo, sub = self._nearest_source(s, poses)
-            i_ref = names.index(sub.ref)
-            src_ref = demo.object_poses[sub.start, i_ref]
-            source_frame = pose_matrix(src_ref[:3], src_ref[3:])
-            new_frame = symmetric_frame(
-                (src_ref[:3], src_ref[3:]),
-                poses[sub.ref],
-                object_symmetry(self.scene, sub.ref, sub.kind),
-            )
-            carry = new_frame @ np.linalg.inv(source_frame)
-            seg_q: list[Array] = []
-            for k in range(sub.start, sub.stop):
-                ee = demo.ee_pose[k]
-                target = carry @ pose_matrix(ee[:3], ee[3:])
-                pos, wxyz = matrix_pose(target)
-                # The segment's first pose is seeded from the source's own joints there (the
-                # carried pose is near it); later poses from the previous solution.
-                seed_q = seg_q[-1] if seg_q else demo.arm_q[k]
-                ik = world.inverse_kinematics(pos, wxyz, seed=seed_q, refinements=2)
-                if not ik.success and not seg_q:
-                    ik = world.inverse_kinematics(pos, wxyz, seed=q_cur, refinements=4)
-                if not ik.success:
-                    return Rejection("ik", f"{sub.kind} {sub.obj}: no IK at frame {k - sub.start}")
-                if seg_q and np.any(np.abs(ik.joint_positions - seg_q[-1]) > step_limit):
-                    return Rejection("ik_discontinuity", f"{sub.kind} {sub.obj}: joint jump")
-                seg_q.append(ik.joint_positions)
+            # The nearest source first; the next ones when its carried segment has no IK.
+            found = None
+            for k in self._sources_by_distance(s, poses)[: prm.source_tries]:
+                demo, sub = self.sources[k], self.subtasks[k][s]
+                found = self._carry_segment(demo, sub, poses, q_cur, step_limit)
+                if not isinstance(found, Rejection):
+                    break
+            if isinstance(found, Rejection):
+                return found
+            carry, seg_q = found
             bridge = self._bridge(q_cur, seg_q[0], held, int(rng.integers(2**31)))
             if isinstance(bridge, str):
                 return Rejection("bridge", f"to {sub.kind} {sub.obj}: {bridge}")
