@@ -94,9 +94,10 @@ def run_align(ctx: ShardContext) -> ShardOutcome:
     import torch
 
     from services.core.geometry import Sim3
+    from services.reconstruction.decompose import bake_alignment
     from services.reconstruction.robot_align import align_scene_to_robot, write_aligned_model
     from services.reconstruction.sfm import SfmResult
-    from services.renderer import read_ply, transform_gaussians, write_ply
+    from services.renderer import read_ply, write_ply
     from services.workers.submission import still_key
 
     torch.set_num_threads(1)
@@ -120,13 +121,8 @@ def run_align(ctx: ShardContext) -> ShardOutcome:
         raise StageError(f"alignment failed: {result.reason}")
     sim3: Sim3 = result.robot_base_from_sfm
     write_aligned_model(sfm.model_path, sim3, out / "model_robot")
-    import numpy as np
-
-    rigid = np.eye(4)
-    rigid[:3, :3] = sim3.rotation
-    rigid[:3, 3] = sim3.translation
     splat = read_ply(work / "rec" / "splat" / "splat.ply")
-    write_ply(transform_gaussians(splat, rigid, scale=sim3.scale), out / "splat_robot.ply")
+    write_ply(bake_alignment(splat, sim3), out / "splat_robot.ply")
     ctx.store.delete_prefix(ctx.key() + "/")
     artifacts = ctx.upload_dir(out)
     return ShardOutcome(artifacts=artifacts, metrics=result.to_dict())
@@ -148,4 +144,50 @@ def _sfm_result_from(cls, data: dict, sfm_dir: Path, frames: Path):
         model_path=(sfm_dir / "sparse" / model) if model else (models[0] if models else None),
         image_dir=frames,
         image_names=tuple(data.get("image_names", ())),
+    )
+
+
+# A decomposed background may keep at most this share of Gaussians near the posed robot.
+MAX_NEAR_ROBOT_FRACTION = 0.01
+
+
+@register_stage("decompose", "robot-free background, per-link robot splats, object splats")
+def run_decompose(ctx: ShardContext) -> ShardOutcome:
+    import torch
+
+    from services.core.scene import SceneDescription
+    from services.planner.robots import get_robot
+    from services.reconstruction.decompose import decompose_scene, save_decomposition
+    from services.renderer import read_ply
+
+    torch.set_num_threads(1)
+    work = ctx.workdir
+    ply = work / "splat_robot.ply"
+    ctx.store.get_file(ctx.input_prefix("align") + "splat_robot.ply", ply)
+    scene = SceneDescription.model_validate_json(
+        ctx.store.get_bytes(ctx.input_prefix("taskspec") + "scene.json")
+    )
+    robot = get_robot(scene.robot.name)
+    result = decompose_scene(
+        read_ply(ply), robot, ctx.manifest.robot.capture_joint_positions, scene
+    )
+    stats = result.stats
+    near = stats.background_near_robot_fraction
+    if near > MAX_NEAR_ROBOT_FRACTION:
+        raise StageError(
+            f"decomposition quality gate failed: {near:.1%} of the background lies within 1 cm "
+            f"of the robot (limit {MAX_NEAR_ROBOT_FRACTION:.0%}): the alignment is off"
+        )
+    out = work / "out"
+    save_decomposition(result, out)
+    ctx.store.delete_prefix(ctx.key() + "/")
+    artifacts = ctx.upload_dir(out)
+    return ShardOutcome(
+        artifacts=artifacts,
+        metrics={
+            "background": stats.background,
+            "near_robot_fraction": near,
+            "link_sources": dict(result.link_sources),
+            "stats": stats.to_dict(),
+        },
     )
