@@ -105,6 +105,15 @@ MAX_TRIALS_PER_TARGET = 4
 ELASTIC_STAGES = frozenset({"augment"})
 
 
+def augment_trials_per_shard(generation: Generation) -> int:
+    """Trials per augment shard of a job: generation.augment_trials_per_shard, but no more
+    than 1.25 x target_demos (a 10-demo job does not run 100 trials before it can stop). A
+    function of the job alone, so trial ranges never depend on the shard count."""
+    return max(
+        1, min(generation.augment_trials_per_shard, math.ceil(1.25 * generation.target_demos))
+    )
+
+
 def augment_extension(
     *,
     target: int,

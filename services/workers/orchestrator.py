@@ -20,12 +20,13 @@ from services.core.dag import (
     ELASTIC_STAGES,
     TERMINAL_JOB_STATES,
     TERMINAL_STAGE_STATES,
-    TRIALS_PER_AUGMENT_SHARD,
     DagNode,
     JobState,
     StageState,
     augment_extension,
+    augment_trials_per_shard,
 )
+from services.core.manifest import Generation
 from services.store import repo
 from services.store.db import is_postgres
 from services.store.models import Job, StageRun, utcnow
@@ -255,8 +256,7 @@ def _extend_elastic(
         shards=node.shards,
         accepted=accepted,
         trials=trials,
-        trials_per_shard=int(generation.get("augment_trials_per_shard", 0))
-        or TRIALS_PER_AUGMENT_SHARD,
+        trials_per_shard=augment_trials_per_shard(Generation.model_validate(generation)),
     )
     if isinstance(verdict, str) or verdict == 0:
         return verdict if isinstance(verdict, str) else []

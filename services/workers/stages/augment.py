@@ -33,7 +33,9 @@ def run_augment(ctx: ShardContext) -> ShardOutcome:
     sources = load_demos(source_dir)
     if not sources:
         raise StageError("augment: the tamp stage left no source demonstrations")
-    per_shard = ctx.manifest.generation.augment_trials_per_shard
+    from services.core.dag import augment_trials_per_shard
+
+    per_shard = augment_trials_per_shard(ctx.manifest.generation)
     first = ctx.shard * per_shard
 
     def progress(accepted: int, trials: int) -> None:

@@ -566,14 +566,17 @@ def test_augment_gets_more_shards_until_the_target_is_accepted(rt, submit):
 
 def test_augment_fails_the_job_when_the_trial_budget_is_spent(rt, submit):
     dag = [node("augment"), node("b", after=("augment",))]
+    # 50 demos: 63 trials per shard (1.25 x target), a budget of 4 x 50 = 200 trials.
     job_id, ready = submit(rt, dag, target_demos=50)
-    added = finish_with(rt, ready[0].stage_run_id, {"trials": 100, "accepted": 5})
-    assert len(added) == 1  # the budget (4 x 50 = 200 trials) leaves room for one more
-    assert finish_with(rt, added[0].stage_run_id, {"trials": 100, "accepted": 5}) == []
+    added = finish_with(rt, ready[0].stage_run_id, {"trials": 63, "accepted": 3})
+    assert len(added) == 3  # room for 137 more trials: three shards of 63
+    for ref in added[:-1]:
+        assert finish_with(rt, ref.stage_run_id, {"trials": 63, "accepted": 3}) == []
+    assert finish_with(rt, added[-1].stage_run_id, {"trials": 63, "accepted": 3}) == []
     job, rows = snapshot(rt, job_id)
     assert job.status == "failed"
     assert job.error == (
-        "augmentation accepted 10 of 200 trials (5.0%), fewer than the 50 demos asked for; "
+        "augmentation accepted 12 of 252 trials (4.8%), fewer than the 50 demos asked for; "
         "the trial budget (200) is spent"
     )
     assert rows[("b", 0)].state == "cancelled"
