@@ -23,6 +23,10 @@ from services.planner.tamp.timing import Trajectory, time_parameterize
 Array = npt.NDArray[np.float64]
 
 
+# Fractions of the nominal approach / lift / hover / retreat offsets tried in turn.
+AUX_OFFSET_FRACTIONS = (1.0, 0.7, 0.5)
+
+
 @dataclass(frozen=True)
 class MotionParams:
     """Offsets (meters) of the auxiliary poses, speed as fractions of the robot's joint
@@ -151,15 +155,22 @@ def refine_candidate(
         T_place = pose_matrix(*choice.placement) @ choice.obj_from_tcp
         grasp_T = np.linalg.inv(choice.obj_from_tcp)  # TCP-from-object
         q_pick, q_place = choice.q_pick, choice.q_place
+        # name: (base pose, offset along the approach axis, world-z offset, IK seed)
         aux = {
-            "pre-grasp": (_offset(T_grasp, along_approach=-params.approach_m), q_pick),
-            "lift": (_offset(T_grasp, world_dz=params.lift_m), q_pick),
-            "above placement": (_offset(T_place, world_dz=params.hover_m), q_place),
-            "retreat": (_offset(T_place, world_dz=params.retreat_m), q_place),
+            "pre-grasp": (T_grasp, -params.approach_m, 0.0, q_pick),
+            "lift": (T_grasp, 0.0, params.lift_m, q_pick),
+            "above placement": (T_place, 0.0, params.hover_m, q_place),
+            "retreat": (T_place, 0.0, params.retreat_m, q_place),
         }
         q: dict[str, Array] = {}
-        for name, (T, seed) in aux.items():
-            out = ik(T, seed, f"{name} of {obj}")
+        for name, (base, along, dz, seed) in aux.items():
+            # Near the edge of the workspace the full offset can be out of reach: shorter
+            # approach / lift distances still give a clean motion.
+            for f in AUX_OFFSET_FRACTIONS:
+                pose = _offset(base, world_dz=f * dz, along_approach=f * along)
+                out = ik(pose, seed, f"{name} of {obj}")
+                if not isinstance(out, str):
+                    break
             if isinstance(out, str):
                 return fail("ik", out)
             q[name] = out
