@@ -30,7 +30,7 @@ from services.planner.tamp.grasps import (
 )
 from services.planner.tamp.placements import sample_placements
 from services.planner.tamp.spheres import Boxes, LinkSpheres, sphere_box_penetration
-from services.planner.taskspec.vocabulary import BodyState, body
+from services.planner.taskspec.vocabulary import BodyState, body, is_rounded
 
 Array = npt.NDArray[np.float64]
 Pose = tuple[Array, Array]  # position (3,) m, orientation (4,) wxyz
@@ -63,6 +63,7 @@ class ParticleParams:
     grasp_weight: float = 5.0
     release_clearance_m: float = 0.008
     placement_margin_m: float = 0.01
+    rounded_margin_m: float = 0.02
     min_tcp_height_m: float = 0.012
     home_fraction: float = 0.5
     init_noise_rad: float = 0.35
@@ -412,7 +413,10 @@ class ParticleOptimiser:
                 n=P,
                 rng=rng,
                 kind=m.kind,
-                margin_m=prm.placement_margin_m + (WALL_M if m.kind == "in" else 0.0),
+                # Round things roll: keep them well inside the target's footprint.
+                margin_m=prm.placement_margin_m
+                + (WALL_M if m.kind == "in" else 0.0)
+                + (prm.rounded_margin_m if is_rounded(obj) else 0.0),
                 clearance_m=prm.release_clearance_m,
             )
             if len(placements) == 0:
