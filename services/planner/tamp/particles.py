@@ -321,6 +321,11 @@ def scene_boxes(
     return Boxes(tuple(names), np.asarray(mats), np.asarray(halves))
 
 
+def _rolls(obj: SceneObject) -> bool:
+    """Round with a square footprint (a peach, a ball): it rolls; a banana does not."""
+    return is_rounded(obj) and abs(obj.size_m[0] - obj.size_m[1]) < 0.01
+
+
 def body_at(obj: SceneObject, pose: Pose) -> BodyState:
     return body(pose[0], obj.size_m, pose[1])
 
@@ -416,7 +421,7 @@ class ParticleOptimiser:
                 # Round things roll: keep them well inside the target's footprint.
                 margin_m=prm.placement_margin_m
                 + (WALL_M if m.kind == "in" else 0.0)
-                + (prm.rounded_margin_m if is_rounded(obj) else 0.0),
+                + (prm.rounded_margin_m if _rolls(obj) else 0.0),
                 clearance_m=prm.release_clearance_m,
             )
             if len(placements) == 0:
