@@ -32,13 +32,12 @@ pytest.importorskip("open3d")
 from services.core.geometry import (
     Sim3,
     Sim3Error,
-    invert_rigid,
     sim3_error,
-    sim3_from_camera_pairs,
 )
 from services.core.manifest import FrameSamplingParams, Intrinsics, parse_manifest
 from services.planner.sim.capture import synthesize_capture
 from services.reconstruction.frames import sample_frames
+from services.reconstruction.pipeline import truth_from_camera_poses
 from services.reconstruction.robot_align import (
     AlignmentResult,
     align_scene_to_robot,
@@ -70,20 +69,6 @@ class Case:
     alignment: AlignmentResult
     ground_truth: dict
     source_index: dict
-
-
-def truth_from_camera_poses(sfm: SfmResult, ground_truth: dict, source_index: dict) -> Sim3:
-    """robot_base_from_sfm fitted to every registered frame's SfM pose vs its true pose."""
-    model = sfm.load_model()
-    in_sfm, in_robot = [], []
-    for image in model.images.values():
-        if image.has_pose:
-            cam_from_sfm = np.eye(4)
-            cam_from_sfm[:3, :] = image.cam_from_world().matrix()
-            in_sfm.append(invert_rigid(cam_from_sfm))
-            frame = ground_truth["frames"][source_index[image.name]]
-            in_robot.append(np.array(frame["robot_base_from_camera"]))
-    return sim3_from_camera_pairs(np.stack(in_sfm), np.stack(in_robot))
 
 
 def reconstruct(work: Path, *, textured: bool, given_intrinsics: bool) -> Case:
