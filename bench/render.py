@@ -210,6 +210,65 @@ def gsplat_section(counts: list[int], seed: int) -> dict:
     return {"rows": rows}
 
 
+def stage_section(frames: int, width: int, height: int) -> dict:
+    """The render stage's own work on one recorded trajectory of examples/block_into_bowl:
+    compose + rasterise both cameras per frame, then lerobot's writer; encode fps per camera
+    stream = frames / (writer seconds - 0) measured on already-rendered images."""
+    import shutil
+    import tempfile
+
+    import numpy as np
+
+    from services.core.manifest import parse_manifest
+    from services.dataset.writer import EpisodeRecord, dataset_features, write_dataset
+    from services.planner.robots import get_robot
+    from services.planner.scene_compose import compose_scene
+    from services.renderer.compose import FrameComposer, fallback_scene_splats
+
+    manifest = parse_manifest((ROOT / "examples/block_into_bowl/manifest.json").read_text())
+    scene = compose_scene(manifest)
+    robot = get_robot("xarm7")
+    splats = fallback_scene_splats(scene, robot)
+    comp = FrameComposer(splats, robot, manifest.cameras, size=(width, height), backend="numba")
+    home = np.asarray(robot.home)
+    poses = {
+        o.name: (o.initial_pose.position, o.initial_pose.orientation_wxyz) for o in scene.objects
+    }
+    comp.render_frame(home, 1.0, poses)  # warm-up (numba cache)
+    t0 = time.perf_counter()
+    images = []
+    for i in range(frames):
+        q = home + 0.3 * np.sin(np.arange(7) + i / 10)
+        images.append(comp.render_frame(q, 1.0, poses))
+    render_s = time.perf_counter() - t0
+    state = np.zeros((frames, 8), np.float32)
+    root = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
+    t0 = time.perf_counter()
+    write_dataset(
+        root,
+        "bench/render",
+        fps=20,
+        robot_type="xarm7",
+        features=dataset_features(width, height, list(robot.arm_joints)),
+        episodes=[EpisodeRecord(state, state, iter(images), "bench")],
+    )
+    encode_s = time.perf_counter() - t0
+    shutil.rmtree(root.parent, ignore_errors=True)
+    # An accepted BlockIntoBowl demo is about 170 frames at 20 fps (measured in the TAMP bench).
+    frames_per_demo = 170
+    per_frame = (render_s + encode_s) / frames
+    return {
+        "width": width,
+        "height": height,
+        "gaussians": len(comp.compose(home, 1.0, poses)[0].means),
+        "frames": frames,
+        "render_s_per_frame_both_cameras": render_s / frames,
+        "encode_fps_per_camera_stream": frames / encode_s,
+        "machine_s_per_accepted_demo": per_frame * frames_per_demo,
+        "splats": "mesh fallback (the reconstruction's background adds its own Gaussians)",
+    }
+
+
 def print_table(report: dict) -> None:
     columns = [
         ("gaussians", 10), ("numba fps 1t", 13), ("(per cpu-s)", 12), ("numba fps all", 14),
@@ -282,6 +341,8 @@ def main() -> None:
     report["threads"]["numba_threading_layer"] = numba.threading_layer()
     report["backward"] = backward_section(50_000, args.seed, reps)
     report["gsplat"] = gsplat_section(counts, args.seed)
+    report["stage"] = [stage_section(40 if args.quick else 100, 640, 480)]
+    print("render stage:", json.dumps(report["stage"], default=float))
     report["total_seconds"] = round(time.perf_counter() - started, 1)
     print_table(report)
     args.out.parent.mkdir(parents=True, exist_ok=True)
