@@ -11,7 +11,13 @@ from pathlib import Path
 
 import pytest
 
-from services.api.uploads import FRAMING_ALLOWANCE, UploadTooLarge, parse_job_upload
+from services.api.uploads import (
+    FRAMING_ALLOWANCE,
+    MAX_STILL_BYTES,
+    STILL_PARTS,
+    UploadTooLarge,
+    parse_job_upload,
+)
 from services.core.errors import InvalidInput, NotAVideoError
 from tests.factories.manifest import make_manifest
 
@@ -99,7 +105,8 @@ def test_part_order_does_not_matter(video_bytes, tmp_dir):
 
 def test_declared_length_over_the_limit_is_refused_before_reading(tmp_dir):
     body = Body(make_job_body(b"\x00" * 100))
-    too_long = 1000 + 500 + FRAMING_ALLOWANCE + 1
+    # The body may also carry the two optional stills.
+    too_long = 1000 + 500 + FRAMING_ALLOWANCE + len(STILL_PARTS) * MAX_STILL_BYTES + 1
     with pytest.raises(UploadTooLarge, match=f"{too_long} bytes exceeds"):
         parse(body, tmp_dir, content_length=str(too_long), max_video=1000, max_manifest=500)
     assert body.read == 0
