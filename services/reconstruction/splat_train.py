@@ -62,7 +62,7 @@ class SplatTrainParams:
     prune_scale_fraction: after the first opacity reset, Gaussians whose largest standard
         deviation exceeds this fraction of the scene extent are removed too.
     opacity_reset_interval: clamp every opacity to 0.01 this often while densifying
-        (0 = never).
+        (0 = never, the default: see `preset` for why).
     lr_means / lr_means_final: position learning rate, decaying exponentially over the run,
         multiplied by the scene extent (meters) so it means the same in any unit.
     lr_log_scales, lr_rotations, lr_opacity, lr_sh_dc, lr_sh_rest: Adam learning rates.
@@ -95,7 +95,7 @@ class SplatTrainParams:
     dense_percent: float = 0.01
     prune_opacity: float = 0.005
     prune_scale_fraction: float = 0.1
-    opacity_reset_interval: int = 1000
+    opacity_reset_interval: int = 0
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
     lr_log_scales: float = 5e-3
@@ -178,9 +178,14 @@ class SplatTrainParams:
     def preset(cls, name: str, **overrides: Any) -> SplatTrainParams:
         """A named budget, optionally with fields overridden.
 
-        demo: 1500 iterations, 320 px wide, up to 50k Gaussians (a few minutes on 2 CPU
-        cores). default: 3000 iterations, 320 px, 100k (the issue's CPU target).
-        quality: 7000 iterations, 640 px, 300k, schedules as in 3DGS scaled to the length.
+        demo: 1500 iterations, 320 px wide, up to 50k Gaussians. default: 3000 iterations,
+        320 px, up to 100k (the issue's CPU budget). quality: 7000 iterations, 640 px, up to
+        300k (meant for gsplat on CUDA; hours on the CPU).
+        demo and default never reset opacities: measured on a 60-frame synthetic capture of
+        block_into_bowl (bench/splat_train.py, 320x240, 1 thread), a reset at 600 of 1500
+        iterations ended at 24.9 dB held-out against 30.3 dB without, and one at 1000 of
+        3000 at 27.5 dB against 32.5 dB: a short run cannot win the opacity back. quality
+        resets once, at 3000, leaving 4000 iterations to recover (not measured here).
         """
         presets: dict[str, dict[str, Any]] = {
             "demo": {
@@ -190,7 +195,7 @@ class SplatTrainParams:
                 "sh_degree_interval": 300,
                 "densify_from": 200,
                 "densify_until": 1000,
-                "opacity_reset_interval": 600,
+                "opacity_reset_interval": 0,
                 "eval_every": 500,
             },
             "default": {},
@@ -201,7 +206,7 @@ class SplatTrainParams:
                 "sh_degree_interval": 1000,
                 "densify_from": 500,
                 "densify_until": 4500,
-                "opacity_reset_interval": 1500,
+                "opacity_reset_interval": 3000,
                 "eval_every": 1000,
             },
         }
@@ -668,6 +673,13 @@ def train_splats(
     seed the Gaussians (usually the SfM points). progress(iteration, loss, psnr) is called
     every params.log_every iterations with the mean loss and mean training-image PSNR (dB)
     over the last interval.
+
+    Density control follows 3DGS (clone small / split large Gaussians whose mean view-space
+    positional gradient exceeds the threshold, prune faint ones and, after an opacity reset,
+    huge ones; cap at max_gaussians, highest gradients first). The view-space gradient is
+    the projected 2D one, recovered from the mean's 3D gradient through the camera Jacobian
+    (see screen_gradient_ndc); 3DGS's screen-space size pruning is not done (the backends do
+    not report radii). Adam moments follow kept Gaussians; new ones start at zero.
 
     Deterministic for params.seed on one machine and thread count. A non-finite loss stops
     training and returns status 'diverged' with the last finite parameters. Raises
