@@ -22,10 +22,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import numpy as np
 
-from services.core.geometry import Sim3, invert_rigid, sim3_error, sim3_from_camera_pairs
+from services.core.geometry import Sim3, sim3_error
 from services.core.manifest import FrameSamplingParams, Intrinsics, parse_manifest
 from services.planner.sim.capture import synthesize_capture
 from services.reconstruction.frames import sample_frames
+from services.reconstruction.pipeline import truth_from_camera_poses
 from services.reconstruction.robot_align import (
     ModelObservations,
     PosedRobotSurface,
@@ -37,20 +38,6 @@ from services.reconstruction.sfm import SfmParams, SfmResult, run_sfm
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "block_into_bowl" / "manifest.json"
-
-
-def truth_sim3(sfm: SfmResult, ground_truth: dict, source_index: dict[str, int]) -> Sim3:
-    """robot_base_from_sfm fitted to every registered frame's SfM pose vs its true pose."""
-    model = sfm.load_model()
-    in_sfm, in_robot = [], []
-    for image in model.images.values():
-        if image.has_pose:
-            cam_from_sfm = np.eye(4)
-            cam_from_sfm[:3, :] = image.cam_from_world().matrix()
-            in_sfm.append(invert_rigid(cam_from_sfm))
-            frame = ground_truth["frames"][source_index[image.name]]
-            in_robot.append(np.array(frame["robot_base_from_camera"]))
-    return sim3_from_camera_pairs(np.stack(in_sfm), np.stack(in_robot))
 
 
 def sfm_summary(result: SfmResult) -> dict:
@@ -187,13 +174,13 @@ def main() -> None:
                     params=SfmParams(mapper="global"),
                 )
             )
-        truth = truth_sim3(sfm, ground_truth, source_index)
+        truth = truth_from_camera_poses(sfm, ground_truth, source_index)
         alignment = align_summary(sfm, manifest, capture, truth, surface_points)
 
         estimated = None
         if not args.skip_estimated:
             sfm_est = run_sfm(work / "frames", work / "sfm_estimated")
-            truth_est = truth_sim3(sfm_est, ground_truth, source_index)
+            truth_est = truth_from_camera_poses(sfm_est, ground_truth, source_index)
             estimated = {
                 "sfm": sfm_summary(sfm_est),
                 "alignment": align_summary(sfm_est, manifest, capture, truth_est, surface_points),

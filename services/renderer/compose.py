@@ -18,6 +18,7 @@ import numpy.typing as npt
 import torch
 import trimesh
 
+from services.core.geometry import pose_from_wxyz as pose_matrix
 from services.core.manifest import Cameras, Intrinsics, Pose
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription, SceneObject
@@ -34,16 +35,6 @@ from services.renderer.raster import render
 Array = npt.NDArray[np.float64]
 SH_C0 = 0.28209479177387814
 DEFAULT_LINK_RGB = (0.82, 0.82, 0.80)
-
-
-def pose_matrix(position: Sequence[float], wxyz: Sequence[float]) -> Array:
-    from scipy.spatial.transform import Rotation
-
-    w, x, y, z = wxyz
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
-    out[:3, 3] = position
-    return out
 
 
 def recolor(g: GaussianSet, rgb: Sequence[float], *, multiply: bool = False) -> GaussianSet:

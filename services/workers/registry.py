@@ -52,6 +52,16 @@ class ShardContext:
     def input_prefix(self, stage: str, shard: int = 0) -> str:
         return stage_key(self.job_id, stage, shard) + "/"
 
+    def download_prefix(self, prefix: str, dest: Path) -> int:
+        """Downloads every object under `prefix` to dest/<rest of its key>; returns the count."""
+        n = 0
+        for key in self.store.list(prefix):
+            path = Path(dest) / key[len(prefix) :]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.store.get_file(key, path)
+            n += 1
+        return n
+
     def upload_dir(self, local_dir: Path, *prefix: str) -> list[ObjectInfo]:
         """Uploads every file under local_dir to this shard's keys (sorted, deterministic)."""
         out = []

@@ -19,6 +19,7 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from services.core.geometry import pose_from_wxyz as pose_matrix
 from services.core.scene import SceneDescription, SceneObject
 from services.planner.robots.kinematics import RobotKinematics
 from services.planner.tamp.domain import Skeleton
@@ -150,15 +151,6 @@ def skeleton_manipulations(
     if open_pick:
         return f"objects picked but never placed: {sorted(open_pick)}"
     return tuple(out)
-
-
-def pose_matrix(position: Sequence[float], wxyz: Sequence[float]) -> Array:
-    """4x4 homogeneous matrix of a position (m) and a wxyz orientation."""
-    w, x, y, z = wxyz
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
-    out[:3, 3] = position
-    return out
 
 
 def matrix_pose(matrix: Array) -> Pose:

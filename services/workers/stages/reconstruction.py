@@ -18,16 +18,6 @@ from services.workers.registry import ShardContext, ShardOutcome, register_stage
 MIN_SPLAT_PSNR_DB = 18.0
 
 
-def _download(ctx: ShardContext, prefix: str, dest: Path) -> int:
-    n = 0
-    for key in ctx.store.list(prefix):
-        path = dest / key[len(prefix) :]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        ctx.store.get_file(key, path)
-        n += 1
-    return n
-
-
 def _gate_message(gates) -> str:
     return "; ".join(g.message for g in gates if not g.passed)
 
@@ -42,7 +32,7 @@ def run_reconstruct(ctx: ShardContext) -> ShardOutcome:
 
     torch.set_num_threads(1)
     frames = ctx.workdir / "frames"
-    n = _download(ctx, ctx.input_prefix("ingest") + "frames/", frames)
+    n = ctx.download_prefix(ctx.input_prefix("ingest") + "frames/", frames)
     if n == 0:
         raise StageError("reconstruct: ingest left no frames")
     out = ctx.workdir / "out"
@@ -102,8 +92,8 @@ def run_align(ctx: ShardContext) -> ShardOutcome:
 
     torch.set_num_threads(1)
     work = ctx.workdir
-    _download(ctx, ctx.input_prefix("reconstruct"), work / "rec")
-    _download(ctx, ctx.input_prefix("ingest") + "frames/", work / "frames")
+    ctx.download_prefix(ctx.input_prefix("reconstruct"), work / "rec")
+    ctx.download_prefix(ctx.input_prefix("ingest") + "frames/", work / "frames")
     stills = {}
     for name, kind in (("fixed_still", "fixed"), ("wrist_still", "wrist")):
         key = still_key(ctx.upload_key, name)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
 
 from services.core.errors import StageError
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
@@ -31,16 +30,6 @@ def _load_scene_and_spec(ctx: ShardContext):
     scene = SceneDescription.model_validate_json(ctx.store.get_bytes(prefix + "scene.json"))
     spec = task_spec_from_json(json.loads(ctx.store.get_bytes(prefix + "spec.json")), scene)
     return scene, spec
-
-
-def _download_prefix(ctx: ShardContext, prefix: str, dest: Path) -> int:
-    n = 0
-    for key in ctx.store.list(prefix):
-        path = dest / key[len(prefix) :]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        ctx.store.get_file(key, path)
-        n += 1
-    return n
 
 
 @register_stage("render", "Gaussian-splat rendering of accepted episodes into a LeRobot shard")
@@ -144,7 +133,7 @@ def _scene_splats(ctx: ShardContext, scene, robot):
         from services.reconstruction.decompose import load_decomposition
 
         dest = ctx.workdir / "assets"
-        _download_prefix(ctx, prefix, dest)
+        ctx.download_prefix(prefix, dest)
         return load_decomposition(dest), "reconstruction"
     return fallback_scene_splats(scene, robot), "mesh fallback"
 
@@ -161,7 +150,7 @@ def run_assemble(ctx: ShardContext) -> ShardOutcome:
     r = 0
     while ctx.store.list(f"jobs/{ctx.job_id}/render/{r}/dataset/"):
         dest = ctx.workdir / f"shard{r:04d}"
-        _download_prefix(ctx, f"jobs/{ctx.job_id}/render/{r}/dataset/", dest)
+        ctx.download_prefix(f"jobs/{ctx.job_id}/render/{r}/dataset/", dest)
         shard_roots.append(dest)
         r += 1
     if not shard_roots:
@@ -212,7 +201,7 @@ def run_publish(ctx: ShardContext) -> ShardOutcome:
     dest = f"datasets/{ctx.tenant_id}/{ctx.job_id}/"
     ctx.store.delete_prefix(dest)
     local = ctx.workdir / "dataset"
-    n = _download_prefix(ctx, source, local)
+    n = ctx.download_prefix(source, local)
     if not n:
         raise StageError("publish: the assembled dataset is missing")
     files, artifacts = [], []
