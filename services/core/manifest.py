@@ -168,6 +168,10 @@ class Generation(_Model):
         default=100,
         description="augmentation trials per augment shard (trial i always gets the same seed)",
     )
+    action_space: Literal["joint", "ee"] = Field(
+        default="joint",
+        description="dataset actions: next joint target + gripper, or next TCP pose + gripper",
+    )
     splat_preset: Literal["demo", "default", "quality"] = Field(
         default="default",
         description="Gaussian-splat training budget (demo: minutes on a laptop CPU)",

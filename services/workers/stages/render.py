@@ -79,7 +79,12 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
         nonlocal done
         for demo in demos:
             state, action = state_and_action(
-                demo.arm_q, demo.gripper_opening, demo.arm_target, demo.gripper_command
+                demo.arm_q,
+                demo.gripper_opening,
+                demo.arm_target,
+                demo.gripper_command,
+                ee_pose=demo.ee_pose,
+                action_space=gen.action_space,
             )
 
             def images(demo=demo):
@@ -103,7 +108,9 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
         repo_id,
         fps=gen.fps,
         robot_type=robot.name,
-        features=dataset_features(gen.width, gen.height, list(robot.arm_joints)),
+        features=dataset_features(
+            gen.width, gen.height, list(robot.arm_joints), action_space=gen.action_space
+        ),
         episodes=episodes(),
     )
     (ctx.workdir / "episodes.json").write_text(

@@ -142,3 +142,15 @@ def test_contact_sheet_shows_first_middle_last_of_both_cameras(tmp_path):
     for col, i in enumerate((0, 2, 5)):
         tile = sheet[:H, col * W : (col + 1) * W].astype(int)
         assert abs(int(np.median(tile)) - (80 + 5 * i)) <= 6
+
+
+def test_end_effector_actions_are_the_next_tcp_pose():
+    arm = np.zeros((3, 7))
+    ee = np.arange(21, dtype=float).reshape(3, 7)
+    _, action = state_and_action(
+        arm, np.ones(3), arm, np.array([1.0, 0.0, 0.0]), ee_pose=ee, action_space="ee"
+    )
+    np.testing.assert_array_equal(action[:2, :7], ee[1:])
+    np.testing.assert_array_equal(action[:, 7], [0.0, 0.0, 0.0])
+    names = dataset_features(W, H, JOINTS, action_space="ee")["action"]["names"]
+    assert names == ["x", "y", "z", "qw", "qx", "qy", "qz", "gripper"]
