@@ -37,6 +37,14 @@ class RobotConfig:
     reach_m: float = 0.8  # conservative workspace radius from the base, for validation
     extra: dict = field(default_factory=dict)
 
+    def gripper_positions(self, open_fraction: float) -> tuple[float, ...]:
+        """Gripper joint positions for an opening (0 closed .. 1 open, clipped), each joint
+        interpolated between its gripper_closed and gripper_open value."""
+        f = min(max(float(open_fraction), 0.0), 1.0)
+        return tuple(
+            c + f * (o - c) for c, o in zip(self.gripper_closed, self.gripper_open, strict=True)
+        )
+
     def __post_init__(self) -> None:
         n = len(self.arm_joints)
         if n == 0:

@@ -280,12 +280,9 @@ def capture_link_poses(
         raise ValueError(
             f"{robot.name} has {len(robot.arm_joints)} arm joints, got {len(joints)} values"
         )
-    closed = np.asarray(robot.gripper_closed, dtype=np.float64)
-    opened = np.asarray(robot.gripper_open, dtype=np.float64)
-    grip = closed + float(np.clip(gripper_opening, 0.0, 1.0)) * (opened - closed)
     poses = RobotKinematics(robot).link_poses(
         torch.tensor([list(joints)], dtype=torch.float64),
-        torch.tensor([grip.tolist()], dtype=torch.float64),
+        torch.tensor([robot.gripper_positions(gripper_opening)], dtype=torch.float64),
     )
     base = np.eye(4) if base_pose is None else np.asarray(base_pose, dtype=np.float64)
     return {name: base @ t[0].numpy() for name, t in poses.items()}

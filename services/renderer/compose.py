@@ -232,12 +232,9 @@ class FrameComposer:
         self.size = size
 
     def link_poses(self, q: Sequence[float], gripper_opening: float) -> dict[str, Array]:
-        closed = np.asarray(self.robot.gripper_closed, dtype=np.float64)
-        opened = np.asarray(self.robot.gripper_open, dtype=np.float64)
-        grip = closed + float(np.clip(gripper_opening, 0, 1)) * (opened - closed)
         poses = self.kin.link_poses(
             torch.tensor([list(q)], dtype=torch.float64),
-            torch.tensor([grip.tolist()], dtype=torch.float64),
+            torch.tensor([self.robot.gripper_positions(gripper_opening)], dtype=torch.float64),
         )
         return {name: t[0].numpy() for name, t in poses.items()}
 

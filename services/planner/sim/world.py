@@ -380,9 +380,7 @@ class World(OwnsBulletClient):
         if (open_fraction is None) == (targets is None):
             raise ValueError("give exactly one of open_fraction and targets")
         if targets is None:
-            f = float(np.clip(open_fraction, 0.0, 1.0))
-            closed = np.asarray(self.robot.gripper_closed)
-            targets = closed + f * (np.asarray(self.robot.gripper_open) - closed)
+            targets = np.asarray(self.robot.gripper_positions(open_fraction))
         self._gripper_targets = np.asarray(targets, dtype=np.float64).copy()
         force = self.robot.gripper_max_force if force_n is None else force_n
         # A coupled gripper's single motor carries the effort of all its joints.
