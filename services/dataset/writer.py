@@ -5,10 +5,7 @@ command, or an end-effector pose action), one task string per episode."""
 
 from __future__ import annotations
 
-import contextlib
-import os
 import shutil
-import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +13,8 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
+
+from services.core.stdio import redirect_fd
 
 ActionSpace = Literal["joint", "ee"]
 CAMERAS = ("front", "wrist")
@@ -84,22 +83,6 @@ def state_and_action(
     return state, action.astype(np.float32)
 
 
-@contextlib.contextmanager
-def _quiet_encoders():
-    """SVT-AV1 and ffmpeg print to the C-level stderr for every episode; keep the progress
-    output readable by sending fd 2 to /dev/null while lerobot encodes."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(devnull)
-
-
 def write_dataset(
     root: Path,
     repo_id: str,
@@ -131,7 +114,8 @@ def write_dataset(
         streaming_encoding=True,
     )
     n_eps = n_frames = 0
-    with _quiet_encoders():
+    # SVT-AV1 and ffmpeg print to the C-level stderr for every episode.
+    with redirect_fd(2):
         for ep in episodes:
             for i, (front, wrist) in enumerate(ep.images):
                 ds.add_frame(

@@ -4,15 +4,14 @@ CoACD for small watertight meshes, pybullet's V-HACD for dense or open scans (Co
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+
+from services.core.stdio import redirect_fd
 
 
 @dataclass(frozen=True)
@@ -71,7 +70,7 @@ def _vhacd(mesh, params: DecompositionParams) -> list[npt.NDArray]:
         mesh.export(source, include_texture=False, include_normals=False)
         client = p.connect(p.DIRECT)
         try:
-            with _quiet_stdout():
+            with redirect_fd(1):  # V-HACD prints its progress with printf
                 p.vhacd(
                     str(source),
                     str(target),
@@ -103,18 +102,3 @@ def obj_object_vertices(path: Path) -> list[npt.NDArray]:
                 current.append(len(vertices) - 1)
     table = np.asarray(vertices, dtype=np.float64)
     return [table[g] for g in groups if len(g) >= 4]
-
-
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Silence C-level stdout (V-HACD prints its progress with printf)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)

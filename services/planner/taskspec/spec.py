@@ -4,9 +4,7 @@ staged rubric (the translator's, compiled, or the default for the goals). Fails 
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -15,6 +13,7 @@ from typing import Any
 
 from services.core.errors import DreamError, InvalidInput
 from services.core.scene import SceneDescription
+from services.core.stdio import redirect_fd
 from services.planner.taskspec.atoms import Atom, TaskSpecError, check_atom
 from services.planner.taskspec.rubric import Rubric, compile_rubric, default_rubric
 from services.planner.taskspec.state import initial_state
@@ -213,20 +212,6 @@ def load_scene(path: str | Path) -> SceneDescription:
     return scene
 
 
-@contextlib.contextmanager
-def _c_stdout_to_stderr():
-    """Route C-level stdout (file descriptor 1) to stderr for the duration."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        os.dup2(2, 1)
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def taskspec_main(
     manifest_path: str | Path,
     instruction: str | None = None,
@@ -238,7 +223,7 @@ def taskspec_main(
     print the task spec as JSON and return 0, or print why there is none to stderr and
     return 2. The instruction defaults to the manifest's."""
     try:
-        with _c_stdout_to_stderr():  # pybullet prints "argv[0]=" on import; keep JSON clean
+        with redirect_fd(1, to=2):  # pybullet prints "argv[0]=" on import; keep JSON clean
             scene = load_scene(manifest_path)
         spec = build_task_spec(
             instruction if instruction is not None else scene.instruction,
