@@ -85,6 +85,8 @@ def run_task(task: str, demos: int, workers: int, out: Path) -> dict:
         "phase_s": report["phase_s"],
         "failure_reasons": report["failure_reasons"],
         "failure_examples": report["failure_examples"],
+        "first_rollout_success_rate": report.get("first_rollout_success_rate"),
+        "retried_rollouts": report.get("retried_rollouts", {}),
         "segment_planning_median_s": seg["median_of_shard_medians"],
         "segment_planning_p95_s": seg["worst_shard_p95"],
         "target_wall_s": TARGET_S[task] * demos / 50,

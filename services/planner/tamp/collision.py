@@ -121,6 +121,7 @@ class CollisionChecker(OwnsBulletClient):
         self._ee_from_tcp = tcp
         self._held: str | None = None
         self._held_offset: tuple[list[float], list[float]] | None = None
+        self._held_grasp: Array | None = None
         # Resting objects touch the support and each other: skip those pairs unless held.
         for name in self.object_names:
             self._set_env_collisions(name, enabled=False)
@@ -198,8 +199,27 @@ class CollisionChecker(OwnsBulletClient):
 
     def set_gripper(self, positions: Sequence[float]) -> None:
         """Gripper joint positions (the robot's own convention) used for every check."""
+        self.gripper_positions = tuple(float(v) for v in positions)
         for j, value in zip(self._gripper, positions, strict=True):
             self._p.resetJointState(self._robot, j, float(value))
+
+    def closing_reason(
+        self, q: Sequence[float], obj: str, fractions: Sequence[float] = (0.5, 0.25, 0.0)
+    ) -> str | None:
+        """None when the fingers can close at arm configuration q (radians): at each open
+        `fraction` the hand touches nothing but `obj` (linkage fingertips swing toward the
+        palm's axis and down as they close, into the support under a low grasp). The
+        gripper positions in use before are restored."""
+        before = self.gripper_positions
+        try:
+            for f in fractions:
+                self.set_gripper(self.robot.gripper_positions(f))
+                why = self.collision_reason(q, ignore=(("robot", obj),))
+                if why:
+                    return f"closing to {f:.2f}: {why}"
+            return None
+        finally:
+            self.set_gripper(before)
 
     # --- queries --------------------------------------------------------------------------
 
@@ -237,11 +257,11 @@ class CollisionChecker(OwnsBulletClient):
         """None when q is valid (see is_valid), else why: "joint limit: <joint>" or the
         first colliding pair, "robot/<link> - <body>[/<link>]"."""
         self.calls += 1
-        q = [float(v) for v in q]
+        q = np.asarray(q, dtype=np.float64)
         limits = self.joint_limits
-        for i, value in enumerate(q):
-            if not limits[i, 0] - 1e-9 <= value <= limits[i, 1] + 1e-9:
-                return f"joint limit: {self.robot.arm_joints[i]}"
+        outside = (q < limits[:, 0] - 1e-9) | (q > limits[:, 1] + 1e-9)
+        if outside.any():
+            return f"joint limit: {self.robot.arm_joints[int(np.argmax(outside))]}"
         self._hold(held_object, grasp_T)
         self._set_arm(q)
         c = self._p
@@ -279,9 +299,8 @@ class CollisionChecker(OwnsBulletClient):
     # --- internals ------------------------------------------------------------------------
 
     def _set_arm(self, q: Sequence[float]) -> None:
-        c, rid = self._p, self._robot
-        for j, value in zip(self._arm, q, strict=True):
-            c.resetJointState(rid, j, float(value))
+        # One call for all joints: per-joint resets were a third of a check's cost.
+        self._p.resetJointStatesMultiDof(self._robot, self._arm, [[float(v)] for v in q])
 
     def _ee_matrix(self) -> Array:
         state = self._p.getLinkState(self._robot, self._ee, computeForwardKinematics=1)
@@ -299,8 +318,13 @@ class CollisionChecker(OwnsBulletClient):
             if held_object is not None:
                 self._set_env_collisions(held_object, enabled=True)
             self._held = held_object
+            self._held_grasp = None
         if held_object is not None:
-            ee_from_object = self._ee_from_tcp @ np.asarray(grasp_T, dtype=np.float64)
+            grasp_T = np.asarray(grasp_T, dtype=np.float64)
+            if self._held_grasp is not None and np.array_equal(grasp_T, self._held_grasp):
+                return  # a planner checks thousands of states with one grasp
+            self._held_grasp = grasp_T.copy()
+            ee_from_object = self._ee_from_tcp @ grasp_T
             self._held_offset = (
                 ee_from_object[:3, 3].tolist(),
                 Rotation.from_matrix(ee_from_object[:3, :3]).as_quat().tolist(),

@@ -6,6 +6,7 @@ with a report.json. Robot base frame, meters, radians, wxyz."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import statistics
@@ -44,7 +45,11 @@ SIM_HZ = 240
 @dataclass(frozen=True)
 class TampParams:
     """Everything the source-demo generator decides. attempts_per_demo bounds the episodes
-    tried per requested demo (the shard fails its quota with a report when spent)."""
+    tried per requested demo (the shard fails its quota with a report when spent).
+    executions_per_episode: how many refined candidates one episode may execute; a
+    candidate whose open-loop rollout fails (empty grasp, rubric) hands over to the next one
+    from the same settled layout, and the failed rollout is counted under `retries`.
+    particle_rounds: particle solves per skeleton while no candidate survives refinement."""
 
     particles: ParticleParams = field(default_factory=ParticleParams)
     motion: MotionParams = field(default_factory=MotionParams)
@@ -56,10 +61,16 @@ class TampParams:
     hold_steps: int = 12
     randomise: bool = True
     min_object_gap_m: float = 0.02
+    executions_per_episode: int = 3
+    particle_rounds: int = 2
 
     def __post_init__(self) -> None:
-        if self.max_skeletons < 1 or self.attempts_per_demo < 1:
-            raise ValueError("max_skeletons >= 1 and attempts_per_demo >= 1")
+        if min(self.max_skeletons, self.executions_per_episode, self.particle_rounds) < 1:
+            raise ValueError(
+                "max_skeletons, executions_per_episode and particle_rounds must be >= 1"
+            )
+        if self.attempts_per_demo < 1:
+            raise ValueError("attempts_per_demo must be >= 1")
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -182,6 +193,8 @@ class TampReport:
     successes: int = 0
     failures: Counter = field(default_factory=Counter)
     failure_examples: dict[str, str] = field(default_factory=dict)
+    retries: Counter = field(default_factory=Counter)
+    first_rollout_successes: int = 0
     phase_s: dict[str, float] = field(default_factory=dict)
     segment_planning_s: list[float] = field(default_factory=list)
     demo_wall_s: list[float] = field(default_factory=list)
@@ -191,6 +204,10 @@ class TampReport:
     def fail(self, category: str, detail: str) -> None:
         self.failures[category] += 1
         self.failure_examples.setdefault(category, detail)
+
+    def retry(self, category: str) -> None:
+        """A rollout that failed while the episode went on with its next candidate."""
+        self.retries[category] += 1
 
     def add_time(self, phase: str, seconds: float) -> None:
         self.phase_s[phase] = self.phase_s.get(phase, 0.0) + seconds
@@ -208,6 +225,10 @@ class TampReport:
             "success_rate": self.successes / self.attempts if self.attempts else 0.0,
             "failure_reasons": dict(self.failures.most_common()),
             "failure_examples": self.failure_examples,
+            "retried_rollouts": dict(self.retries.most_common()),
+            "first_rollout_success_rate": (
+                self.first_rollout_successes / self.attempts if self.attempts else 0.0
+            ),
             "phase_s": {k: round(v, 4) for k, v in sorted(self.phase_s.items())},
             "planning_s_per_valid_demo": (
                 round(self.wall_s / self.successes, 4) if self.successes else None
@@ -353,12 +374,16 @@ class SourceDemoGenerator:
             report.fail("randomisation", "no non-overlapping object layout in 50 draws")
             return None
         world.step(60)  # objects settle on the support
+        settled = world.get_state()
+        rollouts = 0
         poses = {name: world.object_pose(name) for name in world.object_names}
         initial = np.array([[*poses[n][0], *poses[n][1]] for n in world.object_names])
         for name, pose in poses.items():
             self.checker.set_object_pose(name, *pose)
         reasons: list[tuple[str, str]] = []
-        for skeleton in self.skeletons:
+        # A fresh particle round when every candidate of the last failed the exact checks
+        # (the sphere model lets close calls through); then the next, longer skeleton.
+        for skeleton, _round in itertools.product(self.skeletons, range(prm.particle_rounds)):
             t0 = time.perf_counter()
             solution = self.optimiser.solve(skeleton, self.scene, poses, self.types, rng)
             report.add_time("particles", time.perf_counter() - t0)
@@ -381,6 +406,10 @@ class SourceDemoGenerator:
                 if not refined.success:
                     reasons.append((refined.failure, refined.reason))
                     continue
+                if rollouts:
+                    world.set_state(settled)
+                rollouts += 1
+                last_try = rollouts >= prm.executions_per_episode
                 t0 = time.perf_counter()
                 execution = execute_segments(
                     world,
@@ -391,16 +420,26 @@ class SourceDemoGenerator:
                     release_steps=prm.release_steps,
                 )
                 report.add_time("execution", time.perf_counter() - t0)
-                if not execution.success:
-                    report.fail(execution.status, execution.reason)
-                    return None
-                t0 = time.perf_counter()
-                verdict = evaluate_rubric(self.spec.rubric, execution.frames, self.scene)
-                report.add_time("rubric", time.perf_counter() - t0)
-                if not verdict.success:
-                    report.fail("rubric", f"{verdict.failed_stage}: {verdict.reason}")
-                    return None
+                if execution.success:
+                    t0 = time.perf_counter()
+                    verdict = evaluate_rubric(self.spec.rubric, execution.frames, self.scene)
+                    report.add_time("rubric", time.perf_counter() - t0)
+                    failure = (
+                        None
+                        if verdict.success
+                        else ("rubric", f"{verdict.failed_stage}: {verdict.reason}")
+                    )
+                else:
+                    failure = (execution.status, execution.reason)
+                if failure is not None:
+                    if last_try:
+                        report.fail(*failure)
+                        return None
+                    report.retry(failure[0])
+                    reasons.append(failure)
+                    continue
                 report.successes += 1
+                report.first_rollout_successes += rollouts == 1
                 report.demo_wall_s.append(time.perf_counter() - t_start)
                 if str(skeleton) not in report.skeletons:
                     report.skeletons.append(str(skeleton))

@@ -70,6 +70,7 @@ class ParticleParams:
     init_noise_rad: float = 0.35
     candidates: int = 12
     enough_satisfied: int = 64
+    combination_beam: int = 48
 
     def __post_init__(self) -> None:
         if self.particles < 1 or self.iterations < 1 or self.candidates < 1:
@@ -115,8 +116,9 @@ class Candidate:
 
 @dataclass(frozen=True)
 class SkeletonSolution:
-    """solve_skeleton's outcome. success: some particle satisfied every constraint;
-    candidates best first. violations: how many particles failed each constraint (a
+    """solve_skeleton's outcome. success: some combination of particles satisfied every
+    constraint (each manipulation's part from one particle, see combine_manipulations);
+    satisfied: how many combinations (at most the beam); candidates best first. violations: how many particles failed each constraint (a
     particle can fail several). reason: why none satisfied (empty on success)."""
 
     success: bool
@@ -345,6 +347,54 @@ def footprints_overlap(a: Array, b: Array) -> npt.NDArray[np.bool_]:
     return overlap
 
 
+def diverse_first(ranked: list[int], keys: list[tuple], n: int) -> list[int]:
+    """Up to n of `ranked` (best first): the best of each distinct key first, then the
+    rest in rank order. Near-identical particles share a grasp and fail the exact checks
+    together, so the fallbacks should differ in what they grasp."""
+    seen: set[tuple] = set()
+    first, rest = [], []
+    for k, key in zip(ranked, keys, strict=True):
+        (rest if key in seen else first).append(k)
+        seen.add(key)
+    return (first + rest)[:n]
+
+
+def combine_manipulations(
+    manips: Sequence[Manipulation],
+    ok: Sequence[list[int]],
+    costs: Sequence[list[float]],
+    corners: Sequence[Array],
+    *,
+    beam: int,
+) -> list[tuple[tuple[int, ...], float]]:
+    """Beam search over per-manipulation particle choices: ok[i] the particles whose
+    configurations for manipulation i satisfy it, costs[i][k] that part's cost, corners[i]
+    (P, 4, 2) the footprint of its placement. A combination picks one particle per
+    manipulation such that objects placed on the same target do not overlap; returns up to
+    `beam` (particle per manipulation, summed cost), cheapest first."""
+    partial: list[tuple[tuple[int, ...], float]] = [((), 0.0)]
+    for i, m in enumerate(manips):
+        mine = sorted(ok[i], key=lambda k: costs[i][k])[:beam]
+        earlier = [j for j in range(i) if manips[j].target == m.target]
+        grown = []
+        for ks, total in partial:
+            if earlier and mine:
+                mine_corners = corners[i][mine]
+                clear = np.ones(len(mine), dtype=bool)
+                for j in earlier:
+                    placed = np.repeat(corners[j][ks[j]][None], len(mine), axis=0)
+                    clear &= ~footprints_overlap(mine_corners, placed)
+                options = [k for k, c in zip(mine, clear, strict=True) if c]
+            else:
+                options = mine
+            grown.extend((ks + (k,), total + costs[i][k]) for k in options)
+        grown.sort(key=lambda item: item[1])
+        partial = grown[:beam]
+        if not partial:
+            return []
+    return partial
+
+
 class ParticleOptimiser:
     """Solves skeletons for one robot. Holds the batched kinematics, the link spheres and
     the joint limits; solve() is called once per episode."""
@@ -442,6 +492,7 @@ class ParticleOptimiser:
             place_world = pool[pl]
             per.append(
                 {
+                    "g": g,
                     "grasp": mats[g],
                     "width": widths[g],
                     "score": scores[g],
@@ -490,19 +541,37 @@ class ParticleOptimiser:
         lim = self.limits
         in_limits = ((q >= lim[:, 0] - 1e-9) & (q <= lim[:, 1] + 1e-9)).all(dim=1)
         shape = (P, n_conf)
-        reach_ok = (pos_err <= prm.position_tol_m).view(shape).all(1)
-        rot_ok = (rot_err <= prm.rotation_tol_rad).view(shape).all(1)
-        coll_ok = (pen <= prm.penetration_tol_m).view(shape).all(1)
-        limit_ok = in_limits.view(shape).all(1)
+        reach_c = ((pos_err <= prm.position_tol_m) & (rot_err <= prm.rotation_tol_rad)).view(shape)
+        coll_c = (pen <= prm.penetration_tol_m).view(shape)
+        limit_c = in_limits.view(shape)
         valid_t = torch.as_tensor(valid)
-        satisfied = reach_ok & rot_ok & coll_ok & limit_ok & valid_t
         violations = {
-            "reachability": int((~(reach_ok & rot_ok)).sum()),
-            "collision": int((~coll_ok).sum()),
-            "joint_limits": int((~limit_ok).sum()),
+            "reachability": int((~reach_c.all(1)).sum()),
+            "collision": int((~coll_c.all(1)).sum()),
+            "joint_limits": int((~limit_c.all(1)).sum()),
             "placement_overlap": int((~valid_t).sum()),
         }
-        n_ok = int(satisfied.sum())
+        # Each manipulation's two configurations only meet the others through where its
+        # object lands, so satisfying parts of different particles combine (the yield is
+        # then the worst manipulation's, not the product over manipulations).
+        conf_ok = (reach_c & coll_c & limit_c).view(P, len(manips), 2).all(2)
+        qv = q.view(P, n_conf, -1)
+        home_cost = ((qv - self.home) ** 2).sum(dim=2).view(P, len(manips), 2).sum(2)
+        pen_cost = 50.0 * pen.view(P, len(manips), 2).sum(2)
+        part_cost = [
+            home_cost[:, i]
+            + pen_cost[:, i]
+            + prm.grasp_weight * torch.as_tensor(1.0 - per[i]["score"])
+            for i in range(len(manips))
+        ]
+        combos = combine_manipulations(
+            manips,
+            [torch.nonzero(conf_ok[:, i]).flatten().tolist() for i in range(len(manips))],
+            [c.tolist() for c in part_cost],
+            [d["corners"] for d in per],
+            beam=prm.combination_beam,
+        )
+        n_ok = len(combos)
         if n_ok == 0:
             worst = ", ".join(f"{k} {v}" for k, v in violations.items() if v)
             return SkeletonSolution(
@@ -516,14 +585,11 @@ class ParticleOptimiser:
                 violations,
                 f"none of {P} particles satisfied {skeleton}: {worst}",
             )
-        qv = q.view(P, n_conf, -1)
-        home_cost = ((qv - self.home) ** 2).sum(dim=(1, 2))
-        grasp_cost = sum(torch.as_tensor(1.0 - d["score"]) for d in per)
-        cost = home_cost + prm.grasp_weight * grasp_cost + 50.0 * pen.view(shape).sum(1)
-        cost = torch.where(satisfied, cost, torch.full_like(cost, math.inf))
-        order = torch.argsort(cost)[: min(prm.candidates, n_ok)]
+        grasp_keys = [tuple(int(per[i]["g"][k]) for i, k in enumerate(ks)) for ks, _ in combos]
+        order = diverse_first(list(range(n_ok)), grasp_keys, prm.candidates)
         candidates = []
-        for k in order.tolist():
+        for r in order:
+            ks, total = combos[r]
             choices = tuple(
                 ManipulationChoice(
                     obj_from_tcp=per[i]["grasp"][k],
@@ -532,9 +598,9 @@ class ParticleOptimiser:
                     q_pick=qv[k, 2 * i].numpy().copy(),
                     q_place=qv[k, 2 * i + 1].numpy().copy(),
                 )
-                for i in range(len(manips))
+                for i, k in enumerate(ks)
             )
-            candidates.append(Candidate(choices, float(cost[k])))
+            candidates.append(Candidate(choices, total))
         return SkeletonSolution(
             True,
             manips,
@@ -637,7 +703,8 @@ class ParticleOptimiser:
             if it % 4 == 0:
                 pos, rot = self._pose_errors(q, targets)
                 done = (pos <= prm.position_tol_m) & (rot <= prm.rotation_tol_rad)
-                if int(done.view(P, n_conf).all(1).sum()) >= prm.enough_satisfied:
+                per_manipulation = done.view(P, -1, 2).all(2).sum(0)
+                if int(per_manipulation.min()) >= prm.enough_satisfied:
                     break
         return q, it
 

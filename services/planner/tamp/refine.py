@@ -180,6 +180,7 @@ def refine_candidate(
         why = (
             checker.collision_reason(q["pre-grasp"])
             or checker.collision_reason(q_pick, ignore=touch)
+            or checker.closing_reason(q_pick, obj)
             or checker.collision_reason(q_place, ignore=((obj, m.target),), **held)
         )
         timings["checks"] += time.perf_counter() - t0

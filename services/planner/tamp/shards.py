@@ -102,8 +102,12 @@ def merge_reports(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
     failures: Counter = Counter()
     examples: dict[str, str] = {}
     phases: Counter = Counter()
+    retried: Counter = Counter()
+    first = 0.0
     for r in reports:
         failures.update(r["failure_reasons"])
+        retried.update(r.get("retried_rollouts", {}))
+        first += r.get("first_rollout_success_rate", 0.0) * r["attempts"]
         for k, v in r["failure_examples"].items():
             examples.setdefault(k, v)
         phases.update(r["phase_s"])
@@ -120,6 +124,8 @@ def merge_reports(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "success_rate": successes / attempts if attempts else 0.0,
         "failure_reasons": dict(failures.most_common()),
         "failure_examples": examples,
+        "retried_rollouts": dict(retried.most_common()),
+        "first_rollout_success_rate": first / attempts if attempts else 0.0,
         "phase_s": {k: round(v, 4) for k, v in sorted(phases.items())},
         "planning_s_per_valid_demo": round(wall / successes, 4) if successes else None,
         "segment_planning_s": {
