@@ -41,10 +41,14 @@ MOVE_FREE, MOVE_HOLDING = OPERATORS.index("MoveFree"), OPERATORS.index("MoveHold
 @dataclass(frozen=True)
 class AugmentParams:
     """How trials are built and judged. yaw_weight_m: meters of nearest-neighbour distance
-    per radian of heading difference. max_joint_step: largest per-frame joint change IK may
-    make, as a fraction of (velocity limit / fps)."""
+    per radian of heading difference. in_hand_weight: for a place subtask, meters of
+    distance per meter of difference between the source's and this trial's object-in-hand
+    pose (rotations at yaw_weight_m per radian): a carried place segment puts the object
+    exactly where the source's was only when it is held the same way. max_joint_step:
+    largest per-frame joint change IK may make, as a fraction of (velocity limit / fps)."""
 
     yaw_weight_m: float = 0.05
+    in_hand_weight: float = 3.0
     source_tries: int = 3
     max_joint_step: float = 1.0
     bridge_velocity_fraction: float = 0.6
@@ -108,6 +112,19 @@ def _yaw(wxyz: Sequence[float]) -> float:
 
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _held_pose(demo: SourceDemo, frame: int, i_obj: int) -> Array:
+    """TCP-from-object (4, 4) of object i_obj in `demo` at `frame`."""
+    obj, ee = demo.object_poses[frame, i_obj], demo.ee_pose[frame]
+    return np.linalg.inv(pose_matrix(ee[:3], ee[3:])) @ pose_matrix(obj[:3], obj[3:])
+
+
+def _pose_difference(a: Array, b: Array, meters_per_rad: float) -> float:
+    """Translation distance (m) + meters_per_rad x rotation angle between 4x4 poses."""
+    r = a[:3, :3].T @ b[:3, :3]
+    angle = math.acos(max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0)))
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])) + meters_per_rad * angle
 
 
 def symmetric_frame(
@@ -278,19 +295,26 @@ class Augmenter:
 
     # --- internals ------------------------------------------------------------------------
 
-    def _sources_by_distance(self, s: int, poses) -> list[int]:
+    def _sources_by_distance(self, s: int, poses, held_T: Array | None = None) -> list[int]:
         """Source indices ordered by how near their subtask-s reference object sat to where
-        it is now (planar distance + yaw_weight_m per radian of heading for grasps)."""
-        ref = self.template[s].ref
-        i_ref = self.world.object_names.index(ref)
-        pos, wxyz = poses[ref]
+        it is now (planar distance + yaw_weight_m per radian of heading for grasps) and, for
+        a place with the object held as held_T (TCP-from-object), how differently the
+        source held it (in_hand_weight)."""
+        prm = self.params
+        names = self.world.object_names
+        i_ref = names.index(self.template[s].ref)
+        pos, wxyz = poses[self.template[s].ref]
         dist = []
         for k, demo in enumerate(self.sources):
             sub = self.subtasks[k][s]
             src = demo.object_poses[sub.start, i_ref]
             d = float(np.linalg.norm(src[:2] - pos[:2]))
             if self.template[s].kind == "grasp":
-                d += self.params.yaw_weight_m * abs(_wrap(_yaw(src[3:]) - _yaw(wxyz)))
+                d += prm.yaw_weight_m * abs(_wrap(_yaw(src[3:]) - _yaw(wxyz)))
+            elif held_T is not None:
+                d += prm.in_hand_weight * _pose_difference(
+                    _held_pose(demo, sub.start, names.index(sub.obj)), held_T, prm.yaw_weight_m
+                )
             dist.append(d)
         return sorted(range(len(dist)), key=lambda k: (dist[k], k))
 
@@ -337,7 +361,8 @@ class Augmenter:
         for s in range(len(self.template)):
             # The nearest source first; the next ones when its carried segment has no IK.
             found = None
-            for k in self._sources_by_distance(s, poses)[: prm.source_tries]:
+            held_T = held[1] if held is not None else None
+            for k in self._sources_by_distance(s, poses, held_T)[: prm.source_tries]:
                 demo, sub = self.sources[k], self.subtasks[k][s]
                 found = self._carry_segment(demo, sub, poses, q_cur, step_limit)
                 if not isinstance(found, Rejection):
@@ -362,11 +387,7 @@ class Augmenter:
             q_cur = seg_q[-1]
             if sub.kind == "grasp":
                 # What the source held at the end of its lift, as TCP-from-object.
-                i_obj = names.index(sub.obj)
-                obj = demo.object_poses[sub.stop - 1, i_obj]
-                ee = demo.ee_pose[sub.stop - 1]
-                grasp_T = np.linalg.inv(pose_matrix(ee[:3], ee[3:])) @ pose_matrix(obj[:3], obj[3:])
-                held = (sub.obj, grasp_T)
+                held = (sub.obj, _held_pose(demo, sub.stop - 1, names.index(sub.obj)))
             else:
                 # Where the object now rests (carried like the segment), for later bridges.
                 placed = demo.object_poses[sub.stop - 1, names.index(sub.obj)]

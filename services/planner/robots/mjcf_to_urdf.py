@@ -14,7 +14,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 # Bump when the output for the same sources changes (cache keys include it).
-CONVERTER_VERSION = 1
+CONVERTER_VERSION = 2
+# Collision hulls: at most this far (meters) inside the full mesh's hull, or this many vertices.
+HULL_TOLERANCE_M = 0.001
+HULL_MAX_VERTICES = 160
 
 _DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)
 
@@ -110,6 +113,32 @@ def mjcf_source_files(mjcf: Path) -> list[Path]:
 
 # --------------------------------------------------------------------------------------------
 # Pose math (pure functions; quaternions wxyz).
+
+
+def reduced_hull(points: np.ndarray, tolerance: float, max_vertices: int) -> np.ndarray:
+    """A subset of `points` (N, 3) whose convex hull leaves no point more than `tolerance`
+    outside (or has max_vertices points): the axis extremes, then repeatedly the point
+    farthest outside the current hull."""
+    from scipy.spatial import ConvexHull
+
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) <= 8:
+        return points
+    chosen = list(
+        dict.fromkeys(
+            int(i) for a in range(3) for i in (points[:, a].argmin(), points[:, a].argmax())
+        )
+    )
+    far = np.linalg.norm(points - points[chosen].mean(axis=0), axis=1)
+    chosen += [i for i in np.argsort(-far)[:4].tolist() if i not in chosen]
+    while len(chosen) < min(max_vertices, len(points)):
+        planes = ConvexHull(points[chosen]).equations  # n . x + d <= 0 inside
+        outside = (points @ planes[:, :3].T + planes[:, 3]).max(axis=1)
+        worst = int(np.argmax(outside))
+        if outside[worst] <= tolerance:
+            break
+        chosen.append(worst)
+    return points[chosen]
 
 
 def quat_wxyz_to_matrix(q: Sequence[float]) -> np.ndarray:
@@ -448,6 +477,9 @@ class _UrdfWriter:
             ET.SubElement(ET.SubElement(vis, "geometry"), geometry[0], **geometry[1])
             ET.SubElement(vis, "material", name=self._material(rgba))
         if collides:
+            if kind == "mesh":
+                hull = self._hull_mesh(model, file)
+                geometry = ("mesh", {"filename": hull, "scale": _fmt(scale)})
             col = ET.SubElement(link, "collision")
             _origin(col, t)
             ET.SubElement(ET.SubElement(col, "geometry"), geometry[0], **geometry[1])
@@ -459,6 +491,21 @@ class _UrdfWriter:
             ET.SubElement(mat, "color", rgba=_fmt(rgba))
             self.materials[name] = mat
         return name
+
+    def _hull_mesh(self, model: _Mjcf, file: Path) -> str:
+        """A convex hull of the mesh with few vertices, beside the copied meshes: pybullet
+        collides a link mesh as the hull of all its vertices, and support mapping over a
+        thousand of them is most of the cost of a step and of a collision query."""
+        rel = f"meshes/{model.path.stem}/{file.stem}.hull.stl"
+        dest = self.out_dir / rel
+        if not dest.exists():
+            import trimesh
+
+            points = trimesh.load(file, force="mesh", process=False).convex_hull.vertices
+            reduced = reduced_hull(points, HULL_TOLERANCE_M, HULL_MAX_VERTICES)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            trimesh.convex.convex_hull(reduced).export(dest)
+        return rel
 
     def _copy_mesh(self, model: _Mjcf, file: Path) -> str:
         """Copy beside the URDF once; URDF paths are relative to the URDF's folder."""

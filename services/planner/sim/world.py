@@ -34,6 +34,9 @@ _FINGER_FRICTION = {"lateralFriction": 1.5, "spinningFriction": 0.02, "frictionA
 # Some rolling resistance: a peach on a dished plate otherwise rocks for ever.
 _OBJECT_FRICTION = {"lateralFriction": 1.0, "spinningFriction": 0.002, "rollingFriction": 0.002}
 RESERVED_BODY_NAMES = ("robot", "ground")
+# Constraint-solver iterations per step (pybullet's default is 50); they are most of a
+# step's cost.
+SOLVER_ITERATIONS = 50
 _NEAR, _FAR = 0.02, 20.0
 
 
@@ -250,6 +253,7 @@ class World(OwnsBulletClient):
     def _build(self, visuals: bool) -> None:
         c, scene, robot = self._p, self.scene, self.robot
         c.setTimeStep(self.time_step_s)
+        c.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS)
         c.setGravity(0, 0, -9.81)
         support = scene.support
         clash = [o.name for o in scene.objects if o.name in (*RESERVED_BODY_NAMES, support.name)]
@@ -457,8 +461,18 @@ class World(OwnsBulletClient):
         args = {"bodyA": self.bodies[a]}
         if b is not None:
             args["bodyB"] = self.bodies[b]
+        return self._contacts(self._p.getContactPoints(**args))
+
+    def near_points(self, a: str, b: str, distance_m: float) -> list[Contact]:
+        """Closest points of bodies `a` and `b` within distance_m (computed now, not from the
+        last step's contact manifold; normal_force_n is 0)."""
+        return self._contacts(
+            self._p.getClosestPoints(self.bodies[a], self.bodies[b], float(distance_m))
+        )
+
+    def _contacts(self, points) -> list[Contact]:
         out = []
-        for pt in self._p.getContactPoints(**args):
+        for pt in points:
             out.append(
                 Contact(
                     body_a=self._names[pt[1]],

@@ -173,7 +173,7 @@ def plan_joint_path(
         if remaining <= 0:
             break
         seed = rng_seed + attempt
-        waypoints = _rrt_connect(checker, valid, q_start, q_goal, seed, remaining, resolution / 2)
+        waypoints = _rrt_connect(checker, valid, q_start, q_goal, seed, remaining, resolution)
         if waypoints is None:
             return fail("timeout", f"no path found within {time_limit_s:g} s", simplify_s)
         t1 = time.perf_counter()

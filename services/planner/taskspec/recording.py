@@ -27,6 +27,7 @@ Quat = tuple[float, float, float, float]
 # Two hand contacts pinch an object when their normals are at least this far from parallel
 # (cosine below -0.5: more than 120 degrees apart), i.e. the fingers press from opposite sides.
 _PINCH_COSINE = -0.5
+PINCH_DISTANCE_M = 0.001
 
 
 @dataclass(frozen=True)
@@ -77,17 +78,25 @@ def gripper_opening(world: World) -> float:
 
 def pinched_objects(world: World) -> frozenset[str]:
     """Objects touched by the hand's links from opposite sides (contact normals more than
-    120 degrees apart): held between the fingers, not merely brushed."""
+    120 degrees apart): held between the fingers, not merely brushed. Touching is the last
+    step's contact manifold or a closest point within PINCH_DISTANCE_M: a manifold point of
+    a finger that slides along the object drops out for a step now and then while the
+    object stays in the hand."""
     hand = set(world.hand_links)
     out = set()
     for name in world.object_names:
-        normals = [
-            np.asarray(c.normal_on_b) for c in world.contacts("robot", name) if c.link_a in hand
-        ]
-        if any(
-            float(a @ b) < _PINCH_COSINE for i, a in enumerate(normals) for b in normals[i + 1 :]
+        for points in (
+            world.contacts("robot", name),
+            world.near_points("robot", name, PINCH_DISTANCE_M),
         ):
-            out.add(name)
+            normals = [np.asarray(c.normal_on_b) for c in points if c.link_a in hand]
+            if any(
+                float(a @ b) < _PINCH_COSINE
+                for i, a in enumerate(normals)
+                for b in normals[i + 1 :]
+            ):
+                out.add(name)
+                break
     return frozenset(out)
 
 
