@@ -295,7 +295,7 @@ class Augmenter:
 
     # --- internals ------------------------------------------------------------------------
 
-    def _sources_by_distance(self, s: int, poses, held_T: Array | None = None) -> list[int]:
+    def sources_by_distance(self, s: int, poses, held_T: Array | None = None) -> list[int]:
         """Source indices ordered by how near their subtask-s reference object sat to where
         it is now (planar distance + yaw_weight_m per radian of heading for grasps) and, for
         a place with the object held as held_T (TCP-from-object), how differently the
@@ -362,7 +362,7 @@ class Augmenter:
             # The nearest source first; the next ones when its carried segment has no IK.
             found = None
             held_T = held[1] if held is not None else None
-            for k in self._sources_by_distance(s, poses, held_T)[: prm.source_tries]:
+            for k in self.sources_by_distance(s, poses, held_T)[: prm.source_tries]:
                 demo, sub = self.sources[k], self.subtasks[k][s]
                 found = self._carry_segment(demo, sub, poses, q_cur, step_limit)
                 if not isinstance(found, Rejection):

@@ -235,6 +235,7 @@ class CollisionChecker(OwnsBulletClient):
         held_object: str | None = None,
         grasp_T: Array | None = None,
         ignore: Ignore = (),
+        clearance_m: float = 0.0,
     ) -> bool:
         """True when arm configuration q (radians) is within the joint limits and free of
         self-collision and of robot (and `held_object`) contact with the environment.
@@ -242,7 +243,9 @@ class CollisionChecker(OwnsBulletClient):
         the TCP; its contacts with the hand are ignored). ignore: body names, or pairs of
         names, whose contacts do not count."""
         return (
-            self.collision_reason(q, held_object=held_object, grasp_T=grasp_T, ignore=ignore)
+            self.collision_reason(
+                q, held_object=held_object, grasp_T=grasp_T, ignore=ignore, clearance_m=clearance_m
+            )
             is None
         )
 
@@ -253,9 +256,11 @@ class CollisionChecker(OwnsBulletClient):
         held_object: str | None = None,
         grasp_T: Array | None = None,
         ignore: Ignore = (),
+        clearance_m: float = 0.0,
     ) -> str | None:
         """None when q is valid (see is_valid), else why: "joint limit: <joint>" or the
-        first colliding pair, "robot/<link> - <body>[/<link>]"."""
+        first colliding pair, "robot/<link> - <body>[/<link>]". clearance_m: how far the
+        held object must stay from other objects (not the support), e.g. while carried."""
         self.calls += 1
         q = np.asarray(q, dtype=np.float64)
         limits = self.joint_limits
@@ -294,6 +299,14 @@ class CollisionChecker(OwnsBulletClient):
                 if name_b in names or held_object in names or (held_object, name_b) in pairs:
                     continue
                 return f"{held_object} - {name_b}"
+            if clearance_m > 0:
+                for name_b in self.object_names:
+                    if name_b == held_object or name_b in names or (held_object, name_b) in pairs:
+                        continue
+                    near = c.getClosestPoints(held_body, self.bodies[name_b], clearance_m)
+                    if near:
+                        gap = min(pt[8] for pt in near)
+                        return f"{held_object} - {name_b} ({gap * 100:.1f} cm apart)"
         return None
 
     # --- internals ------------------------------------------------------------------------

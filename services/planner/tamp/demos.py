@@ -343,6 +343,12 @@ class SourceDemoGenerator:
             self.close()
             raise
 
+    def _fresh_world(self, state) -> World:
+        self.world.close()
+        self.world = World(self.scene)
+        self.world.set_state(state)
+        return self.world
+
     def _is_hand(self, link: str) -> bool:
         return link in set(self.world.hand_links)
 
@@ -375,7 +381,7 @@ class SourceDemoGenerator:
             return None
         world.step(60)  # objects settle on the support
         settled = world.get_state()
-        rollouts = 0
+        rollouts, dirty = 0, False
         poses = {name: world.object_pose(name) for name in world.object_names}
         initial = np.array([[*poses[n][0], *poses[n][1]] for n in world.object_names])
         for name, pose in poses.items():
@@ -391,6 +397,11 @@ class SourceDemoGenerator:
                 reasons.append(("infeasible_skeleton", solution.reason))
                 continue
             for c, candidate in enumerate(solution.candidates):
+                if dirty:
+                    # The last candidate's rollout failed and left the arm and objects
+                    # elsewhere; refine and execute this one from the settled layout again,
+                    # in a new world (no contact or solver state carried over).
+                    world, dirty = self._fresh_world(settled), False
                 refined = refine_candidate(
                     world,
                     self.checker,
@@ -406,9 +417,7 @@ class SourceDemoGenerator:
                 if not refined.success:
                     reasons.append((refined.failure, refined.reason))
                     continue
-                if rollouts:
-                    world.set_state(settled)
-                rollouts += 1
+                rollouts, dirty = rollouts + 1, True
                 last_try = rollouts >= prm.executions_per_episode
                 t0 = time.perf_counter()
                 execution = execute_segments(

@@ -116,13 +116,15 @@ def plan_joint_path(
     held_object: str | None = None,
     grasp_T: Array | None = None,
     ignore: Ignore = (),
+    clearance_m: float = 0.0,
 ) -> MotionResult:
     """A collision-free joint path q_start -> q_goal (radians) for checker's arm.
 
     resolution: the largest per-joint step (rad) between checked configurations, for the
     planner's motion checks, the shortcuts and the returned path, which is re-checked
     RECHECK_FACTOR times finer before it is returned. rng_seed seeds
-    OMPL and the shortcutting. held_object / grasp_T / ignore: as CollisionChecker.is_valid.
+    OMPL and the shortcutting. held_object / grasp_T / ignore / clearance_m: as
+    CollisionChecker.collision_reason.
     """
     t0 = time.perf_counter()
     calls0 = checker.calls
@@ -131,7 +133,12 @@ def plan_joint_path(
     n = len(checker.robot.arm_joints)
     if q_start.shape != (n,) or q_goal.shape != (n,):
         raise ValueError(f"q_start and q_goal need shape ({n},)")
-    kwargs = {"held_object": held_object, "grasp_T": grasp_T, "ignore": tuple(ignore)}
+    kwargs = {
+        "held_object": held_object,
+        "grasp_T": grasp_T,
+        "ignore": tuple(ignore),
+        "clearance_m": clearance_m,
+    }
 
     def valid(q: Array) -> bool:
         return checker.is_valid(q, **kwargs)

@@ -118,8 +118,9 @@ class Candidate:
 class SkeletonSolution:
     """solve_skeleton's outcome. success: some combination of particles satisfied every
     constraint (each manipulation's part from one particle, see combine_manipulations);
-    satisfied: how many combinations (at most the beam); candidates best first. violations: how many particles failed each constraint (a
-    particle can fail several). reason: why none satisfied (empty on success)."""
+    satisfied: how many combinations (at most the beam); candidates best first.
+    violations: how many particles failed each constraint (a particle can fail several).
+    reason: why none satisfied (empty on success)."""
 
     success: bool
     manipulations: tuple[Manipulation, ...]
@@ -387,7 +388,7 @@ def combine_manipulations(
                 options = [k for k, c in zip(mine, clear, strict=True) if c]
             else:
                 options = mine
-            grown.extend((ks + (k,), total + costs[i][k]) for k in options)
+            grown.extend(((*ks, k), total + costs[i][k]) for k in options)
         grown.sort(key=lambda item: item[1])
         partial = grown[:beam]
         if not partial:

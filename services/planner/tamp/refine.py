@@ -30,7 +30,9 @@ AUX_OFFSET_FRACTIONS = (1.0, 0.7, 0.5)
 @dataclass(frozen=True)
 class MotionParams:
     """Offsets (meters) of the auxiliary poses, speed as fractions of the robot's joint
-    velocity limits, joint acceleration (rad/s^2) and OMPL budgets."""
+    velocity limits, joint acceleration (rad/s^2), OMPL budgets, and how far a carried
+    object stays from the other objects while it is carried (holding_clearance_m: its pose
+    in the hand shifts a little under the lift's acceleration)."""
 
     approach_m: float = 0.10
     lift_m: float = 0.10
@@ -41,6 +43,7 @@ class MotionParams:
     acceleration_rad_s2: float = 3.0
     holding_acceleration_rad_s2: float = 1.5
     time_limit_s: float = 1.0
+    holding_clearance_m: float = 0.01
     line_step_rad: float = 0.02
     aux_position_tolerance_m: float = 0.005
     return_home: bool = True
@@ -179,7 +182,9 @@ def refine_candidate(
         t0 = time.perf_counter()
         why = (
             checker.collision_reason(q["pre-grasp"])
-            or checker.collision_reason(q_pick, ignore=touch)
+            # The open hand reaches its grasp without touching the object: a finger that
+            # brushes it on the way in pushes it out of the grasp.
+            or checker.collision_reason(q_pick)
             or checker.closing_reason(q_pick, obj)
             or checker.collision_reason(q_place, ignore=((obj, m.target),), **held)
         )
@@ -187,7 +192,7 @@ def refine_candidate(
         if why:
             return fail("collision", f"{obj}: {why}")
         for problem in (
-            line_ok(q["pre-grasp"], q_pick, f"approach {obj}", ignore=touch),
+            line_ok(q["pre-grasp"], q_pick, f"approach {obj}"),
             line_ok(q_pick, q["lift"], f"lift {obj}", ignore=((obj, support),), **held),
         ):
             if problem:
@@ -206,7 +211,12 @@ def refine_candidate(
         # Carry from the lifted pose: the object travels with the hand.
         checker.set_object_pose(obj, *matrix_pose(checker.tcp_pose(q["lift"]) @ grasp_T))
         path = plan(
-            q["lift"], q["above placement"], f"MoveHolding {obj}", rng_seed + 10 * i + 1, **held
+            q["lift"],
+            q["above placement"],
+            f"MoveHolding {obj}",
+            rng_seed + 10 * i + 1,
+            clearance_m=params.holding_clearance_m,
+            **held,
         )
         if isinstance(path, str):
             return fail("motion", path)

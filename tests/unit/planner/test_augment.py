@@ -15,7 +15,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from services.core.manifest import parse_manifest
-from services.planner.augment.generate import Augmenter, AugmentReport, symmetric_frame
+from services.planner.augment.generate import (
+    Augmenter,
+    AugmentParams,
+    AugmentReport,
+    symmetric_frame,
+)
 from services.planner.augment.plausibility import (
     PlausibilityParams,
     bumped_before_grasp,
@@ -97,6 +102,26 @@ def test_a_carried_segment_keeps_its_pose_relative_to_the_object(symmetry):
         np.testing.assert_allclose(
             np.linalg.inv(frame) @ moved, np.linalg.inv(source_frame) @ ee, atol=1e-12
         )
+
+
+def test_a_place_prefers_the_source_that_held_the_object_the_same_way():
+    scene, spec, demos = block_into_bowl()
+    # Only the bowl's distance counts without the in-hand term; with it, holding the block
+    # as source k did makes source k the first choice for the place, wherever the bowl is.
+    with Augmenter(scene, spec, demos, params=AugmentParams(in_hand_weight=0.0)) as aug:
+        names = aug.world.object_names
+        place = next(s for s, sub in enumerate(aug.template) if sub.kind != "grasp")
+        start = demos[0].initial_poses
+        poses = {n: (start[i, :3], start[i, 3:]) for i, n in enumerate(names)}
+        plain = aug.sources_by_distance(place, poses)
+    with Augmenter(scene, spec, demos, params=AugmentParams(in_hand_weight=100.0)) as aug:
+        for k, demo in enumerate(demos):
+            sub = aug.subtasks[k][place]
+            i_obj = names.index(sub.obj)
+            obj, ee = demo.object_poses[sub.start, i_obj], demo.ee_pose[sub.start]
+            held = np.linalg.inv(pose_matrix(ee[:3], ee[3:])) @ pose_matrix(obj[:3], obj[3:])
+            assert aug.sources_by_distance(place, poses, held)[0] == k
+        assert aug.sources_by_distance(place, poses) == plain
 
 
 def _yaw_quat(yaw: float) -> np.ndarray:

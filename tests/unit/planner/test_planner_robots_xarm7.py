@@ -249,3 +249,26 @@ def test_config_facts(xarm7):
     assert xarm7.gripper_open == (0.0,) * 6 and xarm7.gripper_closed == (0.85,) * 6
     assert xarm7.joint_velocity_limits == pytest.approx((np.pi,) * 7)
     assert xarm7.ee_link == "right_hand" and xarm7.wrist_camera_link == "right_hand"
+
+
+def test_collision_hulls_are_small_and_within_a_millimetre_of_the_mesh(xarm7):
+    import trimesh
+    from scipy.spatial import ConvexHull
+
+    from services.planner.robots.mjcf_to_urdf import HULL_MAX_VERTICES, HULL_TOLERANCE_M
+
+    root = ET.parse(xarm7.urdf).getroot()
+    collisions = root.findall(".//collision/geometry/mesh")
+    visuals = {m.get("filename") for m in root.findall(".//visual/geometry/mesh")}
+    assert collisions and all(m.get("filename").endswith(".hull.stl") for m in collisions)
+    for mesh in collisions:
+        hull = trimesh.load(xarm7.urdf.parent / mesh.get("filename"), force="mesh")
+        assert len(hull.vertices) <= HULL_MAX_VERTICES
+        full = mesh.get("filename").replace(".hull.stl", ".stl")
+        assert full in visuals or (xarm7.urdf.parent / full).exists()
+        points = trimesh.load(xarm7.urdf.parent / full, force="mesh").vertices
+        planes = ConvexHull(hull.vertices).equations
+        outside = (points @ planes[:, :3].T + planes[:, 3]).max(axis=1)
+        if len(hull.vertices) < HULL_MAX_VERTICES:
+            assert outside.max() <= HULL_TOLERANCE_M + 1e-9
+        assert outside.max() <= 3 * HULL_TOLERANCE_M

@@ -21,6 +21,7 @@ from services.planner.tamp.execute import (
     Segment,
     execute_segments,
     plan_pick_and_place,
+    top_down_wxyz,
 )
 from services.planner.tamp.timing import time_parameterize
 from services.planner.taskspec import evaluate_rubric
@@ -95,3 +96,28 @@ def test_segment_rejects_unknown_operators():
         Segment("Fly", traj, 1.0)
     with pytest.raises(ValueError, match="open fraction"):
         Segment("MoveFree", traj, 1.5)
+
+
+def test_fingers_closing_into_the_table_are_caught_before_execution():
+    scene, _ = block_into_bowl()
+    with World(scene) as world, CollisionChecker(world) as checker:
+        block, _ = world.object_pose("blue_block")
+        top = scene.support.top_z
+        before = checker.gripper_positions
+
+        def top_down_at(height: float) -> np.ndarray:
+            ik = world.inverse_kinematics(
+                [block[0] + 0.12, block[1], top + height], top_down_wxyz(0)
+            )
+            assert ik.success, height
+            return ik.joint_positions
+
+        # Lower the open hand until it would touch the table (the TCP is the closed
+        # fingertips' centre; open, the tips sit well above it): linkage fingertips swing
+        # down as they close, so just above that height they hit the table.
+        heights = np.arange(0.03, -0.05, -0.0005)
+        lowest = next(h for h in heights if checker.collision_reason(top_down_at(h - 0.0005)))
+        why = checker.closing_reason(top_down_at(lowest), "blue_block")
+        assert why is not None and "table" in why
+        assert checker.closing_reason(top_down_at(0.03), "blue_block") is None
+        assert checker.gripper_positions == before

@@ -20,8 +20,11 @@ from services.planner.sim.world import World
 from services.planner.tamp.collision import CollisionChecker
 from services.planner.tamp.domain import enumerate_skeletons
 from services.planner.tamp.particles import (
+    Manipulation,
     ParticleOptimiser,
     ParticleParams,
+    combine_manipulations,
+    diverse_first,
     footprint_corners,
     footprints_overlap,
     pose_matrix,
@@ -153,6 +156,42 @@ def test_fruit_packing_places_both_fruit_apart_on_the_plate():
         for c, n in ((banana, "banana"), (peach, "peach"))
     ]
     assert not footprints_overlap(corners[0], corners[1])[0]
+
+
+def _square(cx: float, cy: float, half: float = 0.02) -> np.ndarray:
+    return np.array(
+        [
+            [cx - half, cy - half],
+            [cx + half, cy - half],
+            [cx + half, cy + half],
+            [cx - half, cy + half],
+        ]
+    )
+
+
+def test_combination_takes_each_manipulation_from_its_best_particle_without_overlap():
+    on_plate = [Manipulation("a", "plate", "on", 1, 3), Manipulation("b", "plate", "on", 5, 7)]
+    # Particle 0 satisfies only manipulation a, particle 1 only b (no single particle does
+    # both); particle 2 satisfies b but puts it where particle 0 put a.
+    ok = [[0], [1, 2]]
+    costs = [[1.0, 9.0, 9.0], [9.0, 3.0, 2.0]]
+    corners = [
+        np.stack([_square(0.0, 0.0), _square(0.5, 0.5), _square(0.9, 0.9)]),
+        np.stack([_square(0.5, 0.5), _square(0.2, 0.0), _square(0.0, 0.0)]),
+    ]
+    combos = combine_manipulations(on_plate, ok, costs, corners, beam=8)
+    assert combos == [((0, 1), 4.0)]  # (0, 2) is cheaper but overlaps
+    elsewhere = [on_plate[0], Manipulation("b", "bowl", "in", 5, 7)]
+    combos = combine_manipulations(elsewhere, ok, costs, corners, beam=8)
+    assert [ks for ks, _ in combos] == [(0, 2), (0, 1)]  # other targets never clash
+    assert combine_manipulations(on_plate, [[0], []], costs, corners, beam=8) == []
+
+
+def test_candidates_differ_in_their_grasps_first():
+    ranked = [5, 6, 7, 8]
+    keys = [(0, 1), (0, 1), (2, 1), (0, 1)]
+    assert diverse_first(ranked, keys, 3) == [5, 7, 6]
+    assert diverse_first(ranked, keys, 10) == [5, 7, 6, 8]
 
 
 def test_spheres_cover_the_links_and_box_penetration_is_signed_distance():
