@@ -213,7 +213,8 @@ def gsplat_section(counts: list[int], seed: int) -> dict:
 def stage_section(frames: int, width: int, height: int) -> dict:
     """The render stage's own work on one recorded trajectory of examples/block_into_bowl:
     compose + rasterise both cameras per frame, then lerobot's writer; encode fps per camera
-    stream = frames / (writer seconds - 0) measured on already-rendered images."""
+    stream = frames / writer seconds on already-rendered images (both streams encode at once,
+    one thread each), for h264 (the default) and libsvtav1 (LeRobot's default) in turn."""
     import shutil
     import tempfile
 
@@ -242,18 +243,27 @@ def stage_section(frames: int, width: int, height: int) -> dict:
         images.append(comp.render_frame(q, 1.0, poses))
     render_s = time.perf_counter() - t0
     state = np.zeros((frames, 8), np.float32)
-    root = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
-    t0 = time.perf_counter()
-    write_dataset(
-        root,
-        "bench/render",
-        fps=20,
-        robot_type="xarm7",
-        features=dataset_features(width, height, list(robot.arm_joints)),
-        episodes=[EpisodeRecord(state, state, iter(images), "bench")],
-    )
-    encode_s = time.perf_counter() - t0
-    shutil.rmtree(root.parent, ignore_errors=True)
+    encode = {}
+    for codec in ("h264", "libsvtav1"):  # the default, then LeRobot's own default (baseline)
+        root = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
+        t0 = time.perf_counter()
+        write_dataset(
+            root,
+            "bench/render",
+            fps=20,
+            robot_type="xarm7",
+            features=dataset_features(width, height, list(robot.arm_joints)),
+            episodes=[EpisodeRecord(state, state, iter(images), "bench")],
+            vcodec=codec,
+        )
+        seconds = time.perf_counter() - t0
+        size = sum(f.stat().st_size for f in root.rglob("*.mp4"))
+        shutil.rmtree(root.parent, ignore_errors=True)
+        encode[codec] = {
+            "encode_fps_per_camera_stream": frames / seconds,
+            "video_bytes_per_frame_both_cameras": size / frames,
+        }
+    encode_s = frames / encode["h264"]["encode_fps_per_camera_stream"]
     # An accepted BlockIntoBowl demo is about 170 frames at 20 fps (measured in the TAMP bench).
     frames_per_demo = 170
     per_frame = (render_s + encode_s) / frames
@@ -264,6 +274,7 @@ def stage_section(frames: int, width: int, height: int) -> dict:
         "frames": frames,
         "render_s_per_frame_both_cameras": render_s / frames,
         "encode_fps_per_camera_stream": frames / encode_s,
+        "encode_by_codec": encode,
         "machine_s_per_accepted_demo": per_frame * frames_per_demo,
         "splats": "mesh fallback (the reconstruction's background adds its own Gaussians)",
     }
@@ -303,6 +314,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="50k only, 2 reps")
+    parser.add_argument(
+        "--stage-only", action="store_true", help="only the render stage (compose + encode)"
+    )
     args = parser.parse_args()
     pin_torch_to_one_thread()
     counts = [50_000] if args.quick else [50_000, 200_000, 500_000]
@@ -337,14 +351,16 @@ def main() -> None:
             "the process had a core to itself.",
         ],
     }
-    report["forward"] = forward_section(counts, {50_000, 200_000}, args.seed, reps)
-    report["threads"]["numba_threading_layer"] = numba.threading_layer()
-    report["backward"] = backward_section(50_000, args.seed, reps)
-    report["gsplat"] = gsplat_section(counts, args.seed)
+    if not args.stage_only:
+        report["forward"] = forward_section(counts, {50_000, 200_000}, args.seed, reps)
+        report["threads"]["numba_threading_layer"] = numba.threading_layer()
+        report["backward"] = backward_section(50_000, args.seed, reps)
+        report["gsplat"] = gsplat_section(counts, args.seed)
     report["stage"] = [stage_section(40 if args.quick else 100, 640, 480)]
     print("render stage:", json.dumps(report["stage"], default=float))
     report["total_seconds"] = round(time.perf_counter() - started, 1)
-    print_table(report)
+    if not args.stage_only:
+        print_table(report)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2, default=float))
     print(f"wrote {args.out} ({report['total_seconds']} s)")

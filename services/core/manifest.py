@@ -172,6 +172,10 @@ class Generation(_Model):
         default="joint",
         description="dataset actions: next joint target + gripper, or next TCP pose + gripper",
     )
+    video_codec: Literal["h264", "hevc", "libsvtav1"] = Field(
+        default="h264",
+        description="dataset video codec (h264 encodes about 2.8x faster than AV1 here)",
+    )
     splat_preset: Literal["demo", "default", "quality"] = Field(
         default="default",
         description="Gaussian-splat training budget (demo: minutes on a laptop CPU)",

@@ -91,10 +91,11 @@ def write_dataset(
     robot_type: str,
     features: dict,
     episodes: Iterable[EpisodeRecord],
-    vcodec: str = "libsvtav1",
+    vcodec: str = "h264",
 ) -> tuple[int, int]:
     """Write `episodes` into a new LeRobot dataset at `root` (replaced if it exists, so a
-    rerun overwrites and never appends). Returns (episodes, frames)."""
+    rerun overwrites and never appends), videos encoded with `vcodec` (lerobot's names:
+    h264, hevc, libsvtav1). Returns (episodes, frames)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)

@@ -112,6 +112,7 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
             gen.width, gen.height, list(robot.arm_joints), action_space=gen.action_space
         ),
         episodes=episodes(),
+        vcodec=gen.video_codec,
     )
     (ctx.workdir / "episodes.json").write_text(
         json.dumps([int(_TRIAL.search(k).group(1)) for k in mine]) + "\n"

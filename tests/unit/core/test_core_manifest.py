@@ -95,6 +95,8 @@ BAD_MANIFESTS = [
      "objects.0.size_m.1", "greater than 0"),
     ("negative declared time", _set("human_time.calibration_s", -5),
      "human_time.calibration_s", "greater than or equal to 0"),
+    ("unknown video codec", _set("generation.video_codec", "mjpeg"),
+     "generation.video_codec", "'h264'"),
 ]
 
 
