@@ -1,0 +1,63 @@
+"""Captures that cannot be reconstructed fail the whole job (embedded orchestrator, the
+default DAG) at the first stage that can tell, with a message a user can act on, and no
+planning or rendering stage ever starts."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from services.core.manifest import parse_manifest
+from services.store.models import StageRun
+from services.workers.executor import local_tenant_id, open_embedded, run_job_to_completion
+from services.workers.submission import UploadedVideo, submit_job
+
+pytestmark = pytest.mark.e2e
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "block_into_bowl"
+
+
+def _blank_video(path: Path, *, frames: int = 72) -> Path:
+    """A grey 3 s clip: decodable, but nothing for SfM to match."""
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=24)
+        stream.width, stream.height, stream.pix_fmt = 320, 240, "yuv420p"
+        grey = np.full((240, 320, 3), 128, np.uint8)
+        for _ in range(frames):
+            for packet in stream.encode(av.VideoFrame.from_ndarray(grey, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+def _run(tmp_path: Path, video: Path):
+    manifest = parse_manifest(json.loads((EXAMPLE / "manifest.json").read_text()))
+    rt = open_embedded(tmp_path / "rt")
+    ready: list = []
+    result = submit_job(
+        rt,
+        tenant_id=local_tenant_id(rt),
+        manifest=manifest,
+        video=UploadedVideo.from_path(video),
+        enqueue=ready.extend,
+    )
+    job = run_job_to_completion(rt, result.job_id, ready, show_progress=False)
+    with rt.session() as s:
+        rows = s.scalars(select(StageRun).where(StageRun.job_id == job.id)).all()
+        started = {r.stage: r.state for r in rows if r.attempts > 0}
+    return job, started
+
+
+def test_a_blank_capture_fails_the_job_at_ingest_with_an_actionable_message(tmp_path):
+    job, started = _run(tmp_path, _blank_video(tmp_path / "blank.mp4"))
+    assert job.status == "failed"
+    assert "ingest" in job.error and "featureless" in job.error, job.error
+    assert started.get("ingest") == "failed"
+    later = {"reconstruct", "align", "decompose", "tamp", "augment", "render", "assemble"}
+    assert not later & set(started), started
