@@ -244,6 +244,20 @@ def stage_section(frames: int, width: int, height: int) -> dict:
     render_s = time.perf_counter() - t0
     state = np.zeros((frames, 8), np.float32)
     encode = {}
+    # Warm-up: the first dataset written in a process pays for lerobot's and the codecs'
+    # initialisation (about a second), which would go to whichever codec ran first.
+    warm = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
+    for codec in ("h264", "libsvtav1"):
+        write_dataset(
+            warm,
+            "bench/warm",
+            fps=20,
+            robot_type="xarm7",
+            features=dataset_features(width, height, list(robot.arm_joints)),
+            episodes=[EpisodeRecord(state[:4], state[:4], iter(images[:4]), "warm")],
+            vcodec=codec,
+        )
+    shutil.rmtree(warm.parent, ignore_errors=True)
     for codec in ("h264", "libsvtav1"):  # the default, then LeRobot's own default (baseline)
         root = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
         t0 = time.perf_counter()

@@ -174,7 +174,8 @@ class Generation(_Model):
     )
     video_codec: Literal["h264", "hevc", "libsvtav1"] = Field(
         default="h264",
-        description="dataset video codec (h264 encodes about 2.8x faster than AV1 here)",
+        description="dataset video codec (libsvtav1 is LeRobot's default; h264 encoded "
+        "faster and smaller on rendered frames here)",
     )
     splat_preset: Literal["demo", "default", "quality"] = Field(
         default="default",
