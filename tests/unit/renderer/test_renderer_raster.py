@@ -74,6 +74,23 @@ def test_numba_matches_the_torch_reference(seed, count, degree, size):
     assert ref.alpha.max() > 0.9 and ref.stats.blended_per_pixel > 1.0  # not a trivial image
 
 
+def _gsplat_on_cuda() -> bool:
+    import importlib.util
+
+    return torch.cuda.is_available() and importlib.util.find_spec("gsplat") is not None
+
+
+@pytest.mark.skipif(not _gsplat_on_cuda(), reason="needs CUDA and gsplat (a GPU machine)")
+def test_gsplat_matches_the_torch_reference():
+    size = (160, 120)
+    cam = make_camera(*size, fx=0.9 * size[0])
+    g = make_scene(cam, 1500, seed=2, sh_degree=3, overscan=1.5, sh_rest_std=0.3)
+    fast = render(g.to(device="cuda"), cam, backend="gsplat", background=BACKGROUND)
+    ref = render(g, cam, backend="torch", background=BACKGROUND)
+    # gsplat's own tiling and its 3-sigma / alpha cut-offs differ slightly from ours.
+    assert psnr(fast.rgb.cpu(), ref.rgb) >= 35.0
+
+
 def test_dense_scene_terminates_like_the_reference():
     cam = make_camera(64, 48, fx=60)
     g = make_scene(cam, 1200, seed=3, scale_range_m=(0.05, 0.3), opacity_range=(0.5, 0.9999))
