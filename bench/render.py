@@ -244,32 +244,28 @@ def stage_section(frames: int, width: int, height: int) -> dict:
     render_s = time.perf_counter() - t0
     state = np.zeros((frames, 8), np.float32)
     encode = {}
-    # Warm-up: the first dataset written in a process pays for lerobot's and the codecs'
-    # initialisation (about a second), which would go to whichever codec ran first.
-    warm = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
-    for codec in ("h264", "libsvtav1"):
-        write_dataset(
-            warm,
-            "bench/warm",
-            fps=20,
-            robot_type="xarm7",
-            features=dataset_features(width, height, list(robot.arm_joints)),
-            episodes=[EpisodeRecord(state[:4], state[:4], iter(images[:4]), "warm")],
-            vcodec=codec,
-        )
-    shutil.rmtree(warm.parent, ignore_errors=True)
-    for codec in ("h264", "libsvtav1"):  # the default, then LeRobot's own default (baseline)
-        root = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
-        t0 = time.perf_counter()
+
+    def write(root: Path, n: int, codec: str) -> None:
         write_dataset(
             root,
             "bench/render",
             fps=20,
             robot_type="xarm7",
             features=dataset_features(width, height, list(robot.arm_joints)),
-            episodes=[EpisodeRecord(state, state, iter(images), "bench")],
+            episodes=[EpisodeRecord(state[:n], state[:n], iter(images[:n]), "bench")],
             vcodec=codec,
         )
+
+    # Warm-up: the first dataset written in a process pays for lerobot's and the codecs'
+    # initialisation (about a second), which would go to whichever codec ran first.
+    warm = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
+    for codec in ("h264", "libsvtav1"):
+        write(warm, 4, codec)
+    shutil.rmtree(warm.parent, ignore_errors=True)
+    for codec in ("h264", "libsvtav1"):  # the default, then LeRobot's own default (baseline)
+        root = Path(tempfile.mkdtemp(prefix="bench-render-")) / "ds"
+        t0 = time.perf_counter()
+        write(root, frames, codec)
         seconds = time.perf_counter() - t0
         size = sum(f.stat().st_size for f in root.rglob("*.mp4"))
         shutil.rmtree(root.parent, ignore_errors=True)

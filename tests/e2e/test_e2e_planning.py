@@ -16,8 +16,8 @@ from sqlalchemy import select
 from services.core.dag import DagNode, Queue
 from services.core.manifest import parse_manifest
 from services.store.models import Job, StageRun
-from services.workers.executor import local_tenant_id, open_embedded, run_job_to_completion
-from services.workers.submission import UploadedVideo, submit_job
+from services.workers.executor import local_tenant_id
+from tests.e2e.helpers import run_embedded_job
 
 pytestmark = pytest.mark.e2e
 
@@ -35,21 +35,10 @@ def test_a_job_plans_source_demos_and_augments_them(tmp_path, small_video):
     data["generation"].update(
         {"source_demos": 2, "target_demos": 4, "augment_trials_per_shard": 3, "seed": 4}
     )
-    manifest = parse_manifest(data)
-    rt = open_embedded(tmp_path / "rt")
-    ready: list = []
-    result = submit_job(
-        rt,
-        tenant_id=local_tenant_id(rt),
-        manifest=manifest,
-        video=UploadedVideo.from_path(small_video),
-        enqueue=ready.extend,
-        dag=DAG,
-    )
-    job = run_job_to_completion(rt, result.job_id, ready, show_progress=False)
+    rt, job = run_embedded_job(tmp_path / "rt", parse_manifest(data), small_video, DAG)
     assert (job.status, job.error) == ("succeeded", None)
     with rt.session() as s:
-        job = s.get(Job, result.job_id)
+        job = s.get(Job, job.id)
         rows = s.scalars(select(StageRun).where(StageRun.job_id == job.id)).all()
         augment = sorted((r for r in rows if r.stage == "augment"), key=lambda r: r.shard)
         tamp = next(r for r in rows if r.stage == "tamp")
@@ -98,17 +87,7 @@ def test_accepted_trials_become_a_published_lerobot_dataset(tmp_path, small_vide
             "height": 72,
         }
     )
-    rt = open_embedded(tmp_path / "rt")
-    ready: list = []
-    result = submit_job(
-        rt,
-        tenant_id=local_tenant_id(rt),
-        manifest=parse_manifest(data),
-        video=UploadedVideo.from_path(small_video),
-        enqueue=ready.extend,
-        dag=DATASET_DAG,
-    )
-    job = run_job_to_completion(rt, result.job_id, ready, show_progress=False)
+    rt, job = run_embedded_job(tmp_path / "rt", parse_manifest(data), small_video, DATASET_DAG)
     assert (job.status, job.error) == ("succeeded", None)
     store = rt.store
     prefix = f"datasets/{local_tenant_id(rt)}/{job.id}/"

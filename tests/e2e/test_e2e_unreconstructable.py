@@ -14,8 +14,7 @@ from sqlalchemy import select
 
 from services.core.manifest import parse_manifest
 from services.store.models import StageRun
-from services.workers.executor import local_tenant_id, open_embedded, run_job_to_completion
-from services.workers.submission import UploadedVideo, submit_job
+from tests.e2e.helpers import run_embedded_job
 
 pytestmark = pytest.mark.e2e
 
@@ -38,16 +37,7 @@ def _blank_video(path: Path, *, frames: int = 72) -> Path:
 
 def _run(tmp_path: Path, video: Path):
     manifest = parse_manifest(json.loads((EXAMPLE / "manifest.json").read_text()))
-    rt = open_embedded(tmp_path / "rt")
-    ready: list = []
-    result = submit_job(
-        rt,
-        tenant_id=local_tenant_id(rt),
-        manifest=manifest,
-        video=UploadedVideo.from_path(video),
-        enqueue=ready.extend,
-    )
-    job = run_job_to_completion(rt, result.job_id, ready, show_progress=False)
+    rt, job = run_embedded_job(tmp_path / "rt", manifest, video)
     with rt.session() as s:
         rows = s.scalars(select(StageRun).where(StageRun.job_id == job.id)).all()
         started = {r.stage: r.state for r in rows if r.attempts > 0}
