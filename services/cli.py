@@ -296,6 +296,16 @@ def run(
         raise typer.Exit(2) from None
     typer.echo("")
     _print_job(result.report)
+    decompose = next(
+        (st for st in result.report.get("stages", []) if st["stage"] == "decompose"), None
+    )
+    view_psnr = (decompose or {}).get("metrics", {}).get("capture_view_psnr_db")
+    if view_psnr is not None:
+        typer.echo(
+            f"capture view: fixed camera rendered from the reconstruction vs the fixed still: "
+            f"PSNR {view_psnr:.1f} dB ({result.store_dir}/jobs/{result.job_id}/decompose/0/"
+            "capture_view.png)"
+        )
     typer.echo(f"outputs: {result.store_dir}/jobs/{result.job_id}/")
     typer.echo(f"records: {result.workdir / 'dream.db'}")
     if result.status == "succeeded" and result.dataset_dir is not None:

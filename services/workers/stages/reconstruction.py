@@ -9,6 +9,7 @@ measured value and the threshold before any planning or rendering starts."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from services.core.errors import StageError
@@ -170,6 +171,8 @@ def run_decompose(ctx: ShardContext) -> ShardOutcome:
         )
     out = work / "out"
     save_decomposition(result, out)
+    ctx.progress(0.8, "rendering the fixed camera at the capture viewpoint")
+    view_psnr = _capture_view_psnr(ctx, out, robot)
     ctx.store.delete_prefix(ctx.key() + "/")
     artifacts = ctx.upload_dir(out)
     return ShardOutcome(
@@ -178,6 +181,35 @@ def run_decompose(ctx: ShardContext) -> ShardOutcome:
             "background": stats.background,
             "near_robot_fraction": near,
             "link_sources": dict(result.link_sources),
+            "capture_view_psnr_db": view_psnr,
             "stats": stats.to_dict(),
         },
     )
+
+
+def _capture_view_psnr(ctx: ShardContext, assets: Path, robot) -> float | None:
+    """PSNR (dB) of the decomposed scene rendered from the fixed camera at the capture-time
+    joints (background + robot, gripper open) against the uploaded fixed still, or None when
+    the job has no still. The movable objects are left out: the capture shows the static
+    workspace (they are placed per episode). Writes capture_view.png beside the assets."""
+    import numpy as np
+    from PIL import Image
+
+    from services.reconstruction.decompose import load_decomposition
+    from services.renderer.compose import FrameComposer
+    from services.workers.submission import still_key
+
+    key = still_key(ctx.upload_key, "fixed_still")
+    if not ctx.store.exists(key):
+        return None
+    still_path = ctx.workdir / "fixed_still.png"
+    ctx.store.get_file(key, still_path)
+    still = np.asarray(Image.open(still_path).convert("RGB"), dtype=np.float64) / 255.0
+    h, w = still.shape[:2]
+    composer = FrameComposer(
+        load_decomposition(assets), robot, ctx.manifest.cameras, size=(w, h), backend="numba"
+    )
+    front, _ = composer.render_frame(ctx.manifest.robot.capture_joint_positions, 1.0, {})
+    Image.fromarray(front).save(assets / "capture_view.png")
+    mse = float(np.mean((front / 255.0 - still) ** 2))
+    return round(10.0 * math.log10(1.0 / max(mse, 1e-12)), 2)
