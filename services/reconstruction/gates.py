@@ -21,6 +21,8 @@ class QualityGates:
     """Thresholds a reconstruction must meet (pixels, millimetres, degrees, percent).
 
     min_registered_fraction: registered frames / sampled frames.
+    min_registered_frames: registered frames at all: splat training holds some out, and a
+        handful of views cannot constrain a workspace (checked before any training).
     max_reprojection_error_px: mean SfM reprojection error.
     max_alignment_residual_mm: RMS distance of the robot points to the posed robot surface.
     min_inlier_ratio: share of the robot points within the inlier distance of the surface.
@@ -42,6 +44,7 @@ class QualityGates:
     """
 
     min_registered_fraction: float = 0.8
+    min_registered_frames: int = 12
     max_reprojection_error_px: float = 1.5
     max_alignment_residual_mm: float = 6.0
     min_inlier_ratio: float = 0.5
@@ -59,6 +62,8 @@ class QualityGates:
         for name in ("min_registered_fraction", "min_inlier_ratio", "min_anchor_inlier_ratio"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
+        if self.min_registered_frames < 2:
+            raise ValueError("min_registered_frames must be at least 2")
         for name in (
             "max_reprojection_error_px",
             "max_alignment_residual_mm",
@@ -134,6 +139,17 @@ def check_reconstruction_gates(
     the two estimates (when both exist; `disagreement` = sim3_error(robot, anchor))."""
     out: list[GateResult] = []
     if sfm is not None:
+        out.append(
+            _gate(
+                "registered_frames",
+                "registered frames",
+                sfm.registered,
+                gates.min_registered_frames,
+                "min",
+                fmt="d",
+                hint="the capture is too short: film 20-30 s around the workspace",
+            )
+        )
         out.append(
             _gate(
                 "registered_fraction",

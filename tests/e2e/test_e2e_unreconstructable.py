@@ -1,6 +1,7 @@
 """Captures that cannot be reconstructed fail the whole job (embedded orchestrator, the
 default DAG) at the first stage that can tell, with a message a user can act on, and no
-planning or rendering stage ever starts."""
+planning or rendering stage ever starts: a blank video at ingest, a too-short one at the SfM
+gate before any splat training. (A capture with the robot out of view is not covered yet.)"""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from sqlalchemy import select
 from services.core.manifest import parse_manifest
 from services.store.models import StageRun
 from tests.e2e.helpers import run_embedded_job
+from tests.factories.video import make_video
 
 pytestmark = pytest.mark.e2e
 
@@ -50,4 +52,15 @@ def test_a_blank_capture_fails_the_job_at_ingest_with_an_actionable_message(tmp_
     assert "ingest" in job.error and "featureless" in job.error, job.error
     assert started.get("ingest") == "failed"
     later = {"reconstruct", "align", "decompose", "tamp", "augment", "render", "assemble"}
+    assert not later & set(started), started
+
+
+def test_a_capture_too_short_to_reconstruct_fails_at_the_sfm_gate_before_training(tmp_path):
+    # Four distinct frames pass sampling and all register, but cannot make a workspace.
+    job, started = _run(tmp_path, make_video(tmp_path / "short.mp4", frames=4, fps=4))
+    assert job.status == "failed"
+    assert "reconstruct" in job.error and "registered frames 4 < 12" in job.error, job.error
+    assert "too short" in job.error
+    assert started.get("reconstruct") == "failed"
+    later = {"align", "decompose", "tamp", "augment", "render", "assemble"}
     assert not later & set(started), started

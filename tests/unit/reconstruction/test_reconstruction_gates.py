@@ -100,6 +100,14 @@ def test_low_registered_fraction_fails_with_value_and_threshold():
     assert by_name(gates)["reprojection_error_px"].passed
 
 
+def test_a_handful_of_registered_frames_fails_even_when_all_registered():
+    gates = check_reconstruction_gates(QualityGates(), sfm=make_report(registered=4, frames=4))
+    gate = by_name(gates)["registered_frames"]
+    assert not gate.passed and gate.value == 4 and gate.threshold == 12
+    assert gate.message.startswith("registered frames 4 < 12") and "too short" in gate.message
+    assert by_name(gates)["registered_fraction"].passed
+
+
 def test_a_good_reconstruction_passes_every_gate():
     disagreement = Sim3Error(translation_m=0.002, rotation_deg=0.2, scale_error=0.001)
     gates = check_reconstruction_gates(
@@ -112,6 +120,7 @@ def test_a_good_reconstruction_passes_every_gate():
     assert failed_gates(gates) == []
     names = [g.name for g in gates]
     assert names == [
+        "registered_frames",
         "registered_fraction",
         "reprojection_error_px",
         "alignment_estimate",
@@ -260,5 +269,5 @@ def test_both_estimates_without_their_disagreement_is_misuse():
 def test_gate_results_are_json_ready():
     gates = check_reconstruction_gates(QualityGates(), sfm=make_report())
     data = [g.to_dict() for g in gates]
-    assert data[0]["name"] == "registered_fraction" and data[0]["kind"] == "min"
+    assert data[0]["name"] == "registered_frames" and data[0]["kind"] == "min"
     assert np.isfinite(data[0]["value"])
