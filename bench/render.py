@@ -10,8 +10,8 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
+import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -26,6 +26,11 @@ from services.renderer import Camera, GaussianSet, render
 from services.renderer.random_scene import random_gaussians_in_view
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script: `python bench/render.py`
+    sys.path.insert(0, str(ROOT))
+
+from bench._machine import machine_info  # noqa: E402
+
 SCENE = {  # a random splat-like scene in front of the camera
     "depth_range_m": (1.0, 4.0),
     "scale_range_m": (0.004, 0.04),
@@ -334,14 +339,7 @@ def main() -> None:
     started = time.perf_counter()
     report = {
         "timestamp": datetime.now(UTC).isoformat(),
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-            "load_average_at_start": os.getloadavg(),
-            "numba": numba.__version__,
-            "torch": torch.__version__,
-        },
+        "machine": machine_info(),
         "threads": {
             "numba_max": numba.config.NUMBA_NUM_THREADS,
             "numba_threading_layer": None,

@@ -8,9 +8,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import platform
 import shutil
+import sys
 import tempfile
 import time
 from datetime import UTC, datetime
@@ -34,6 +33,11 @@ from services.reconstruction.splat_train import (
 from services.renderer import GaussianSet, render
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script: `python bench/splat_train.py`
+    sys.path.insert(0, str(ROOT))
+
+from bench._machine import machine_info  # noqa: E402
+
 EXAMPLE = ROOT / "examples" / "block_into_bowl" / "manifest.json"
 # The CPU targets for splat training (2-core machine, 30 s capture, 320x240).
 TARGETS = {
@@ -177,14 +181,7 @@ def main() -> None:
             shutil.rmtree(work, ignore_errors=True)
     report = {
         "timestamp": datetime.now(UTC).isoformat(),
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-            "load_average_at_start": os.getloadavg(),
-            "numba": numba.__version__,
-            "torch": torch.__version__,
-        },
+        "machine": machine_info(),
         "config": {
             "example": str(EXAMPLE.relative_to(ROOT)),
             "capture_frames": args.frames,

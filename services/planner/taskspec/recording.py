@@ -85,11 +85,11 @@ def pinched_objects(world: World) -> frozenset[str]:
     hand = set(world.hand_links)
     out = set()
     for name in world.object_names:
-        for points in (
-            world.contacts("robot", name),
-            world.near_points("robot", name, PINCH_DISTANCE_M),
-        ):
-            normals = [np.asarray(c.normal_on_b) for c in points if c.link_a in hand]
+        for query in (
+            lambda n=name: world.contacts("robot", n),
+            lambda n=name: world.near_points("robot", n, PINCH_DISTANCE_M),
+        ):  # the closest-point query only when the manifold shows no pinch
+            normals = [np.asarray(c.normal_on_b) for c in query() if c.link_a in hand]
             if any(
                 float(a @ b) < _PINCH_COSINE
                 for i, a in enumerate(normals)

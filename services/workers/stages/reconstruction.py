@@ -172,7 +172,7 @@ def run_decompose(ctx: ShardContext) -> ShardOutcome:
     out = work / "out"
     save_decomposition(result, out)
     ctx.progress(0.8, "rendering the fixed camera at the capture viewpoint")
-    view_psnr = _capture_view_psnr(ctx, out, robot)
+    view_psnr = _capture_view_psnr(ctx, result.scene_splats(), out, robot)
     ctx.store.delete_prefix(ctx.key() + "/")
     artifacts = ctx.upload_dir(out)
     return ShardOutcome(
@@ -187,15 +187,14 @@ def run_decompose(ctx: ShardContext) -> ShardOutcome:
     )
 
 
-def _capture_view_psnr(ctx: ShardContext, assets: Path, robot) -> float | None:
-    """PSNR (dB) of the decomposed scene rendered from the fixed camera at the capture-time
-    joints (background + robot, gripper open) against the uploaded fixed still, or None when
-    the job has no still. The movable objects are left out: the capture shows the static
-    workspace (they are placed per episode). Writes capture_view.png beside the assets."""
+def _capture_view_psnr(ctx: ShardContext, splats, assets: Path, robot) -> float | None:
+    """PSNR (dB) of the decomposed scene (`splats`) rendered from the fixed camera at the
+    capture-time joints (background + robot, gripper open) against the uploaded fixed still,
+    or None when the job has no still. The movable objects are left out: the capture shows
+    the static workspace (they are placed per episode). Writes capture_view.png into assets."""
     import numpy as np
     from PIL import Image
 
-    from services.reconstruction.decompose import load_decomposition
     from services.renderer.compose import FrameComposer
     from services.workers.submission import still_key
 
@@ -206,9 +205,7 @@ def _capture_view_psnr(ctx: ShardContext, assets: Path, robot) -> float | None:
     ctx.store.get_file(key, still_path)
     still = np.asarray(Image.open(still_path).convert("RGB"), dtype=np.float64) / 255.0
     h, w = still.shape[:2]
-    composer = FrameComposer(
-        load_decomposition(assets), robot, ctx.manifest.cameras, size=(w, h), backend="numba"
-    )
+    composer = FrameComposer(splats, robot, ctx.manifest.cameras, size=(w, h), backend="numba")
     front, _ = composer.render_frame(ctx.manifest.robot.capture_joint_positions, 1.0, {})
     Image.fromarray(front).save(assets / "capture_view.png")
     mse = float(np.mean((front / 255.0 - still) ** 2))
