@@ -104,7 +104,7 @@ def baseline_section(result, data, params: SplatTrainParams) -> dict:
         )
     g = result.gaussians
     torch.set_num_threads(max(params.num_threads, 1))
-    numba.set_num_threads(max(params.num_threads, 1))
+    numba.set_num_threads(max(params.raster_threads or params.num_threads, 1))
     one_iteration(g, camera, target, "numba")  # warm (cache load)
     fast = min(
         (one_iteration(g, camera, target, "numba") for _ in range(3)), key=lambda r: r["seconds"]
@@ -113,7 +113,7 @@ def baseline_section(result, data, params: SplatTrainParams) -> dict:
     return {
         "gaussians": len(g),
         "resolution": list(result.resolution),
-        "threads": torch.get_num_threads(),
+        "threads": {"torch": torch.get_num_threads(), "numba": numba.get_num_threads()},
         "numba_iteration": fast,
         "torch_reference_iteration": reference,
         "speedup": round(reference["seconds"] / fast["seconds"], 1),

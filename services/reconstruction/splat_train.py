@@ -77,10 +77,13 @@ class SplatTrainParams:
     backend: renderer backend ('numba' CPU by default; 'auto' trains on CUDA with gsplat
         when both are present, else numba; 'gsplat' requires them).
     seed: seeds the view order (numpy Generator) and split sampling (torch Generator).
-    num_threads: CPU threads for torch and the numba rasteriser while training (restored
-        afterwards; 0 = leave the process settings). Measured on the shared 2-core machine
-        (50k Gaussians, 320x240, one training step): 181 ms on 1 thread, 248-866 ms on 2,
-        where the two OpenMP pools contend for the cores; so 1 is the default.
+    num_threads: CPU threads for torch (loss, SSIM, Adam) while training (restored
+        afterwards; 0 = leave the process settings).
+    raster_threads: CPU threads for the numba rasteriser's forward and backward (0 = as
+        num_threads). Measured on the 2-core machine (119k Gaussians, 320x240, one training
+        step): torch 1 + numba 1 thread 330 ms, torch 1 + numba 2 196 ms, both on 2 206 ms;
+        an earlier run with both pools on 2 saw 248-866 ms where they contended for the
+        cores. So torch keeps 1 thread and the rasteriser, which is 300 of the 330 ms, 2.
     """
 
     iterations: int = 3000
@@ -112,6 +115,7 @@ class SplatTrainParams:
     backend: TrainBackend = "numba"
     seed: int = 0
     num_threads: int = 1
+    raster_threads: int = 2
 
     def __post_init__(self) -> None:
         ints = {
@@ -128,6 +132,7 @@ class SplatTrainParams:
             "eval_every": (0, 1_000_000),
             "seed": (0, 2**63 - 1),
             "num_threads": (0, 1024),
+            "raster_threads": (0, 1024),
         }
         for name, (lo, hi) in ints.items():
             value = getattr(self, name)
@@ -637,16 +642,19 @@ def _mean_psnr(
 
 
 @contextmanager
-def _cpu_threads(count: int) -> Iterator[None]:
-    """Run with `count` torch and numba threads (0: as they are), then restore them."""
-    if count == 0:
+def _cpu_threads(count: int, raster: int = 0) -> Iterator[None]:
+    """Run with `count` torch threads and `raster` numba threads (0: count; both 0: as they
+    are), then restore them."""
+    raster = raster or count
+    if count == 0 and raster == 0:
         yield
         return
     import numba
 
     before = torch.get_num_threads(), numba.get_num_threads()
-    torch.set_num_threads(count)
-    numba.set_num_threads(min(count, numba.config.NUMBA_NUM_THREADS))
+    if count:
+        torch.set_num_threads(count)
+    numba.set_num_threads(min(raster, numba.config.NUMBA_NUM_THREADS))
     try:
         yield
     finally:
@@ -685,7 +693,7 @@ def train_splats(
     training and returns status 'diverged' with the last finite parameters. Raises
     ValueError on misuse (mismatched images and cameras, bad shapes)."""
     params = params or SplatTrainParams()
-    with _cpu_threads(params.num_threads):
+    with _cpu_threads(params.num_threads, params.raster_threads):
         return _train(images, cameras, init_points, init_colors, params, progress)
 
 
