@@ -35,6 +35,9 @@ class QualityGates:
         gives so few, noisy SfM points that its estimate is 10-25 mm / 2-3 deg off
         (measured, spread 8-10 mm / 1.1-1.4 deg) while anchoring stays near 2 mm; a still
         registered into the wrong place moves the estimates apart by decimetres or degrees.
+    min_robot_points: reconstructed points found on the robot (0: not checked). A textured
+        arm gave about 1,400 in a 48-frame capture, a plain white one 170-420; a capture
+        that missed the robot none, or a few of clutter.
     require_cross_check: fail when only one estimate exists (else the disagreement gates
         are reported as not measured and pass).
     max_robot_spread_mm / _deg: when the robot-appearance estimate is the answer (anchoring
@@ -54,6 +57,7 @@ class QualityGates:
     max_disagreement_deg: float = 1.5
     max_disagreement_scale_percent: float = 1.5
     disagreement_sigmas: float = 3.0
+    min_robot_points: int = 30
     require_cross_check: bool = False
     max_robot_spread_mm: float = 5.0
     max_robot_spread_deg: float = 0.5
@@ -64,6 +68,8 @@ class QualityGates:
                 raise ValueError(f"{name} must be in [0, 1]")
         if self.min_registered_frames < 2:
             raise ValueError("min_registered_frames must be at least 2")
+        if self.min_robot_points < 0:
+            raise ValueError("min_robot_points must be >= 0")
         for name in (
             "max_reprojection_error_px",
             "max_alignment_residual_mm",
@@ -132,9 +138,12 @@ def check_reconstruction_gates(
     robot: RobotAlignResult | None = None,
     disagreement: Sim3Error | None = None,
     robot_is_final: bool = False,
+    robot_points_seen: int | None = None,
 ) -> list[GateResult]:
     """Every applicable gate, in pipeline order: SfM (when `sfm` is given), an alignment
-    exists, each method's own quality (when it succeeded), the robot estimate's spread when
+    exists, the robot is in view (robot_points_seen: reconstructed points on the posed robot
+    under the anchored estimate, when there is one; else the robot method's voted points),
+    each method's own quality (when it succeeded), the robot estimate's spread when
     it is the answer (`robot_is_final`: anchoring failed), and the disagreement between
     the two estimates (when both exist; `disagreement` = sim3_error(robot, anchor))."""
     out: list[GateResult] = []
@@ -187,6 +196,21 @@ def check_reconstruction_gates(
                 succeeded >= 1,
                 f"{succeeded} of {len(methods)} alignment methods succeeded"
                 + (f" ({reasons})" if reasons else ""),
+            )
+        )
+    if (robot is not None or robot_points_seen is not None) and gates.min_robot_points > 0:
+        # The robot must be in the capture even when the stills anchor the model: its
+        # appearance is the cross-check and its Gaussians become the robot's splats.
+        out.append(
+            _gate(
+                "robot_points",
+                "reconstructed points on the robot",
+                robot_points_seen if robot_points_seen is not None else robot.robot_points,
+                gates.min_robot_points,
+                "min",
+                fmt="d",
+                hint="the robot is not in view: film the robot too, from all sides, at its "
+                "capture joints",
             )
         )
     if anchor is not None and anchor.success:

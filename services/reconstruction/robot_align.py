@@ -550,7 +550,8 @@ class RobotAlignResult:
     frame, meters). residual_rms_m: RMS distance of the kept robot points to the posed
     surface; inlier_ratio: share of voted robot points within inlier_threshold_m of it;
     robot_points: points voted robot in the last round; initial: where it started (the
-    anchored estimate or the coarse FPFH result); spread: RMS change of the estimate over
+    anchored estimate, one still's, the no-stills pose search's or the coarse FPFH result;
+    initial_source says which); spread: RMS change of the estimate over
     bootstrap resamples of the robot points (translation_mm of the robot base origin,
     rotation_deg, scale_percent), how much the few, noisy points pin it down."""
 
@@ -559,7 +560,7 @@ class RobotAlignResult:
     reason: str
     robot_base_from_sfm: Sim3 | None = None
     initial: Sim3 | None = None
-    initial_source: Literal["given", "fpfh", "one_still", "none"] = "none"
+    initial_source: Literal["given", "fpfh", "one_still", "pose_search", "none"] = "none"
     residual_rms_m: float | None = None
     inlier_ratio: float = 0.0
     robot_points: int = 0
@@ -939,14 +940,14 @@ def align_scene_to_robot(
     objects; they are anchored into the model first (anchor.anchor_to_deployment_cameras).
     The robot-appearance method then starts from the anchored estimate (projected-model
     masks); when only one still registered, from that still's pose with the scale found by
-    initial_from_one_still; or from FPFH + RANSAC when `masks` come from a segmentation
-    backend. The final estimate is the anchored one when it exists: calibrated cameras and
-    hundreds of reprojection residuals pin it to 1-2 mm (measured), while the robot's SfM
-    points are few and noisy (1-8 mm on a textured arm, 6-30 mm on a plain white one); the
-    robot-appearance estimate stands in when anchoring fails (gated on its bootstrap
-    spread) and, when both exist, their disagreement is gated. `gates` (QualityGates)
-    decide success; out_dir, when given, receives alignment.json. Infeasible is a result
-    (status, reason with the failed gates' messages); only misuse raises."""
+    initial_from_one_still; from FPFH + RANSAC when `masks` come from a segmentation
+    backend; with no stills and no masks, from pose_search.search_robot_pose. The final estimate is
+    the anchored one when it exists: calibrated cameras and hundreds of reprojection residuals
+    pin it to 1-2 mm (measured), while the robot's SfM points are few and noisy (1-8 mm on a
+    textured arm, 6-30 mm on a plain white one); the robot-appearance estimate stands in when
+    anchoring fails (gated on its bootstrap spread) and, when both exist, their disagreement is
+    gated. `gates` (QualityGates) decide success; out_dir, when given, receives alignment.json.
+    Infeasible is a result (status, reason with the failed gates' messages); only misuse raises."""
     from services.reconstruction.anchor import (
         AnchorParams,
         DeploymentStill,
@@ -1026,23 +1027,47 @@ def align_scene_to_robot(
         start_source = "one_still"
         timings["one_still_s"] = time.perf_counter() - t0
 
+    searched = None
+    if start is None and masks is None and not still_list:
+        # No stills and no segmentation backend: find the robot standing on the support by
+        # analysis-by-synthesis. (Stills that were uploaded but do not anchor mean the
+        # manifest's camera calibration is in doubt, and the dataset is rendered from it:
+        # that fails rather than falling back.)
+        from services.reconstruction.pose_search import search_robot_pose, support_height
+
+        t0 = time.perf_counter()
+        start, searched = search_robot_pose(
+            observations, surface, support_height(manifest), robot_params=robot_params
+        )
+        start_source = "pose_search"
+        timings["pose_search_s"] = time.perf_counter() - t0
+
     t0 = time.perf_counter()
     robot_result = align_by_robot_appearance(
         observations, surface, initial=start, masks=masks, params=robot_params
     )
-    if start is not None and start_source == "one_still":
+    if start is not None and start_source in ("one_still", "pose_search"):
         robot_result = dataclasses.replace(
             robot_result,
-            initial_source="one_still",
-            rounds=({"one_still": one_still}, *robot_result.rounds),
+            initial_source=start_source,
+            rounds=(
+                {start_source: searched if start_source == "pose_search" else one_still},
+                *robot_result.rounds,
+            ),
         )
-    elif one_still is not None:
-        robot_result = dataclasses.replace(
-            robot_result,
-            reason=f"the {one_still['still']} still alone fixed no scale: {one_still['reason']}",
-        )
+    elif start is None and searched is not None:
+        why = f"no pose hypothesis found the robot: {searched['reason']}"
+        robot_result = dataclasses.replace(robot_result, reason=why)
     timings["robot_s"] = time.perf_counter() - t0
 
+    seen = None
+    if initial is not None:
+        # Is the robot in the capture at all? Points on the posed robot under the anchored
+        # estimate (1-2 mm accurate): hundreds when it was filmed, a few table points
+        # touching its base when it was not (the robot method's mask votes would count the
+        # table seen where the robot should stand).
+        _, distances = surface.closest_points(initial.apply(observations.xyz))
+        seen = int((distances <= (robot_params or RobotAlignParams()).inlier_threshold_m).sum())
     disagreement = None
     if initial is not None and robot_result.success:
         disagreement = sim3_error(robot_result.robot_base_from_sfm, initial)
@@ -1060,6 +1085,7 @@ def align_scene_to_robot(
             robot=robot_result,
             disagreement=disagreement,
             robot_is_final=method == "robot_appearance",
+            robot_points_seen=seen,
         )
     )
     timings["total_s"] = time.perf_counter() - started
@@ -1073,6 +1099,8 @@ def align_scene_to_robot(
         reason = f"aligned by {method.replace('_', ' ')}"
         if robot_result.initial_source == "one_still" and method == "robot_appearance":
             reason += f", started from the {one_still['still']} still alone"
+        if robot_result.initial_source == "pose_search":
+            reason += ", found with no stills by the pose search over the support plane"
         if disagreement is not None:
             reason += (
                 f"; methods agree within {disagreement.translation_mm:.1f} mm, "

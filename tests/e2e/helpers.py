@@ -11,10 +11,15 @@ from services.workers.submission import UploadedVideo, submit_job
 
 
 def run_embedded_job(
-    root: Path, manifest: WorkspaceManifest, video: Path, dag: list[DagNode] | None = None
+    root: Path,
+    manifest: WorkspaceManifest,
+    video: Path,
+    dag: list[DagNode] | None = None,
+    stills: dict[str, Path] | None = None,
 ):
-    """(runtime, finished job) for `video` + `manifest` in a new embedded runtime at root;
-    dag None plans the manifest's own DAG."""
+    """(runtime, finished job) for `video` + `manifest` (+ deployment-camera `stills`:
+    {"fixed_still": png, "wrist_still": png}) in a new embedded runtime at root; dag None
+    plans the manifest's own DAG."""
     rt = open_embedded(root)
     ready: list = []
     result = submit_job(
@@ -24,5 +29,6 @@ def run_embedded_job(
         video=UploadedVideo.from_path(video),
         enqueue=ready.extend,
         dag=dag,
+        stills={name: Path(path).read_bytes() for name, path in (stills or {}).items()},
     )
     return rt, run_job_to_completion(rt, result.job_id, ready, show_progress=False)

@@ -170,11 +170,31 @@ def test_swapped_stills_fail_with_a_reason(textured: Case):
     assert result.reason
 
 
-def test_without_stills_or_masks_there_is_no_estimate_and_the_job_says_why(textured: Case):
+def test_without_stills_the_pose_search_finds_the_robot(textured: Case):
     result = align_scene_to_robot(textured.sfm, textured.manifest, {})
-    assert not result.success and result.status == "no_estimate"
-    assert result.robot_base_from_sfm is None
-    assert "initial estimate" in result.reason
+    error = sim3_error(result.robot_base_from_sfm, textured.truth)
+    print(f"\nno stills: {result.reason}; {error.to_dict()}; {result.timings_s}")
+    assert result.success, result.reason
+    assert result.method == "robot_appearance"
+    assert result.robot.initial_source == "pose_search"
+    assert "no stills" in result.reason
+    # The robot-appearance method alone, so its limits (measured 2.8 mm / 0.56 deg / 0.18 %
+    # on this 32-frame capture; 0.7 mm / 0.05 deg / 0.06 % on 48 frames at 640x480).
+    assert_within(error, ROBOT_MAX_TEXTURED, "no stills")
+
+
+def test_without_stills_a_plain_robot_is_either_close_or_refused(white: Case):
+    # 170-420 noisy points on a plain white arm: the search may land far off, and then the
+    # estimate's bootstrap spread must say so before anything is planned on it.
+    result = align_scene_to_robot(white.sfm, white.manifest, {})
+    error = None
+    if result.robot_base_from_sfm is not None:
+        error = sim3_error(result.robot_base_from_sfm, white.truth).to_dict()
+    print(f"\nplain robot, no stills: {result.reason}; {error}")
+    if result.success:
+        assert_within(sim3_error(result.robot_base_from_sfm, white.truth), ROBOT_MAX_WHITE, "")
+    else:
+        assert {g.name for g in result.failed_gates} & {"robot_spread_mm", "robot_spread_deg"}
 
 
 def test_the_fixed_still_alone_is_enough_for_a_textured_robot(textured: Case):

@@ -491,6 +491,7 @@ def synthesize_capture(
     textured_robot: bool = True,
     low_light: bool = False,
     motion_blur: bool = False,
+    robot_in_video: bool = True,
 ) -> CaptureResult:
     """Film the workspace of a scene description or manifest and write into out_dir:
     capture.mp4 (H.264, yuv420p, 30 fps, `size` = (width, height) pixels), fixed_camera.png
@@ -503,7 +504,9 @@ def synthesize_capture(
     objects are absent (listed with their initial poses in the manifest and ground truth).
     `robot` overrides the robot the input names (then filmed at its home joints).
     textured_robot=False keeps the robot's own plain visuals; low_light darkens the exposure
-    and adds sensor noise; motion_blur averages sub-frames over half a frame interval.
+    and adds sensor noise; motion_blur averages sub-frames over half a frame interval;
+    robot_in_video=False films the video without the robot (the stills still show it): a
+    capture that missed the robot.
     Deterministic for a seed: same ground truth, same video bytes. Renders use a private
     pybullet DIRECT client (TinyRenderer: about 0.15 s per 640x480 image, 0.1 s at 480x360)."""
     started = time.perf_counter()
@@ -525,7 +528,11 @@ def synthesize_capture(
     build_s = time.perf_counter() - t0
     try:
         t0 = time.perf_counter()
-        images, renders = _film(plan, world)
+        if robot_in_video:
+            images, renders = _film(plan, world)
+        else:
+            with world.robot_hidden():
+                images, renders = _film(plan, world)
         fixed = manifest.cameras.fixed
         fixed_pose = pose_to_matrix(fixed.extrinsics)
         fixed_path = out / "fixed_camera.png"
@@ -682,6 +689,7 @@ def capture_main(
     textured_robot: bool = True,
     low_light: bool = False,
     motion_blur: bool = False,
+    robot_in_video: bool = True,
 ) -> CaptureResult:
     """`dream capture synth`: synthesise a capture from a scene.json or manifest.json path
     into `out` and print a JSON summary on stdout."""

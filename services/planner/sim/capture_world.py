@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import math
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -434,6 +435,29 @@ class CaptureWorld:
                     _ATLAS_2X3,
                 )
             )
+
+    @contextmanager
+    def robot_hidden(self) -> Iterator[None]:
+        """Film without the robot (it is moved 100 m below the room, then put back): a
+        capture that missed the robot, while the deployment stills still show it."""
+        import pybullet as p
+
+        poses = [
+            p.getBasePositionAndOrientation(b, physicsClientId=self.client)
+            for b in self.robot_body_ids
+        ]
+        try:
+            for body, (position, orientation) in zip(self.robot_body_ids, poses, strict=True):
+                away = (position[0], position[1], position[2] - 100.0)
+                p.resetBasePositionAndOrientation(
+                    body, away, orientation, physicsClientId=self.client
+                )
+            yield
+        finally:
+            for body, (position, orientation) in zip(self.robot_body_ids, poses, strict=True):
+                p.resetBasePositionAndOrientation(
+                    body, position, orientation, physicsClientId=self.client
+                )
 
     # --- rendering --------------------------------------------------------------------
 

@@ -28,6 +28,7 @@ def run_reconstruct(ctx: ShardContext) -> ShardOutcome:
     import torch
 
     from services.reconstruction.gates import QualityGates, check_reconstruction_gates
+    from services.reconstruction.robot_align import align_scene_to_robot
     from services.reconstruction.sfm import run_sfm
     from services.reconstruction.splat_train import SplatTrainParams, save_splats, train_from_colmap
 
@@ -44,7 +45,15 @@ def run_reconstruct(ctx: ShardContext) -> ShardOutcome:
     gates = check_reconstruction_gates(QualityGates(), sfm=sfm.report)
     if any(not g.passed for g in gates):
         raise StageError(f"reconstruction quality gate failed: {_gate_message(gates)}")
-    ctx.progress(0.3, f"SfM: {sfm.report.registered}/{sfm.report.frames} registered")
+    ctx.progress(0.25, f"SfM: {sfm.report.registered}/{sfm.report.frames} registered")
+    # Alignment needs only the SfM model: check it now, so a capture that cannot be aligned
+    # (robot out of view, stills that do not fit) fails in seconds, not after splat training.
+    # `align` re-runs the same deterministic alignment and writes its artifacts.
+    stills = _download_stills(ctx, ctx.workdir / "stills")
+    preflight = align_scene_to_robot(sfm, ctx.manifest, stills)
+    if not preflight.success:
+        raise StageError(f"alignment failed (checked before splat training): {preflight.reason}")
+    ctx.progress(0.3, f"alignment check passed ({preflight.method}); training the splat")
     params = SplatTrainParams.preset(ctx.manifest.generation.splat_preset)
 
     def progress(iteration: int, loss: float, psnr: float | None) -> None:
@@ -69,6 +78,11 @@ def run_reconstruct(ctx: ShardContext) -> ShardOutcome:
         metrics={
             "sfm": sfm.report.to_dict(),
             "gates": [g.to_dict() for g in gates],
+            "alignment_check": {
+                "method": preflight.method,
+                "reason": preflight.reason,
+                "seconds": preflight.timings_s.get("total_s"),
+            },
             "splat": {
                 "gaussians": result.n_gaussians,
                 "iterations": result.iterations,
@@ -89,20 +103,12 @@ def run_align(ctx: ShardContext) -> ShardOutcome:
     from services.reconstruction.robot_align import align_scene_to_robot, write_aligned_model
     from services.reconstruction.sfm import SfmResult
     from services.renderer import read_ply, write_ply
-    from services.workers.submission import still_key
 
     torch.set_num_threads(1)
     work = ctx.workdir
     ctx.download_prefix(ctx.input_prefix("reconstruct"), work / "rec")
     ctx.download_prefix(ctx.input_prefix("ingest") + "frames/", work / "frames")
-    stills = {}
-    for name, kind in (("fixed_still", "fixed"), ("wrist_still", "wrist")):
-        key = still_key(ctx.upload_key, name)
-        if ctx.store.exists(key):
-            path = work / "stills" / f"{kind}.png"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            ctx.store.get_file(key, path)
-            stills[kind] = path
+    stills = _download_stills(ctx, work / "stills")
     sfm_json = json.loads((work / "rec" / "sfm" / "sfm_report.json").read_text())
     sfm = _sfm_result_from(SfmResult, sfm_json, work / "rec" / "sfm", work / "frames")
     out = work / "out"
@@ -117,6 +123,21 @@ def run_align(ctx: ShardContext) -> ShardOutcome:
     ctx.store.delete_prefix(ctx.key() + "/")
     artifacts = ctx.upload_dir(out)
     return ShardOutcome(artifacts=artifacts, metrics=result.to_dict())
+
+
+def _download_stills(ctx: ShardContext, into: Path) -> dict[str, Path]:
+    """The job's deployment-camera stills, {"fixed": path, "wrist": path}, those uploaded."""
+    from services.workers.submission import still_key
+
+    stills = {}
+    for name, kind in (("fixed_still", "fixed"), ("wrist_still", "wrist")):
+        key = still_key(ctx.upload_key, name)
+        if ctx.store.exists(key):
+            path = into / f"{kind}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            ctx.store.get_file(key, path)
+            stills[kind] = path
+    return stills
 
 
 def _sfm_result_from(cls, data: dict, sfm_dir: Path, frames: Path):

@@ -375,3 +375,43 @@ def test_fk_posed_surface_matches_the_robot_pybullet_renders():
     samples, _ = trimesh.sample.sample_surface(reference, 3000, seed=0)
     _, distance = surface.closest_points(samples)
     assert np.quantile(distance, 0.99) < 1e-4
+
+
+def test_the_pose_search_finds_the_robot_standing_on_the_floor_without_any_estimate():
+    from services.reconstruction.pose_search import search_robot_pose
+
+    rng = np.random.default_rng(5)
+    surface = make_robot_surface()
+    observations, _ = make_observations(surface, rng)
+    found, info = search_robot_pose(observations, surface, support_z_m=0.0)
+    assert found is not None, info
+    error = sim3_error(found, ROBOT_FROM_SFM)
+    assert error.translation_mm < 2.0 and error.rotation_deg < 0.3, (error.to_dict(), info)
+    assert error.scale_error_percent < 0.3
+    assert info["cluster_points"] >= 400 and info["hypotheses"] == 36 * 7
+    # Every shortlisted yaw was refined and scored by free-space consistency.
+    assert len(info["shortlist"]) == 36
+    assert max(s["score"] for s in info["shortlist"]) > 0
+
+
+def test_the_pose_search_says_why_when_nothing_stands_on_the_support():
+    from services.reconstruction.pose_search import PoseSearchParams, search_robot_pose
+
+    rng = np.random.default_rng(6)
+    surface = make_robot_surface()
+    observations, is_robot = make_observations(surface, rng)
+    keep = np.flatnonzero(~is_robot)
+    floor_only = ModelObservations(
+        views=observations.views,
+        point_ids=observations.point_ids[keep],
+        xyz=observations.xyz[keep],
+        obs_point=np.zeros(0, dtype=np.int64),
+        obs_view=np.zeros(0, dtype=np.int64),
+        obs_xy=np.zeros((0, 2)),
+    )
+    found, info = search_robot_pose(floor_only, surface, support_z_m=0.0)
+    assert found is None
+    assert "stand above the support plane" in info["reason"]
+    assert "out of view" in info["reason"]
+    with pytest.raises(ValueError):
+        PoseSearchParams(yaw_steps=2)

@@ -124,6 +124,7 @@ def test_a_good_reconstruction_passes_every_gate():
         "registered_fraction",
         "reprojection_error_px",
         "alignment_estimate",
+        "robot_points",
         "anchor_inlier_ratio",
         "anchor_reprojection_px",
         "alignment_residual_mm",
@@ -204,15 +205,27 @@ def test_a_robot_estimate_used_alone_must_be_certain_enough():
     assert failed_gates(gates) == []
 
 
-def test_the_cross_check_is_not_measured_with_one_estimate_and_fails_only_when_required():
+def test_a_capture_that_missed_the_robot_fails_even_when_the_stills_anchor_it():
     gates = check_reconstruction_gates(
         QualityGates(), anchor=make_anchor(), robot=make_robot(success=False)
     )
+    assert by_name(gates)["alignment_estimate"].passed
+    (missed,) = failed_gates(gates)
+    assert missed.name == "robot_points" and missed.value == 0 and missed.threshold == 30
+    assert missed.message.startswith("reconstructed points on the robot 0 < 30")
+    assert "the robot is not in view" in missed.message
+
+
+def test_the_cross_check_is_not_measured_with_one_estimate_and_fails_only_when_required():
+    unchecked = QualityGates(min_robot_points=0)
+    gates = check_reconstruction_gates(unchecked, anchor=make_anchor(), robot=make_robot(False))
     cross = by_name(gates)["disagreement_mm"]
     assert cross.passed and cross.value is None
     assert "only one alignment estimate" in cross.message
     strict = check_reconstruction_gates(
-        QualityGates(require_cross_check=True), anchor=make_anchor(), robot=make_robot(False)
+        QualityGates(require_cross_check=True, min_robot_points=0),
+        anchor=make_anchor(),
+        robot=make_robot(False),
     )
     assert {g.name for g in failed_gates(strict)} == {
         "disagreement_mm",

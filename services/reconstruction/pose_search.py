@@ -1,0 +1,236 @@
+"""The robot found in a reconstruction with no stills and no masks: analysis by synthesis.
+
+The SfM model's dominant plane is the support the robot stands on (its height in the robot
+base frame comes from the manifest's objects resting on it), which fixes two rotations and
+the height; the tallest cluster of points above it is the robot. What is left -- yaw about
+the plane's normal, scale and the in-plane offset -- is searched: every (yaw, scale)
+hypothesis places the posed robot model over the cluster, is scored by how many cluster
+points then lie on the model's surface, and the best few run scaled ICP and are re-scored by
+free-space consistency (points on the surface minus observations that would see their point
+through the posed robot). The winner starts the robot-appearance method's mask-vote-ICP
+rounds (robot_align.align_by_robot_appearance)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from services.core.geometry import Sim3
+from services.core.manifest import WorkspaceManifest
+
+
+@dataclass(frozen=True)
+class PoseSearchParams:
+    """How search_robot_pose looks (lengths as fractions of the model's extent, the robust
+    radius of its points about their median, unless named _m: meters in the robot frame).
+
+    plane_threshold: RANSAC distance of a point to the support plane.
+    above_plane: points higher than this over the plane are candidates for the robot.
+    cluster_eps / cluster_min_points: DBSCAN over those candidates.
+    support_radius: a point stands over the support when its foot on the plane is this close
+        to a support point's; the cluster with most such points is taken for the robot.
+    yaw_steps: yaw hypotheses about the plane normal, evenly over a full turn.
+    scale_factors: multiples of the scale that matches the cluster's height to the posed
+        robot's height above the support.
+    surface_distance_m: a cluster point this close to the placed surface counts for it.
+    shortlist: yaws (each at its best-scoring scale) refined by ICP (icp_iterations per
+        phase) and scored by free-space consistency.
+    max_points: the cluster is subsampled (seeded) to this many points for the search.
+    seed: RANSAC and subsampling.
+    """
+
+    plane_threshold: float = 0.004
+    above_plane: float = 0.02
+    cluster_eps: float = 0.15
+    support_radius: float = 0.1
+    cluster_min_points: int = 5
+    yaw_steps: int = 36
+    scale_factors: tuple[float, ...] = (0.75, 0.82, 0.9, 1.0, 1.1, 1.2, 1.32)
+    surface_distance_m: float = 0.01
+    shortlist: int = 36
+    icp_iterations: int = 30
+    max_points: int = 1500
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        fractions = (self.plane_threshold, self.above_plane, self.cluster_eps, self.support_radius)
+        if min(fractions) <= 0 or self.surface_distance_m <= 0:
+            raise ValueError("PoseSearchParams distances must be positive")
+        if self.yaw_steps < 4 or self.shortlist < 1 or self.cluster_min_points < 1:
+            raise ValueError("yaw_steps >= 4, shortlist >= 1 and cluster_min_points >= 1")
+        if not self.scale_factors or min(self.scale_factors) <= 0:
+            raise ValueError("scale_factors must be positive")
+        if self.max_points < 100 or self.icp_iterations < 1:
+            raise ValueError("max_points must be >= 100 and icp_iterations >= 1")
+
+
+def support_height(manifest: WorkspaceManifest) -> float:
+    """Height (meters, robot base frame) of the surface the objects rest on: the median of
+    their initial bottoms (position z minus half their height); 0 without objects."""
+    bottoms = [o.initial_pose.position[2] - o.size_m[2] / 2 for o in manifest.objects]
+    return float(np.median(bottoms)) if bottoms else 0.0
+
+
+def _rotation_between(a: npt.NDArray, b: npt.NDArray) -> npt.NDArray[np.float64]:
+    """The smallest rotation taking unit vector a onto unit vector b."""
+    v, c = np.cross(a, b), float(np.dot(a, b))
+    if c < -1 + 1e-9:  # opposite: half a turn about any axis perpendicular to a
+        axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + k + k @ k / (1 + c)
+
+
+def _rot_z(angle: float) -> npt.NDArray[np.float64]:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def search_robot_pose(
+    observations,
+    surface,
+    support_z_m: float,
+    params: PoseSearchParams | None = None,
+    robot_params=None,
+) -> tuple[Sim3 | None, dict[str, Any]]:
+    """A robot_base_from_sfm hypothesis from the model alone (see the module docstring), and
+    what the search saw (plane, cluster, the shortlist's scores, timings). (None, info with
+    a `reason`) when the model has no support plane or nothing stands on it."""
+    import open3d as o3d
+
+    from services.reconstruction.robot_align import (
+        RobotAlignParams,
+        _icp_options,
+        count_seen_through,
+        scaled_icp,
+    )
+
+    params = params or PoseSearchParams()
+    robot_params = robot_params or RobotAlignParams()
+    started = time.perf_counter()
+    xyz = observations.xyz
+    info: dict[str, Any] = {"points": len(xyz)}
+    if len(xyz) < 100:
+        info["reason"] = f"only {len(xyz)} reconstructed points: too few to find a support plane"
+        return None, info
+    centre = np.median(xyz, axis=0)
+    extent = float(np.median(np.linalg.norm(xyz - centre, axis=1)))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    o3d.utility.random.seed(params.seed)
+    plane, inliers = cloud.segment_plane(params.plane_threshold * extent, 3, 2000)
+    normal = np.asarray(plane[:3], dtype=np.float64)
+    normal_norm = float(np.linalg.norm(normal))
+    normal, offset = normal / normal_norm, float(plane[3]) / normal_norm
+    cameras = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
+    if float(np.mean(cameras @ normal + offset)) < 0:  # the cameras look down on the support
+        normal, offset = -normal, -offset
+    heights = xyz @ normal + offset
+    info["plane_inlier_fraction"] = len(inliers) / len(xyz)
+    candidates = np.flatnonzero(heights > params.above_plane * extent)
+    if len(candidates) < robot_params.min_robot_points:
+        info["reason"] = (
+            f"only {len(candidates)} reconstructed points stand above the support plane: "
+            "the robot is out of view or has too little surface detail"
+        )
+        return None, info
+    labels = np.asarray(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[candidates])).cluster_dbscan(
+            params.cluster_eps * extent, params.cluster_min_points
+        )
+    )
+    # The robot stands on the support: of the clusters above the plane, the one with most
+    # points over it (walls and furniture around the support are above the plane too, but
+    # beside it); "over": the point's foot within support_radius of a support point's.
+    from scipy.spatial import cKDTree
+
+    tilt = _rotation_between(normal, np.array([0.0, 0.0, 1.0]))
+    feet = (xyz @ tilt.T)[:, :2]
+    support = cKDTree(feet[np.asarray(inliers, dtype=np.int64)])
+    radius = params.support_radius * extent
+    near = support.query(feet[candidates], distance_upper_bound=radius)[0] < np.inf
+    over = np.bincount(labels[(labels >= 0) & near], minlength=max(int(labels.max()) + 1, 1))
+    if over.max() == 0:
+        info["reason"] = "no cluster of reconstructed points stands on the support plane"
+        return None, info
+    cluster = candidates[labels == over.argmax()]
+    info["cluster_points"] = len(cluster)
+    if len(cluster) < robot_params.min_robot_points:
+        info["reason"] = (
+            f"the biggest cluster on the support has {len(cluster)} points, need "
+            f"{robot_params.min_robot_points}: the robot is out of view"
+        )
+        return None, info
+    rng = np.random.default_rng(params.seed)
+    if len(cluster) > params.max_points:
+        cluster = np.sort(rng.choice(cluster, params.max_points, replace=False))
+    points = xyz[cluster]
+
+    on_plane = points - np.outer(points @ normal + offset, normal)
+    robot_height = float(surface.vertices[:, 2].max()) - support_z_m
+    cluster_height = float(np.quantile(heights[cluster], 0.98))
+    base_scale = robot_height / max(cluster_height, 1e-12)
+    # Where the placed cluster's footprint centre goes: the model's visible-ish centre.
+    model_xy = surface.sample(4000, rng)[:, :2].mean(axis=0)
+    cluster_xy_sfm = on_plane.mean(axis=0)
+    info["base_scale"] = base_scale
+
+    t0 = time.perf_counter()
+    scored: list[tuple[float, Sim3, float, float]] = []
+    for factor in params.scale_factors:
+        scale = base_scale * factor
+        for k in range(params.yaw_steps):
+            yaw = 2 * math.pi * k / params.yaw_steps
+            rotation = _rot_z(yaw) @ tilt
+            # Heights go to support_z_m + scale * height; the footprint centre to model_xy.
+            foot = scale * rotation @ cluster_xy_sfm
+            translation = np.array(
+                [model_xy[0] - foot[0], model_xy[1] - foot[1], support_z_m - foot[2]]
+            )
+            guess = Sim3(scale, rotation, translation)
+            _, distances = surface.closest_points(guess.apply(points))
+            share = float((distances < params.surface_distance_m).mean())
+            scored.append((share, guess, yaw, factor))
+    info["hypotheses"] = len(scored)
+    info["coarse_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    # One hypothesis per yaw (its best scale), best first: a shortlist of distinct yaws.
+    per_yaw: dict[float, tuple[float, Sim3, float, float]] = {}
+    for item in scored:
+        if item[2] not in per_yaw or item[0] > per_yaw[item[2]][0]:
+            per_yaw[item[2]] = item
+    ranked = sorted(per_yaw.values(), key=lambda item: -item[0])
+    shortlist = []
+    best: tuple[float, Sim3 | None] = (-math.inf, None)
+    icp_options = _icp_options(robot_params) | {"iterations": params.icp_iterations}
+    for share, guess, yaw, factor in ranked[: params.shortlist]:
+        icp = scaled_icp(points, surface.closest_points, guess, **icp_options)
+        if not math.isfinite(icp.residual_rms):
+            continue
+        on_surface = int((icp.distances <= robot_params.inlier_threshold_m).sum())
+        seen_through = count_seen_through(observations, surface, icp.sim3)
+        score = on_surface - seen_through
+        shortlist.append(
+            {
+                "yaw_deg": math.degrees(yaw),
+                "scale_factor": factor,
+                "coarse_share": share,
+                "on_surface": on_surface,
+                "seen_through": seen_through,
+                "score": score,
+            }
+        )
+        if score > best[0]:
+            best = (score, icp.sim3)
+    info["shortlist"] = shortlist
+    info["refine_s"] = time.perf_counter() - t0
+    info["total_s"] = time.perf_counter() - started
+    if best[1] is None:
+        info["reason"] = "no pose hypothesis put the cluster above the support on the robot"
+    return best[1], info
