@@ -83,9 +83,17 @@ class WristCamera(_Model):
     hand_eye: Pose = Field(description="camera pose in the end-effector (flange) frame")
 
 
+class CaptureCamera(_Model):
+    intrinsics: Intrinsics = Field(
+        description="the hand-held video camera, for the video's resolution; SfM keeps them "
+        "fixed (1-2 mm alignment instead of about 5 mm when it has to estimate them)"
+    )
+
+
 class Cameras(_Model):
     fixed: FixedCamera
     wrist: WristCamera | None = None
+    capture: CaptureCamera | None = None
 
 
 class Robot(_Model):

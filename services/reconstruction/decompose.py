@@ -440,6 +440,22 @@ def decompose_scene(
     )
 
 
+def render_capture_view(
+    splats, robot: RobotConfig, manifest, still_rgb: npt.NDArray[np.uint8]
+) -> tuple[float, npt.NDArray[np.uint8]]:
+    """(PSNR in dB, rendered image) of the decomposed scene (`splats`: SceneSplats) seen by
+    the fixed camera at the capture-time joints (background + robot, gripper open), against
+    the fixed camera's still (H, W, 3 uint8, taken at those joints). The movable objects are
+    left out: the capture shows the static workspace (they are placed per episode)."""
+    from services.renderer.compose import FrameComposer
+
+    h, w = still_rgb.shape[:2]
+    composer = FrameComposer(splats, robot, manifest.cameras, size=(w, h), backend="numba")
+    front, _ = composer.render_frame(manifest.robot.capture_joint_positions, 1.0, {})
+    mse = float(np.mean((front / 255.0 - still_rgb / 255.0) ** 2))
+    return round(10.0 * math.log10(1.0 / max(mse, 1e-12)), 2), front
+
+
 def _file_stem(name: str, taken: set[str]) -> str:
     """A file name for a link or object name (URDF link names may hold any character)."""
     stem = re.sub(r"[^A-Za-z0-9_.-]", "_", name) or "unnamed"

@@ -41,7 +41,9 @@ def reconstruct_main(
     fixed_still: Path | None = None,
     wrist_still: Path | None = None,
 ) -> int:
-    """`dream reconstruct`: writes out/{frames, sfm, splat, align, assets, report.json}.
+    """`dream reconstruct`: writes out/{frames, sfm, splat, align, assets, report.json}
+    (SfM with the manifest's capture intrinsics when it declares them, then alignment, then
+    splat training and decomposition).
     Exit 0 when every gate passed, 1 when one failed (report.json says which), 2 on bad
     input."""
     import torch
@@ -90,7 +92,12 @@ def reconstruct_main(
         print(f"reconstruct: {exc}", file=sys.stderr)
         return 2
     t = time.perf_counter()
-    sfm = run_sfm(out / "frames", out / "sfm")
+    capture_camera = manifest.cameras.capture
+    sfm = run_sfm(
+        out / "frames",
+        out / "sfm",
+        intrinsics=capture_camera.intrinsics if capture_camera is not None else None,
+    )
     timings["sfm"] = time.perf_counter() - t
     report["sfm"] = sfm.report.to_dict()
     if not sfm.success:
@@ -99,18 +106,6 @@ def reconstruct_main(
     report["sfm_gates"] = [g.to_dict() for g in gates]
     if any(not g.passed for g in gates):
         return done(1, "; ".join(g.message for g in gates if not g.passed))
-    t = time.perf_counter()
-    splat = train_from_colmap(
-        sfm.load_model(), out / "frames", SplatTrainParams.preset(splat_preset)
-    )
-    timings["splat"] = time.perf_counter() - t
-    save_splats(splat, out / "splat")
-    report["splat"] = {
-        "gaussians": splat.n_gaussians,
-        "iterations": splat.iterations,
-        "heldout_psnr": splat.heldout_psnr,
-        "iterations_per_s": splat.iterations / max(splat.train_seconds, 1e-9),
-    }
     stills = {
         kind: path
         for kind, given, name in (
@@ -140,6 +135,19 @@ def reconstruct_main(
         report["error_vs_ground_truth"] = errors
     if not alignment.success:
         return done(1, alignment.reason)
+    # Splat training only once the alignment passed: a failure costs seconds, not minutes.
+    t = time.perf_counter()
+    splat = train_from_colmap(
+        sfm.load_model(), out / "frames", SplatTrainParams.preset(splat_preset)
+    )
+    timings["splat"] = time.perf_counter() - t
+    save_splats(splat, out / "splat")
+    report["splat"] = {
+        "gaussians": splat.n_gaussians,
+        "iterations": splat.iterations,
+        "heldout_psnr": splat.heldout_psnr,
+        "iterations_per_s": splat.iterations / max(splat.train_seconds, 1e-9),
+    }
     sim3 = alignment.robot_base_from_sfm
     write_aligned_model(sfm.model_path, sim3, out / "align" / "model_robot")
     g_base = bake_alignment(splat.gaussians, sim3)

@@ -23,6 +23,7 @@ import numpy.typing as npt
 from services.core.errors import InvalidInput, ManifestError
 from services.core.manifest import (
     Cameras,
+    CaptureCamera,
     FixedCamera,
     Intrinsics,
     ObjectSpec,
@@ -461,9 +462,14 @@ def plan_capture(
     place_seed, path_seed, camera_seed, exposure_seed, world_seed, noise_seed = (
         np.random.SeedSequence(seed).spawn(6)
     )
+    intrinsics = phone_intrinsics(np.random.default_rng(camera_seed), width, height)
+    # The upload declares the phone's calibration, as a user who calibrated it would.
+    cameras = spec.manifest.cameras.model_copy(
+        update={"capture": CaptureCamera(intrinsics=intrinsics)}
+    )
     return CapturePlan(
         robot=config,
-        manifest=spec.manifest,
+        manifest=spec.manifest.model_copy(update={"cameras": cameras}),
         support=spec.support,
         seed=seed,
         frames=frames,
@@ -472,7 +478,7 @@ def plan_capture(
         low_light=low_light,
         motion_blur=motion_blur,
         world_from_base=_world_from_base(np.random.default_rng(place_seed), spec.support),
-        intrinsics=phone_intrinsics(np.random.default_rng(camera_seed), width, height),
+        intrinsics=intrinsics,
         orbit=_orbit(np.random.default_rng(path_seed), spec.manifest, spec.support, frames / FPS),
         gains=_exposure_gains(np.random.default_rng(exposure_seed), frames, low_light),
         world_seed=world_seed,

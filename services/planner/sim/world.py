@@ -89,7 +89,9 @@ class IKResult:
 @dataclass(frozen=True)
 class CameraImage:
     """A rendered view: rgb (H, W, 3) uint8, depth_m (H, W) metric z along the optical axis,
-    segmentation (H, W) pybullet body ids (-1 background)."""
+    segmentation (H, W): body id + (link index + 1) << 24 (pybullet's object-and-link
+    encoding: `& 0xFFFFFF` is the body, `>> 24` minus 1 the link, -1 for the base; -1 on the
+    background)."""
 
     rgb: npt.NDArray[np.uint8]
     depth_m: Array
@@ -600,6 +602,7 @@ class World(OwnsBulletClient):
             lightDirection=[0.4, -0.3, 1.0],
             shadow=0,
             renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
         )
         rgb = np.asarray(color, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
         buffer = np.asarray(depth, dtype=np.float64).reshape(h, w)

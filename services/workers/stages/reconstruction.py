@@ -1,5 +1,6 @@
 """Adapters of the reconstruction stages (queue `reconstruction`). `reconstruct`: pycolmap
-SfM on the ingested frames, its quality gates, then Gaussian-splat training ->
+SfM on the ingested frames (the manifest's capture intrinsics when declared), its quality
+gates, an alignment check (the same one `align` runs), then Gaussian-splat training ->
 jobs/{job}/reconstruct/0/{sfm/, splat/}. `align`: SIM(3) to the robot base frame by
 deployment-camera anchoring and by the robot's appearance, gated, then baked into the
 model and the splat -> jobs/{job}/align/0/. `decompose`: robot-free background, per-link
@@ -9,7 +10,6 @@ measured value and the threshold before any planning or rendering starts."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 from services.core.errors import StageError
@@ -38,8 +38,11 @@ def run_reconstruct(ctx: ShardContext) -> ShardOutcome:
     if n == 0:
         raise StageError("reconstruct: ingest left no frames")
     out = ctx.workdir / "out"
-    ctx.progress(0.05, f"SfM on {n} frames")
-    sfm = run_sfm(frames, out / "sfm")
+    capture_camera = ctx.manifest.cameras.capture
+    intrinsics = capture_camera.intrinsics if capture_camera is not None else None
+    given = "given" if intrinsics is not None else "estimated"
+    ctx.progress(0.05, f"SfM on {n} frames (capture intrinsics {given})")
+    sfm = run_sfm(frames, out / "sfm", intrinsics=intrinsics)
     if not sfm.success:
         raise StageError(f"reconstruction failed: {sfm.reason}")
     gates = check_reconstruction_gates(QualityGates(), sfm=sfm.report)
@@ -209,14 +212,13 @@ def run_decompose(ctx: ShardContext) -> ShardOutcome:
 
 
 def _capture_view_psnr(ctx: ShardContext, splats, assets: Path, robot) -> float | None:
-    """PSNR (dB) of the decomposed scene (`splats`) rendered from the fixed camera at the
-    capture-time joints (background + robot, gripper open) against the uploaded fixed still,
-    or None when the job has no still. The movable objects are left out: the capture shows
-    the static workspace (they are placed per episode). Writes capture_view.png into assets."""
+    """PSNR (dB) of the decomposed scene rendered from the fixed camera at the capture joints
+    against the uploaded fixed still (decompose.render_capture_view), or None when the job has
+    no still. Writes capture_view.png into assets."""
     import numpy as np
     from PIL import Image
 
-    from services.renderer.compose import FrameComposer
+    from services.reconstruction.decompose import render_capture_view
     from services.workers.submission import still_key
 
     key = still_key(ctx.upload_key, "fixed_still")
@@ -224,10 +226,7 @@ def _capture_view_psnr(ctx: ShardContext, splats, assets: Path, robot) -> float 
         return None
     still_path = ctx.workdir / "fixed_still.png"
     ctx.store.get_file(key, still_path)
-    still = np.asarray(Image.open(still_path).convert("RGB"), dtype=np.float64) / 255.0
-    h, w = still.shape[:2]
-    composer = FrameComposer(splats, robot, ctx.manifest.cameras, size=(w, h), backend="numba")
-    front, _ = composer.render_frame(ctx.manifest.robot.capture_joint_positions, 1.0, {})
+    still = np.asarray(Image.open(still_path).convert("RGB"))
+    psnr, front = render_capture_view(splats, robot, ctx.manifest, still)
     Image.fromarray(front).save(assets / "capture_view.png")
-    mse = float(np.mean((front / 255.0 - still) ** 2))
-    return round(10.0 * math.log10(1.0 / max(mse, 1e-12)), 2)
+    return psnr
