@@ -479,6 +479,9 @@ def capture_synth(
     plain_robot: Annotated[bool, typer.Option(help="uniform robot surface (harder SfM)")] = False,
     low_light: bool = False,
     motion_blur: bool = False,
+    robot_out_of_view: Annotated[
+        bool, typer.Option(help="film the video without the robot (the stills still show it)")
+    ] = False,
 ) -> None:
     """Render a hand-held capture of the workspace (video, deployment-camera stills,
     manifest.json, ground_truth.json), deterministic per seed."""
@@ -496,6 +499,7 @@ def capture_synth(
             textured_robot=not plain_robot,
             low_light=low_light,
             motion_blur=motion_blur,
+            robot_in_video=not robot_out_of_view,
         )
     except InvalidInput as exc:
         _echo_invalid(exc)

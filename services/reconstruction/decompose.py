@@ -54,6 +54,12 @@ class DecomposeParams:
     extent_sigmas / max_extent_m: the extent term is extent_sigmas x the Gaussian's largest
         std (meters), capped at max_extent_m so large background blobs near the arm (table,
         wall) are not cut out wholesale.
+    capture_extent_sigmas: the same term for link_capture_m (0: a Gaussian joins a link by
+        its mean alone). Measured on the demo splat re-posed at a new configuration against
+        pybullet's per-link segmentation: with the removal's 1 sigma the base link took the
+        table's large blobs around its foot (IoU 0.67 / 0.68, fixed / side camera); by the
+        mean alone 0.89 / 0.91, the whole arm 0.88 -> 0.94. Blobs near the arm whose mean
+        is farther still leave the background (robot_margin_m keeps its extent term).
     inside_rays: odd number of rays voting whether a point is inside a watertight link mesh.
     min_link_gaussians / min_link_coverage / coverage_radius_m: a link keeps its
         reconstructed splat only with at least that many Gaussians and when that share of its
@@ -76,6 +82,7 @@ class DecomposeParams:
     link_capture_m: float = 0.006
     extent_sigmas: float = 1.0
     max_extent_m: float = 0.02
+    capture_extent_sigmas: float = 0.0
     inside_rays: int = 3
     min_link_gaussians: int = 30
     min_link_coverage: float = 0.4
@@ -100,7 +107,9 @@ class DecomposeParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"DecomposeParams.{name} must be positive, got {value}")
-        for name in ("extent_sigmas", "object_margin_m", "object_floor_clearance_m"):
+        for name in (
+            "extent_sigmas", "capture_extent_sigmas", "object_margin_m", "object_floor_clearance_m"
+        ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"DecomposeParams.{name} must be >= 0, got {value}")
@@ -369,7 +378,10 @@ def decompose_scene(
     sigma_max = np.exp(g.log_scales.double().numpy().max(axis=1, initial=-np.inf))
     extent = np.minimum(params.extent_sigmas * np.nan_to_num(sigma_max), params.max_extent_m)
     near_robot = ~outlier & (distance < params.robot_margin_m + extent)
-    captured = near_robot & (distance < params.link_capture_m + extent)
+    capture_extent = np.minimum(
+        params.capture_extent_sigmas * np.nan_to_num(sigma_max), params.max_extent_m
+    )
+    captured = near_robot & (distance < params.link_capture_m + capture_extent)
     in_object = ~outlier & ~near_robot & _inside_object_boxes(np.nan_to_num(means), scene, params)
 
     labels = np.full(n, LABEL_BACKGROUND, dtype=np.int64)

@@ -71,10 +71,18 @@ class Case:
     source_index: dict
 
 
-def reconstruct(work: Path, *, textured: bool, given_intrinsics: bool) -> Case:
+def reconstruct(
+    work: Path,
+    *,
+    textured: bool,
+    given_intrinsics: bool,
+    example: Path = EXAMPLE,
+    robot: str | None = None,
+    seed: int = SEED,
+) -> Case:
     capture = work / "capture"
     synthesize_capture(
-        EXAMPLE, capture, seed=SEED, frames=FRAMES, size=SIZE, textured_robot=textured
+        example, capture, seed=seed, robot=robot, frames=FRAMES, size=SIZE, textured_robot=textured
     )
     ground_truth = json.loads((capture / "ground_truth.json").read_text())
     manifest = parse_manifest(json.loads((capture / "manifest.json").read_text()))
@@ -232,3 +240,37 @@ def test_the_aligned_model_lives_in_the_robot_base_frame(textured: Case, tmp_pat
         errors.append(np.linalg.norm(image.projection_center() - true_centre))
     assert len(errors) == textured.sfm.report.registered
     assert 1000 * float(np.median(errors)) < 5.0, errors
+
+
+@pytest.mark.parametrize(
+    ("example", "robot", "seed"),
+    [
+        ("fruit_packing", "panda", 12),
+        ("block_into_bowl", "panda", 13),
+        ("fruit_packing", "xarm7", 13),
+    ],
+)
+def test_other_robots_examples_and_seeds_align_with_and_without_stills(
+    example, robot, seed, tmp_path: Path
+):
+    # With the block_into_bowl / xarm7 / seed 11 cases above: both robots, both examples,
+    # three seeds (the bench sweeps all twelve at full size).
+    path = EXAMPLE.parents[1] / example / "manifest.json"
+    case = reconstruct(
+        tmp_path, textured=True, given_intrinsics=True, example=path, robot=robot, seed=seed
+    )
+    report = case.sfm.report
+    assert report.registered >= 0.9 * report.frames
+    assert case.alignment.success, case.alignment.reason
+    final = sim3_error(case.alignment.robot_base_from_sfm, case.truth)
+    robot_alone = sim3_error(case.alignment.robot.robot_base_from_sfm, case.truth)
+    no_stills = align_scene_to_robot(case.sfm, case.manifest, {})
+    print(
+        f"\n{example} {robot} {seed}: final {final.to_dict()}, robot {robot_alone.to_dict()}, "
+        f"no stills {no_stills.reason}"
+    )
+    assert_within(final, FINAL_MAX, "final")
+    assert_within(robot_alone, ROBOT_MAX_TEXTURED, "robot appearance")
+    assert no_stills.success, no_stills.reason
+    assert no_stills.robot.initial_source == "pose_search"
+    assert_within(sim3_error(no_stills.robot_base_from_sfm, case.truth), ROBOT_MAX_TEXTURED, "")

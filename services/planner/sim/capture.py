@@ -709,6 +709,7 @@ def capture_main(
         textured_robot=textured_robot,
         low_light=low_light,
         motion_blur=motion_blur,
+        robot_in_video=robot_in_video,
     )
     json.dump(result.summary(), sys.stdout, indent=2)
     sys.stdout.write("\n")
