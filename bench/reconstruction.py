@@ -2,13 +2,14 @@
 aligned, decomposed assets, stage by stage, as the `reconstruct` / `align` / `decompose`
 stages run it (ingest sampling, pycolmap SfM with the declared capture intrinsics, the
 alignment check, splat training with the `default` preset at 320x240, alignment, asset
-decomposition), plus splat training at 640x480 for a shorter budget, the alignment errors of
-every estimate against the capture's ground truth (anchoring, robot appearance, the
-robot-appearance method with no stills), the background's share near the robot, link splats
-re-posed by FK vs pybullet's segmentation, and the capture-view PSNR. In-run baselines: the
-anchoring closed form from the two still poses alone; one training step with the rasteriser
-on one thread (the previous default). `--sweep` instead measures SfM and alignment over 3
-seeds x both robots x both examples at a reduced size. Writes JSON; never asserts."""
+decomposition), plus splat training at 640x480 on the shorter `demo` schedule, the alignment
+errors of every estimate against the capture's ground truth (anchoring, robot appearance,
+the robot-appearance method with no stills), the background's share near the robot, link
+splats re-posed by FK vs pybullet's segmentation, and the capture-view PSNR. In-run
+baselines: the anchoring closed form from the two still poses alone; one training step with
+the rasteriser on one thread (the previous default). `--sweep` instead measures SfM and
+alignment over 3 seeds x both robots x both examples at a reduced size. Writes JSON; never
+asserts."""
 
 from __future__ import annotations
 
@@ -316,7 +317,7 @@ def full_run(args) -> dict:
         result["splat_baseline"] = one_thread_baseline(trained, work / "frames", sfm)
         if not args.skip_hires:
             result["splat_640x480"], _ = train(
-                sfm, work / "frames", "default", max_width=640, iterations=args.hires_iterations,
+                sfm, work / "frames", "demo", max_width=640, iterations=args.hires_iterations,
                 eval_every=0,
             )  # fmt: skip
         result["decompose"] = decompose_and_check(trained, alignment, manifest, capture)
@@ -411,7 +412,9 @@ def main() -> None:
         help="frames ingest keeps (its default)",
     )  # fmt: skip
     parser.add_argument("--iterations", type=int, default=0, help="0: the preset's 3000")
-    parser.add_argument("--hires-iterations", type=int, default=500)
+    parser.add_argument(
+        "--hires-iterations", type=int, default=1500, help="640x480 run (`demo` schedule)"
+    )
     parser.add_argument("--skip-hires", action="store_true")
     parser.add_argument("--sweep", action="store_true", help="3 seeds x 2 robots x 2 examples")
     parser.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13])
