@@ -104,21 +104,42 @@ def fixed_only_summary(sfm, manifest, capture: Path, truth: Sim3, points: np.nda
 
 
 def no_stills_summary(sfm, manifest, truth: Sim3, points: np.ndarray) -> dict:
-    """The robot-appearance method without any stills: masks from the posed model at the
-    true pose (an oracle segmentation), FPFH + RANSAC, then scaled ICP."""
+    """The robot-appearance method without any stills, two ways: with no masks (the pose
+    search over the support plane, what a job does), and with masks from an oracle
+    segmentation (the posed model at the true pose: what a segmentation backend would give),
+    FPFH + RANSAC, scaled ICP, then the silhouette term; and the same without the term."""
+
+    from services.reconstruction.robot_align import RobotAlignParams
+
     surface = PosedRobotSurface.from_manifest(manifest)
     observations = ModelObservations.from_model(sfm.load_model())
     t0 = time.perf_counter()
-    result = align_by_robot_appearance(
-        observations, surface, masks=projected_robot_masks(surface, truth, 2.0)
-    )
+    searched = align_scene_to_robot(sfm, manifest, {})
+    search_s = time.perf_counter() - t0
+    oracle = projected_robot_masks(surface, truth, 0.0)
+    runs = {}
+    for name, params in (
+        ("oracle_masks", RobotAlignParams()),
+        ("oracle_masks_without_silhouette", RobotAlignParams(silhouette_views=0)),
+    ):  # fmt: skip
+        t0 = time.perf_counter()
+        result = align_by_robot_appearance(observations, surface, masks=oracle, params=params)
+        runs[name] = {
+            "status": result.status,
+            "reason": result.reason,
+            "seconds": time.perf_counter() - t0,
+            "coarse_error": error_of(result.initial, truth, points),
+            "error": error_of(result.robot_base_from_sfm, truth, points),
+            "rounds": list(result.rounds),
+        }
     return {
-        "status": result.status,
-        "reason": result.reason,
-        "seconds": time.perf_counter() - t0,
-        "coarse_error": error_of(result.initial, truth, points),
-        "error": error_of(result.robot_base_from_sfm, truth, points),
-        "rounds": list(result.rounds),
+        "pose_search": {
+            "status": searched.status,
+            "reason": searched.reason,
+            "seconds": search_s,
+            "error": error_of(searched.robot_base_from_sfm, truth, points),
+        },
+        **runs,
     }
 
 
@@ -215,8 +236,9 @@ def main() -> None:
             "baseline: the anchoring closed form from the two still poses alone; "
             "anchoring_error: after the joint reprojection refinement; final: the estimate "
             "align_scene_to_robot returns",
-            "robot_appearance_without_stills uses oracle masks (the posed model projected "
-            "at the true pose): it measures FPFH + RANSAC + ICP, not a segmentation backend",
+            "robot_appearance_without_stills: pose_search is what a job without stills "
+            "does; the oracle_masks runs use the posed model projected at the true pose as "
+            "the segmentation (FPFH + RANSAC + ICP + silhouette term), not a real backend",
         ],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -231,7 +253,9 @@ def main() -> None:
         rows.append(("final, estimated intr.", estimated["alignment"]["final_error"]))
     rows.append(("fixed still only", fixed_only["error"]))
     if no_stills:
-        rows.append(("robot, no stills (oracle)", no_stills["error"]))
+        rows.append(("robot, no stills (search)", no_stills["pose_search"]["error"]))
+        rows.append(("robot, oracle masks", no_stills["oracle_masks"]["error"]))
+        rows.append(("  without silhouette", no_stills["oracle_masks_without_silhouette"]["error"]))
     print(f"{'estimate':28s} {'mm':>8s} {'deg':>8s} {'scale %':>8s}")
     for name, err in rows:
         if err is None:

@@ -54,12 +54,12 @@ class DecomposeParams:
     extent_sigmas / max_extent_m: the extent term is extent_sigmas x the Gaussian's largest
         std (meters), capped at max_extent_m so large background blobs near the arm (table,
         wall) are not cut out wholesale.
-    capture_extent_sigmas: the same term for link_capture_m (0: a Gaussian joins a link by
-        its mean alone). Measured on the demo splat re-posed at a new configuration against
-        pybullet's per-link segmentation: with the removal's 1 sigma the base link took the
-        table's large blobs around its foot (IoU 0.67 / 0.68, fixed / side camera); by the
-        mean alone 0.89 / 0.91, the whole arm 0.88 -> 0.94. Blobs near the arm whose mean
-        is farther still leave the background (robot_margin_m keeps its extent term).
+    capture_extent_sigmas: the same term for link_capture_m, except within max_extent_m of
+        the support's top, where a Gaussian joins a link by its mean alone. Measured on the
+        demo splat re-posed at a new configuration against pybullet's per-link segmentation:
+        with the extent term everywhere the base link took the table's large blobs around
+        its foot (IoU 0.67 / 0.68, fixed / side camera); by the mean alone everywhere the
+        base reached 0.89 / 0.90 but the small links thinned (link6 0.92 -> 0.84).
     inside_rays: odd number of rays voting whether a point is inside a watertight link mesh.
     min_link_gaussians / min_link_coverage / coverage_radius_m: a link keeps its
         reconstructed splat only with at least that many Gaussians and when that share of its
@@ -82,7 +82,7 @@ class DecomposeParams:
     link_capture_m: float = 0.006
     extent_sigmas: float = 1.0
     max_extent_m: float = 0.02
-    capture_extent_sigmas: float = 0.0
+    capture_extent_sigmas: float = 1.0
     inside_rays: int = 3
     min_link_gaussians: int = 30
     min_link_coverage: float = 0.4
@@ -381,6 +381,10 @@ def decompose_scene(
     capture_extent = np.minimum(
         params.capture_extent_sigmas * np.nan_to_num(sigma_max), params.max_extent_m
     )
+    # Near the support the blobs are the table's: there a Gaussian joins a link (the base)
+    # by its mean alone.
+    low = np.nan_to_num(means[:, 2], nan=np.inf) < scene.support.top_z + params.max_extent_m
+    capture_extent[low] = 0.0
     captured = near_robot & (distance < params.link_capture_m + capture_extent)
     in_object = ~outlier & ~near_robot & _inside_object_boxes(np.nan_to_num(means), scene, params)
 

@@ -298,6 +298,14 @@ class RobotAlignParams:
     reference_points: surface samples the FPFH features of the robot model come from.
     bootstrap_resamples: ICP reruns on resampled robot points that measure the estimate's
         spread (0: not measured).
+    silhouette_views / silhouette_max_side / silhouette_max_evals / silhouette_point_weight:
+        with masks from a segmentation backend, the estimate is finally refined so the
+        projected robot model covers the masks (silhouette_refine) in this many views spread
+        over the capture, on a grid of at most silhouette_max_side cells, within this many
+        cost evaluations, the point term weighted so (0 views: no silhouette term). Measured
+        on a plain white xArm7 (block_into_bowl seed 11, 48 frames 640x480, no stills, masks
+        from an oracle): ICP alone 2.57 mm / 0.71 deg; with the term at 160 cells 0.96 mm /
+        0.18 deg (5 s), at 320 cells 0.35 mm / 0.034 deg (22 s).
     seed: RANSAC and surface sampling.
     """
 
@@ -321,6 +329,10 @@ class RobotAlignParams:
     coarse_score_distance_m: float = 0.005
     reference_points: int = 20_000
     bootstrap_resamples: int = 16
+    silhouette_views: int = 12
+    silhouette_max_side: int = 320
+    silhouette_max_evals: int = 400
+    silhouette_point_weight: float = 0.3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -342,6 +354,10 @@ class RobotAlignParams:
             raise ValueError("distances and voxel sizes must be positive")
         if self.bootstrap_resamples < 0:
             raise ValueError("bootstrap_resamples must be >= 0")
+        if self.silhouette_views < 0 or self.silhouette_max_side < 16:
+            raise ValueError("silhouette_views must be >= 0 and silhouette_max_side >= 16")
+        if self.silhouette_max_evals < 1:
+            raise ValueError("silhouette_max_evals must be >= 1")
         if not self.fpfh_scale_hypotheses or min(self.fpfh_scale_hypotheses) <= 0:
             raise ValueError("fpfh_scale_hypotheses must be positive factors")
 
@@ -618,6 +634,81 @@ def bootstrap_spread(
     }
 
 
+def silhouette_refine(
+    observations: ModelObservations,
+    surface: PosedRobotSurface,
+    masks: MaskSource,
+    start: Sim3,
+    robot_xyz: npt.ArrayLike,
+    params: RobotAlignParams | None = None,
+) -> tuple[Sim3, dict[str, Any]]:
+    """The silhouette term: refine robot_base_from_sfm so the posed robot model, projected
+    into params.silhouette_views registered views (evenly over the capture), covers the
+    segmentation backend's robot masks, while the robot's SfM points stay on its surface.
+
+    Cost = mean over the views of (1 - IoU(projected model, mask)) + mean of the squared
+    point-to-surface distances, each clipped at inlier_threshold_m and divided by its square
+    (so a point term of 1 means every point is off). Powell's method over a 7-parameter
+    correction (rotation vector in degrees, translation in millimetres, log scale in percent)
+    applied to `start`. Where the arm has few, noisy SfM points (a plain white arm) the
+    silhouettes carry the estimate; the masks must come from real segmentation, not from
+    projecting the model with an estimate (that would only confirm the estimate). Returns
+    (estimate, {views, cost_start, cost_end, iou_start, iou_end, evaluations})."""
+    from scipy.optimize import minimize
+    from scipy.spatial.transform import Rotation
+
+    params = params or RobotAlignParams()
+    points = np.asarray(robot_xyz, dtype=np.float64).reshape(-1, 3)
+    n = len(observations.views)
+    picked = np.unique(np.linspace(0, n - 1, min(params.silhouette_views, n)).round().astype(int))
+    views = []
+    for k in picked:
+        v = observations.views[int(k)]
+        stride = max(
+            1, math.ceil(max(v.camera.width, v.camera.height) / params.silhouette_max_side)
+        )
+        views.append(CameraView(v.image_id, v.name, v.camera, v.sfm_from_camera, stride))
+    targets = [np.asarray(masks(v), dtype=bool) for v in views]
+    clip = params.inlier_threshold_m
+
+    def placed(x: npt.NDArray) -> Sim3:
+        rotation = Rotation.from_rotvec(np.radians(x[:3])).as_matrix()
+        return Sim3(math.exp(x[6] / 100.0), rotation, x[3:6] / 1000.0).compose(start)
+
+    def ious(estimate: Sim3) -> list[float]:
+        out = []
+        for view, target in zip(views, targets, strict=True):
+            mine = surface.silhouette(view, estimate)
+            out.append(float((mine & target).sum() / max((mine | target).sum(), 1)))
+        return out
+
+    def cost(x: npt.NDArray) -> float:
+        estimate = placed(x)
+        _, d = surface.closest_points(estimate.apply(points))
+        point_term = float(np.mean(np.minimum(d, clip) ** 2)) / clip**2 if len(d) else 0.0
+        return 1.0 - float(np.mean(ious(estimate))) + params.silhouette_point_weight * point_term
+
+    x0 = np.zeros(7)
+    cost_start = cost(x0)
+    answer = minimize(
+        cost,
+        x0,
+        method="Powell",
+        options={"xtol": 0.02, "ftol": 1e-5, "maxfev": params.silhouette_max_evals},
+    )
+    best = answer.x if answer.fun <= cost_start else x0
+    estimate = placed(best)
+    return estimate, {
+        "views": len(views),
+        "cost_start": cost_start,
+        "cost_end": float(min(answer.fun, cost_start)),
+        "iou_start": float(np.mean(ious(start))),
+        "iou_end": float(np.mean(ious(estimate))),
+        "evaluations": int(answer.nfev),
+        "step": sim3_error(estimate, start).to_dict(),
+    }
+
+
 def _icp_options(params: RobotAlignParams) -> dict[str, Any]:
     return {
         "iterations": params.icp_iterations,
@@ -740,6 +831,22 @@ def align_by_robot_appearance(
         )
         current = icp.sim3
     assert icp is not None and vote is not None
+    if masks is not None and params.silhouette_views > 0 and math.isfinite(icp.residual_rms):
+        # Backend masks are evidence of their own: let the silhouettes refine the estimate.
+        t0 = time.perf_counter()
+        current, silhouette = silhouette_refine(
+            observations, surface, masks, current, robot_xyz, params
+        )
+        rounds.append({"silhouette": silhouette})
+        timings["silhouette_s"] = time.perf_counter() - t0
+        _, distances = surface.closest_points(current.apply(robot_xyz))
+        trimmed = distances[distances <= np.quantile(distances, params.icp_trim_fraction)]
+        icp = dataclasses.replace(
+            icp,
+            sim3=current,
+            distances=distances,
+            residual_rms=float(np.sqrt(np.mean(trimmed**2))),
+        )
     timings["total_s"] = time.perf_counter() - started
     if not math.isfinite(icp.residual_rms):
         return RobotAlignResult(
