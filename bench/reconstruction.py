@@ -31,7 +31,7 @@ if str(ROOT) not in sys.path:  # run as a script: `python bench/reconstruction.p
     sys.path.insert(0, str(ROOT))
 
 from bench._machine import machine_info  # noqa: E402
-from services.core.geometry import Sim3, sim3_error  # noqa: E402
+from bench.align import error_of, sfm_summary  # noqa: E402
 from services.core.manifest import FrameSamplingParams, parse_manifest  # noqa: E402
 from services.planner.sim.capture import FPS, synthesize_capture  # noqa: E402
 from services.reconstruction.frames import sample_frames  # noqa: E402
@@ -58,10 +58,6 @@ TARGETS = {
     "background_near_robot_fraction": 0.01,
     "link_iou": 0.85,
 }
-
-
-def error_of(estimate: Sim3 | None, truth: Sim3, points: np.ndarray) -> dict | None:
-    return None if estimate is None else sim3_error(estimate, truth, points=points).to_dict()
 
 
 def within_targets(error: dict | None) -> bool:
@@ -94,17 +90,7 @@ def sfm_and_alignment(capture, manifest, ground_truth, sampled: int, work: Path)
     t0 = time.perf_counter()
     sfm = run_sfm(work / "frames", work / "sfm", intrinsics=manifest.cameras.capture.intrinsics)
     out["sfm_s"] = time.perf_counter() - t0
-    report = sfm.report
-    out["sfm"] = {
-        "success": sfm.success,
-        "frames": report.frames,
-        "registered": report.registered,
-        "registered_fraction": report.registered_fraction,
-        "points": report.points,
-        "mean_reprojection_error_px": report.mean_reprojection_error_px,
-        "mean_track_length": report.mean_track_length,
-        "seconds_per_frame": out["sfm_s"] / max(report.frames, 1),
-    }
+    out["sfm"] = sfm_summary(sfm) | {"seconds_per_frame": out["sfm_s"] / max(sfm.report.frames, 1)}
     if not sfm.success:
         return out | {"sfm_result": sfm}
     truth = truth_from_camera_poses(sfm, ground_truth, source_index)
