@@ -106,8 +106,8 @@ def search_robot_pose(
 
     from services.reconstruction.robot_align import (
         RobotAlignParams,
-        _icp_options,
         count_seen_through,
+        icp_options,
         scaled_icp,
     )
 
@@ -208,9 +208,9 @@ def search_robot_pose(
     ranked = sorted(per_yaw.values(), key=lambda item: -item[0])
     shortlist = []
     best: tuple[float, Sim3 | None] = (-math.inf, None)
-    icp_options = _icp_options(robot_params) | {"iterations": params.icp_iterations}
+    search_icp = icp_options(robot_params) | {"iterations": params.icp_iterations}
     for share, guess, yaw, factor in ranked[: params.shortlist]:
-        icp = scaled_icp(points, surface.closest_points, guess, **icp_options)
+        icp = scaled_icp(points, surface.closest_points, guess, **search_icp)
         if not math.isfinite(icp.residual_rms):
             continue
         on_surface = int((icp.distances <= robot_params.inlier_threshold_m).sum())

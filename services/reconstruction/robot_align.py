@@ -709,7 +709,8 @@ def silhouette_refine(
     }
 
 
-def _icp_options(params: RobotAlignParams) -> dict[str, Any]:
+def icp_options(params: RobotAlignParams) -> dict[str, Any]:
+    """scaled_icp keyword arguments from the method's settings."""
     return {
         "iterations": params.icp_iterations,
         "max_correspondence": params.icp_max_correspondence_m,
@@ -794,7 +795,7 @@ def align_by_robot_appearance(
                 surface,
                 candidates,
                 score_distance_m=params.coarse_score_distance_m,
-                **_icp_options(params),
+                **icp_options(params),
             )
             timings["coarse_s"] = time.perf_counter() - t0
             if chosen is None:
@@ -817,7 +818,7 @@ def align_by_robot_appearance(
             )
             current, initial, source = coarse.sim3, coarse.sim3, "fpfh"
         t0 = time.perf_counter()
-        icp = scaled_icp(robot_xyz, surface.closest_points, current, **_icp_options(params))
+        icp = scaled_icp(robot_xyz, surface.closest_points, current, **icp_options(params))
         timings[f"icp_{r}_s"] = time.perf_counter() - t0
         rounds.append(
             {
@@ -869,7 +870,7 @@ def align_by_robot_appearance(
             current,
             resamples=params.bootstrap_resamples,
             rng=np.random.default_rng(params.seed),
-            **_icp_options(params),
+            **icp_options(params),
         )
         timings["bootstrap_s"] = time.perf_counter() - t0
     return RobotAlignResult(
