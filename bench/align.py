@@ -24,7 +24,6 @@ import numpy as np
 
 from services.core.geometry import Sim3, sim3_error
 from services.core.manifest import FrameSamplingParams, Intrinsics, parse_manifest
-from services.planner.sim.capture import synthesize_capture
 from services.reconstruction.frames import sample_frames
 from services.reconstruction.pipeline import truth_from_camera_poses
 from services.reconstruction.robot_align import (
@@ -35,6 +34,7 @@ from services.reconstruction.robot_align import (
     projected_robot_masks,
 )
 from services.reconstruction.sfm import SfmParams, SfmResult, run_sfm
+from services.synthetic.capture import synthesize_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "block_into_bowl" / "manifest.json"

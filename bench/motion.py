@@ -18,10 +18,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 from services.core.scene import SceneDescription
-from services.planner.robots import get_robot
 from services.planner.sim.world import World
 from services.planner.tamp.collision import CollisionChecker
 from services.planner.tamp.motion import plan_joint_path
+from services.robots import get_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ("block_into_bowl", "fruit_packing")

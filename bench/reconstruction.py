@@ -33,7 +33,6 @@ if str(ROOT) not in sys.path:  # run as a script: `python bench/reconstruction.p
 from bench._machine import machine_info  # noqa: E402
 from bench.align import error_of, sfm_summary  # noqa: E402
 from services.core.manifest import FrameSamplingParams, parse_manifest  # noqa: E402
-from services.planner.sim.capture import FPS, synthesize_capture  # noqa: E402
 from services.reconstruction.frames import sample_frames  # noqa: E402
 from services.reconstruction.pipeline import truth_from_camera_poses  # noqa: E402
 from services.reconstruction.robot_align import (  # noqa: E402
@@ -41,6 +40,7 @@ from services.reconstruction.robot_align import (  # noqa: E402
     align_scene_to_robot,
 )
 from services.reconstruction.sfm import run_sfm  # noqa: E402
+from services.synthetic.capture import FPS, synthesize_capture  # noqa: E402
 
 EXAMPLES = ROOT / "examples"
 # The issue's targets on this 2-core CPU for a 30 s capture (seconds, dB, mm, deg, %).
@@ -187,13 +187,13 @@ def decompose_and_check(splat, alignment, manifest, capture) -> dict:
     """Bake the alignment, decompose, then the issue's asset checks and the capture view."""
     from PIL import Image
 
-    from services.planner.robots import get_robot
-    from services.planner.scene_compose import compose_scene
     from services.reconstruction.decompose import (
         bake_alignment,
         decompose_scene,
         render_capture_view,
     )
+    from services.robots import get_robot
+    from services.scene.compose import compose_scene
 
     robot = get_robot(manifest.robot.name)
     t0 = time.perf_counter()

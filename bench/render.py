@@ -227,9 +227,9 @@ def stage_section(frames: int, width: int, height: int) -> dict:
 
     from services.core.manifest import parse_manifest
     from services.dataset.writer import EpisodeRecord, dataset_features, write_dataset
-    from services.planner.robots import get_robot
-    from services.planner.scene_compose import compose_scene
     from services.renderer.compose import FrameComposer, fallback_scene_splats
+    from services.robots import get_robot
+    from services.scene.compose import compose_scene
 
     manifest = parse_manifest((ROOT / "examples/block_into_bowl/manifest.json").read_text())
     scene = compose_scene(manifest)

@@ -20,9 +20,9 @@ import pybullet as p
 import torch
 
 from services.core.scene import SceneDescription
-from services.planner.robots import get_robot
-from services.planner.robots.kinematics import RobotKinematics
 from services.planner.sim.world import World
+from services.robots import get_robot
+from services.robots.kinematics import RobotKinematics
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT / "examples" / "fruit_packing" / "scene.json"

@@ -20,7 +20,6 @@ import numpy as np
 import torch
 
 from services.core.manifest import FrameSamplingParams, Intrinsics
-from services.planner.sim.capture import synthesize_capture
 from services.reconstruction.frames import sample_frames
 from services.reconstruction.sfm import run_sfm
 from services.reconstruction.splat_train import (
@@ -31,6 +30,7 @@ from services.reconstruction.splat_train import (
     train_splats,
 )
 from services.renderer import GaussianSet, render
+from services.synthetic.capture import synthesize_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: `python bench/splat_train.py`

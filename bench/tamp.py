@@ -34,10 +34,10 @@ def scripted_baseline(runs: int) -> dict:
 
     torch.set_num_threads(1)
     from services.core.manifest import parse_manifest
-    from services.planner.scene_compose import compose_scene
     from services.planner.sim.world import World
     from services.planner.tamp.collision import CollisionChecker
     from services.planner.tamp.execute import PlanFailure, execute_segments, plan_pick_and_place
+    from services.scene.compose import compose_scene
 
     manifest = parse_manifest((ROOT / "examples/block_into_bowl/manifest.json").read_text())
     scene = compose_scene(manifest)

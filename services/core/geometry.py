@@ -37,6 +37,16 @@ def rotation_angle_deg(rotation: npt.ArrayLike) -> float:
     return math.degrees(math.atan2(sin, cos))
 
 
+def wxyz_to_xyzw(q: Sequence[float]) -> list[float]:
+    """A (w, x, y, z) quaternion in pybullet's and scipy's (x, y, z, w) order."""
+    return [float(q[1]), float(q[2]), float(q[3]), float(q[0])]
+
+
+def xyzw_to_wxyz(q: Sequence[float]) -> Array:
+    """An (x, y, z, w) quaternion (pybullet, scipy) in our (w, x, y, z) order."""
+    return np.array([q[3], q[0], q[1], q[2]], dtype=np.float64)
+
+
 def rotation_from_wxyz(q: Sequence[float]) -> Array:
     """3x3 rotation of a quaternion (w, x, y, z); normalised first, so any non-zero q works."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)

@@ -181,8 +181,8 @@ def wrist_camera_pose(manifest: WorkspaceManifest, robot=None) -> Matrix4 | None
         return None
     import torch
 
-    from services.planner.robots import get_robot
-    from services.planner.robots.kinematics import RobotKinematics
+    from services.robots import get_robot
+    from services.robots.kinematics import RobotKinematics
 
     config = robot or get_robot(manifest.robot.name)
     link = config.wrist_camera_link or config.ee_link

@@ -207,7 +207,7 @@ class PosedLinkMeshes:
     def __init__(self, robot: RobotConfig, base_from_link: Mapping[str, Array]) -> None:
         import trimesh
 
-        from services.planner.robots import robot_link_meshes
+        from services.robots import robot_link_meshes
 
         self.links: list[str] = []
         self.vertices: list[Array] = []
@@ -283,7 +283,7 @@ def capture_link_poses(
     """link -> base_from_link 4x4 (robot base frame, meters) by FK at arm joints (radians,
     robot.arm_joints order) and a gripper opening (0 closed .. 1 open), then base_pose (the
     base link's pose in the robot base frame; identity by default)."""
-    from services.planner.robots.kinematics import RobotKinematics
+    from services.robots.kinematics import RobotKinematics
 
     if len(joints) != len(robot.arm_joints):
         raise ValueError(
@@ -344,7 +344,7 @@ def decompose_scene(
     the mesh fallback (robot_rig_from_meshes). Objects get object_gaussians at their metric
     size and their asset's collision meshes with the scale for that size.
     """
-    from services.planner.assets import get_asset
+    from services.assets import get_asset
 
     params = params or DecomposeParams()
     g = g_base.detach().to("cpu")

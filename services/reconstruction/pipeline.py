@@ -50,8 +50,6 @@ def reconstruct_main(
 
     from services.core.errors import DreamError
     from services.core.manifest import parse_manifest
-    from services.planner.robots import get_robot
-    from services.planner.scene_compose import compose_scene
     from services.reconstruction.decompose import (
         bake_alignment,
         decompose_scene,
@@ -67,6 +65,8 @@ def reconstruct_main(
         train_from_colmap,
     )
     from services.renderer import write_ply
+    from services.robots import get_robot
+    from services.scene.compose import compose_scene
 
     torch.set_num_threads(1)
     out = Path(out)

@@ -52,8 +52,8 @@ class PosedRobotSurface:
         import torch
         import trimesh
 
-        from services.planner.robots import robot_link_meshes
-        from services.planner.robots.kinematics import RobotKinematics
+        from services.robots import robot_link_meshes
+        from services.robots.kinematics import RobotKinematics
 
         q = torch.tensor([list(joint_positions)], dtype=torch.float64)
         links = RobotKinematics(config).link_poses(q)
@@ -71,7 +71,7 @@ class PosedRobotSurface:
     @staticmethod
     def from_manifest(manifest: WorkspaceManifest, robot=None) -> PosedRobotSurface:
         """The manifest's robot at its capture joints and base pose."""
-        from services.planner.robots import get_robot
+        from services.robots import get_robot
 
         config = robot or get_robot(manifest.robot.name)
         base = manifest.robot.base_pose

@@ -121,7 +121,7 @@ def robot_rig_from_meshes(
     the mesh, else the URDF material, else light grey). Discs are kept small (std 0.6 x the
     spacing), and links beyond the wrist camera's link (the gripper, a few cm from that
     camera) are sampled at hand_spacing_m, so silhouettes stay on the links' outlines."""
-    from services.planner.robots.link_meshes import robot_link_meshes
+    from services.robots.link_meshes import robot_link_meshes
 
     colours = _urdf_visual_colours(config.urdf)
     hand = _descendants(config.urdf, config.wrist_camera_link or config.ee_link)
@@ -153,7 +153,7 @@ def object_gaussians(obj: SceneObject, *, spacing_m: float = 0.004, seed: int = 
     """An object's Gaussians in its own frame at its metric size, coloured as the simulator
     shows it (an untextured asset takes the object's colour; a textured scan of another
     colour is tinted)."""
-    from services.planner.assets import get_asset, rgba
+    from services.assets import get_asset, rgba
 
     asset = get_asset(obj.asset)
     mesh = trimesh.load(asset.visual_mesh, force="mesh")
@@ -214,7 +214,7 @@ class FrameComposer:
         background_rgb: Sequence[float] = (0.0, 0.0, 0.0),
         near_m: float = 0.02,
     ) -> None:
-        from services.planner.robots.kinematics import RobotKinematics
+        from services.robots.kinematics import RobotKinematics
 
         self.splats, self.robot, self.backend = splats, robot, backend
         self.kin = RobotKinematics(robot)

@@ -16,11 +16,11 @@ import pytest
 pycolmap = pytest.importorskip("pycolmap")
 pytest.importorskip("pybullet")
 
+from services.core.camera import pose_to_matrix  # noqa: E402
 from services.core.manifest import FrameSamplingParams  # noqa: E402
-from services.planner.sim.capture import synthesize_capture  # noqa: E402
-from services.planner.sim.capture_camera import pose_to_matrix  # noqa: E402
-from services.planner.sim.capture_world import posed_robot_mesh  # noqa: E402
 from services.reconstruction.frames import sample_frames  # noqa: E402
+from services.synthetic.capture import synthesize_capture  # noqa: E402
+from services.synthetic.world import posed_robot_mesh  # noqa: E402
 
 pytestmark = pytest.mark.e2e
 
@@ -122,7 +122,7 @@ def robot_surface_distances(truth: dict, manifest: dict, points_base: np.ndarray
     import trimesh
     from scipy.spatial import cKDTree
 
-    from services.planner.robots import get_robot
+    from services.robots import get_robot
 
     mesh = posed_robot_mesh(
         get_robot(truth["robot"]),

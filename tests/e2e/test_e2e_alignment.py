@@ -35,7 +35,6 @@ from services.core.geometry import (
     sim3_error,
 )
 from services.core.manifest import FrameSamplingParams, Intrinsics, parse_manifest
-from services.planner.sim.capture import synthesize_capture
 from services.reconstruction.frames import sample_frames
 from services.reconstruction.pipeline import truth_from_camera_poses
 from services.reconstruction.robot_align import (
@@ -44,6 +43,7 @@ from services.reconstruction.robot_align import (
     write_aligned_model,
 )
 from services.reconstruction.sfm import SfmResult, run_sfm
+from services.synthetic.capture import synthesize_capture
 
 pytestmark = pytest.mark.e2e
 

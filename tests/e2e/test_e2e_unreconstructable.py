@@ -15,8 +15,8 @@ import pytest
 from sqlalchemy import select
 
 from services.core.manifest import parse_manifest
-from services.planner.sim.capture import synthesize_capture
 from services.store.models import StageRun
+from services.synthetic.capture import synthesize_capture
 from tests.e2e.helpers import run_embedded_job
 from tests.factories.video import make_video
 

@@ -1,6 +1,5 @@
-"""Simulation: the pybullet world a scene description instantiates (world.py) and the static
-workspace synthetic captures film (capture_*.py). pybullet is imported by those modules only;
-`World` and `WorldState` are importable from here lazily."""
+"""Simulation: the pybullet world a scene description instantiates (world.py). pybullet is
+imported by that module only; `World` and `WorldState` are importable from here lazily."""
 
 from __future__ import annotations
 

@@ -15,12 +15,13 @@ import pybullet as p
 from pybullet_utils.bullet_client import BulletClient
 from scipy.spatial.transform import Rotation
 
+from services.core.camera import gl_projection, gl_view, pose_to_matrix
 from services.core.errors import InvalidInput
+from services.core.geometry import wxyz_to_xyzw, xyzw_to_wxyz
 from services.core.manifest import Intrinsics, Pose
 from services.core.robot import RobotConfig
-from services.core.scene import SceneDescription, SceneObject, Support
-from services.planner.assets import get_asset, rgba
-from services.planner.sim.capture_camera import gl_projection, gl_view, pose_to_matrix
+from services.core.scene import SceneDescription, Support
+from services.scene.bodies import add_object
 
 Array = npt.NDArray[np.float64]
 
@@ -32,7 +33,6 @@ _DEFAULT_COUPLING = {"panda": "equal"}
 _GEAR_CONSTRAINT = {"erp": 0.8, "maxForce": 1000.0}
 _FINGER_FRICTION = {"lateralFriction": 1.5, "spinningFriction": 0.02, "frictionAnchor": True}
 # Some rolling resistance: a peach on a dished plate otherwise rocks for ever.
-_OBJECT_FRICTION = {"lateralFriction": 1.0, "spinningFriction": 0.002, "rollingFriction": 0.002}
 RESERVED_BODY_NAMES = ("robot", "ground")
 # Constraint-solver iterations per step (pybullet's default is 50); they are most of a
 # step's cost.
@@ -98,14 +98,6 @@ class CameraImage:
     segmentation: npt.NDArray[np.int32]
 
 
-def wxyz_to_xyzw(q: Sequence[float]) -> list[float]:
-    return [float(q[1]), float(q[2]), float(q[3]), float(q[0])]
-
-
-def xyzw_to_wxyz(q: Sequence[float]) -> Array:
-    return np.array([q[3], q[0], q[1], q[2]], dtype=np.float64)
-
-
 def add_support(client: BulletClient, support: Support, *, visuals: bool) -> int:
     """The support as a static box whose top face is at support.top_z."""
     half = [s / 2 for s in support.size_m]
@@ -122,47 +114,6 @@ def add_support(client: BulletClient, support: Support, *, visuals: bool) -> int
         basePosition=[*support.center_xy, support.top_z - support.size_m[2] / 2],
     )
     client.changeDynamics(body, -1, lateralFriction=support.friction)
-    return body
-
-
-def add_object(
-    client: BulletClient, obj: SceneObject, *, index: int, visuals: bool, static: bool = False
-) -> int:
-    """One scene object: its asset's convex pieces scaled per axis to obj.size_m at
-    obj.initial_pose; dynamic with obj.mass_kg when movable (and not `static`)."""
-    asset = get_asset(obj.asset, path=f"objects[{index}].asset")
-    scale = asset.scale_for(obj.size_m).tolist()
-    pieces = [str(path) for path in asset.collision_meshes]
-    col = client.createCollisionShapeArray(
-        shapeTypes=[p.GEOM_MESH] * len(pieces), fileNames=pieces, meshScales=[scale] * len(pieces)
-    )
-    vis = -1
-    if visuals:
-        wanted = obj.color or asset.default_color
-        if asset.texture_color is None:
-            color = rgba(wanted)
-        elif wanted in (None, asset.texture_color):
-            color = (1.0, 1.0, 1.0, 1.0)
-        else:  # tint the texture: a white scan stands in for an object of another colour
-            color = rgba(wanted)
-        vis = client.createVisualShape(
-            p.GEOM_MESH, fileName=str(asset.visual_mesh), meshScale=scale, rgbaColor=list(color)
-        )
-    mass = obj.mass_kg if obj.movable and not static else 0.0
-    body = client.createMultiBody(
-        baseMass=mass,
-        baseCollisionShapeIndex=col,
-        baseVisualShapeIndex=vis,
-        basePosition=list(obj.initial_pose.position),
-        baseOrientation=wxyz_to_xyzw(obj.initial_pose.orientation_wxyz),
-    )
-    sx, sy, sz = obj.size_m
-    inertia = [
-        mass / 12 * (sy * sy + sz * sz),
-        mass / 12 * (sx * sx + sz * sz),
-        mass / 12 * (sx * sx + sy * sy),
-    ]
-    client.changeDynamics(body, -1, localInertiaDiagonal=inertia, **_OBJECT_FRICTION)
     return body
 
 
@@ -232,7 +183,7 @@ class World(OwnsBulletClient):
         time_step_s: float = 1.0 / 240.0,
     ) -> None:
         if robot is None:
-            from services.planner.robots import get_robot
+            from services.robots import get_robot
 
             robot = get_robot(scene.robot.name)
         self.scene = scene
@@ -630,7 +581,6 @@ __all__ = [
     "IKResult",
     "World",
     "WorldState",
-    "add_object",
     "add_support",
     "load_robot",
 ]

@@ -14,16 +14,11 @@ import pybullet as p
 from pybullet_utils.bullet_client import BulletClient
 from scipy.spatial.transform import Rotation
 
+from services.core.geometry import wxyz_to_xyzw
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription
-from services.planner.sim.world import (
-    OwnsBulletClient,
-    World,
-    add_object,
-    add_support,
-    place_robot_base,
-    wxyz_to_xyzw,
-)
+from services.planner.sim.world import OwnsBulletClient, World, add_support, place_robot_base
+from services.scene.bodies import add_object
 
 Array = npt.NDArray[np.float64]
 # A name ignores every contact of that body; a pair ignores contacts between the two bodies.
@@ -55,7 +50,7 @@ class CollisionChecker(OwnsBulletClient):
             if world is not None:
                 robot = world.robot
             else:
-                from services.planner.robots import get_robot
+                from services.robots import get_robot
 
                 robot = get_robot(self.scene.robot.name)
         self.robot = robot

@@ -307,7 +307,7 @@ class SourceDemoGenerator:
     ) -> None:
         if SIM_HZ % fps:
             raise ValueError(f"fps must divide {SIM_HZ} (got {fps})")
-        from services.planner.robots.kinematics import RobotKinematics
+        from services.robots.kinematics import RobotKinematics
 
         self.scene, self.spec, self.params, self.fps = scene, spec, params, fps
         self.types = object_types(scene)

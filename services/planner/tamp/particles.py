@@ -21,7 +21,6 @@ from scipy.spatial.transform import Rotation
 
 from services.core.geometry import pose_from_wxyz as pose_matrix
 from services.core.scene import SceneDescription, SceneObject
-from services.planner.robots.kinematics import RobotKinematics
 from services.planner.tamp.domain import Skeleton
 from services.planner.tamp.grasps import (
     GraspSet,
@@ -32,6 +31,7 @@ from services.planner.tamp.grasps import (
 from services.planner.tamp.placements import sample_placements
 from services.planner.tamp.spheres import Boxes, LinkSpheres, sphere_box_penetration
 from services.planner.taskspec.vocabulary import BodyState, body, is_rounded
+from services.robots.kinematics import RobotKinematics
 
 Array = npt.NDArray[np.float64]
 Pose = tuple[Array, Array]  # position (3,) m, orientation (4,) wxyz
@@ -174,7 +174,7 @@ def grasp_matrices(grasps: GraspSet) -> Array:
 def object_collision_mesh(obj: SceneObject) -> trimesh.Trimesh:
     """The object's collision mesh at its size (object frame, meters): the union of its
     asset's convex pieces, each re-hulled so faces point outwards."""
-    from services.planner.assets import get_asset
+    from services.assets import get_asset
 
     asset = get_asset(obj.asset)
     scale = asset.scale_for(obj.size_m)

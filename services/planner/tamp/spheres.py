@@ -11,7 +11,7 @@ import torch
 import trimesh
 
 from services.core.robot import RobotConfig
-from services.planner.robots.link_meshes import robot_link_meshes
+from services.robots.link_meshes import robot_link_meshes
 
 # Spheres per link grow with its size: about one per SPHERE_SPACING_M of its largest extent.
 SPHERE_SPACING_M = 0.05

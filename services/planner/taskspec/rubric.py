@@ -655,7 +655,7 @@ def evaluate_rubric(
     if home is None and any(
         c.checker == "at_home" for s in rubric.stages for c in (s.call, *s.fail_if)
     ):
-        from services.planner.robots import get_robot
+        from services.robots import get_robot
 
         home = get_robot(scene.robot.name).home
     first = frames[0]

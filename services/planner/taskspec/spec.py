@@ -187,11 +187,8 @@ def load_scene(path: str | Path) -> SceneDescription:
     """The validated scene of a manifest.json (composed from the asset library) or of a
     scene.json (as written by `dream scene compose`). Raises InvalidInput."""
     from services.core.manifest import parse_manifest
-    from services.planner.scene_compose import (
-        _absolute_mesh_paths,  # the same relative-mesh rule as `dream scene compose`
-        compose_scene,
-        validate_scene,
-    )
+    from services.scene import validate_scene
+    from services.scene.compose import absolute_mesh_paths, compose_scene
 
     path = Path(path)
     if not path.is_file():
@@ -206,7 +203,7 @@ def load_scene(path: str | Path) -> SceneDescription:
         except ValueError as exc:
             raise InvalidInput(f"{path} is not a valid scene description: {exc}") from None
     else:
-        manifest = _absolute_mesh_paths(parse_manifest(data), path.resolve().parent)
+        manifest = absolute_mesh_paths(parse_manifest(data), path.resolve().parent)
         scene = compose_scene(manifest)
     validate_scene(scene)
     return scene

@@ -23,8 +23,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.assets.colors import COLOR_RGBA
 from services.core.scene import SceneDescription
-from services.planner.assets.colors import COLOR_RGBA
 from services.planner.taskspec.atoms import Atom, TaskSpecError
 from services.planner.taskspec.translate import TaskSpecDraft
 from services.planner.taskspec.vocabulary import object_types

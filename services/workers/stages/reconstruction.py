@@ -171,9 +171,9 @@ def run_decompose(ctx: ShardContext) -> ShardOutcome:
     import torch
 
     from services.core.scene import SceneDescription
-    from services.planner.robots import get_robot
     from services.reconstruction.decompose import decompose_scene, save_decomposition
     from services.renderer import read_ply
+    from services.robots import get_robot
 
     torch.set_num_threads(1)
     work = ctx.workdir

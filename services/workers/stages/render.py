@@ -43,9 +43,9 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
         state_and_action,
         write_dataset,
     )
-    from services.planner.robots import get_robot
     from services.planner.tamp.demos import SourceDemo
     from services.renderer.compose import FrameComposer
+    from services.robots import get_robot
 
     torch.set_num_threads(1)
     scene, _spec = _load_scene_and_spec(ctx)

@@ -10,8 +10,8 @@ from services.workers.registry import ShardContext, ShardOutcome, register_stage
 
 @register_stage("taskspec", "compose the scene, translate the instruction into goals + rubric")
 def run_taskspec(ctx: ShardContext) -> ShardOutcome:
-    from services.planner.scene_compose import compose_scene, validate_scene
     from services.planner.taskspec.spec import build_task_spec
+    from services.scene import compose_scene, validate_scene
     from services.settings import get_settings
 
     settings = ctx.settings or get_settings()

@@ -6,11 +6,11 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 from services.core.manifest import parse_manifest
+from tests.factories.paths import REPO_ROOT
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = REPO_ROOT
 EXAMPLE = ROOT / "examples" / "block_into_bowl"
 
 

@@ -317,7 +317,7 @@ def test_descriptor_matching_keeps_distinct_points_and_drops_ambiguous_ones():
 
 def make_manifest(robot: str, joints: list[float]):
     from services.core.manifest import parse_manifest
-    from services.planner.sim.capture import default_fixed_camera, default_wrist_camera
+    from services.synthetic.capture import default_fixed_camera, default_wrist_camera
 
     return parse_manifest(
         {
@@ -345,9 +345,9 @@ def make_manifest(robot: str, joints: list[float]):
 def test_wrist_camera_pose_matches_the_captures_pybullet_fk(robot, joints):
     pytest.importorskip("pybullet")
     from services.core.geometry import pose_from_wxyz
-    from services.planner.robots import get_robot
-    from services.planner.sim.capture_world import _posed_visuals
     from services.reconstruction.anchor import wrist_camera_pose
+    from services.robots import get_robot
+    from services.synthetic.world import _posed_visuals
 
     manifest = make_manifest(robot, joints)
     base = pose_from_wxyz(manifest.robot.base_pose.position, (1, 0, 0, 0))
@@ -363,8 +363,8 @@ def test_fk_posed_surface_matches_the_robot_pybullet_renders():
     import trimesh
 
     from services.core.geometry import pose_from_wxyz
-    from services.planner.robots import get_robot
-    from services.planner.sim.capture_world import posed_robot_mesh
+    from services.robots import get_robot
+    from services.synthetic.world import posed_robot_mesh
 
     # xarm7: its meshes load in well under a second (the Panda's take about 10 s).
     joints = [0.2, 0.1, -0.1, 1.1, 0.1, 1.2, 0.3]

@@ -1,0 +1,1 @@
+"""The `dream` command, one module per command group (`dream --help` lists them)."""

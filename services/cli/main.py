@@ -1,0 +1,15 @@
+"""Entry point of the `dream` command: every command module registers onto the app, then it runs."""
+
+from __future__ import annotations
+
+import sys
+
+from services.cli import admin, dataset, jobs, reconstruct, scene, servers, stages  # noqa: F401
+from services.cli.app import app
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)

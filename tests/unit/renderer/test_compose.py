@@ -1,0 +1,71 @@
+"""Per-frame composition (services/renderer/compose.py): the robot rig posed by FK renders
+the robot where pybullet draws it (silhouette IoU >= 0.9 against pybullet's segmentation
+mask, fixed and wrist cameras), objects land at their recorded poses, and the front/wrist
+images come out at the requested size."""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from services.core.manifest import Intrinsics, Pose, parse_manifest
+from services.planner.sim.world import World
+from services.renderer.compose import FrameComposer, fallback_scene_splats
+from services.robots import get_robot
+from services.scene.compose import compose_scene
+from tests.factories.paths import EXAMPLES
+
+EXAMPLE = EXAMPLES / "block_into_bowl"
+SIZE = (640, 480)
+
+
+@cache
+def setup():
+    manifest = parse_manifest((EXAMPLE / "manifest.json").read_text())
+    scene = compose_scene(manifest)
+    robot = get_robot("xarm7")
+    splats = fallback_scene_splats(scene, robot)
+    return manifest, scene, robot, FrameComposer(splats, robot, manifest.cameras, size=SIZE)
+
+
+def pybullet_robot_mask(world: World, cam) -> np.ndarray:
+    intr = Intrinsics(
+        width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy
+    )
+    T = cam.world_from_camera
+    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
+    image = world.render_camera(intr, Pose(position=tuple(T[:3, 3]), orientation_wxyz=(w, x, y, z)))
+    return (image.segmentation & ((1 << 24) - 1)) == world.bodies["robot"]
+
+
+@pytest.mark.parametrize("offset", [0.2, -0.15])
+def test_robot_silhouette_matches_pybullet(offset):
+    _, scene, robot, comp = setup()
+    q = np.asarray(robot.home) + offset
+    with World(scene, visuals=True) as world:
+        world.set_arm(q)
+        world.step(1)
+        g, links = comp.compose(q, 1.0, {}, background=False)
+        for name, cam in (("front", comp.front), ("wrist", comp.wrist_camera(links))):
+            alpha = comp.render_view(g, cam).alpha.numpy() > 0.5
+            mask = pybullet_robot_mask(world, cam)
+            assert mask.sum() > 2000, f"{name}: the robot is barely in view"
+            iou = (alpha & mask).sum() / (alpha | mask).sum()
+            assert iou >= 0.9, f"{name} camera: IoU {iou:.3f}"
+
+
+def test_frames_render_both_cameras_with_objects_at_their_poses():
+    _, scene, robot, comp = setup()
+    block = scene.object("blue_block")
+    moved = (np.array([0.45, 0.05, block.size_m[2] / 2]), np.array([1.0, 0, 0, 0]))
+    front, wrist = comp.render_frame(robot.home, 1.0, {"blue_block": moved})
+    assert front.shape == (SIZE[1], SIZE[0], 3) and front.dtype == np.uint8
+    assert wrist.shape == front.shape and wrist.any()
+    uv, depth = comp.front.project(moved[0][None])
+    u, v = np.rint(uv[0]).astype(int)
+    assert depth[0] > 0 and 0 <= u < SIZE[0] and 0 <= v < SIZE[1]
+    pixel = front[v, u].astype(int)
+    assert pixel[2] > pixel[0] + 60  # the blue block is drawn where it was put
