@@ -18,7 +18,7 @@ help:
 	@echo "make test      install + start Postgres/Redis/MinIO on loopback, run the suite"
 	@echo "make services  start the servers for manual use: eval \"\$$(make -s services)\""
 	@echo "make bench     run the benchmarks in bench/ (JSON under build/bench/)"
-	@echo "make lint      ruff"
+	@echo "make lint      ruff and the import contract (lint-imports)"
 
 setup: deps venv
 
@@ -69,11 +69,12 @@ demo: setup
 		--width $(DEMO_WIDTH) --height $(DEMO_HEIGHT) --splat-preset $(DEMO_SPLAT_PRESET)
 
 bench: setup
-	@$(PY) bench/sim.py --out build/bench/sim.json
-	@deploy/scripts/run-with-services.sh $(PY) bench/backbone.py --out build/bench/backbone.json
+	@$(PY) -m bench.sim --out build/bench/sim.json
+	@deploy/scripts/run-with-services.sh $(PY) -m bench.backbone --out build/bench/backbone.json
 
 lint: venv
 	@$(VENV)/bin/ruff check services tests bench migrations
+	@$(VENV)/bin/lint-imports --no-cache
 
 clean:
 	rm -rf build .dream dream-run

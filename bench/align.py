@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 import time
 from datetime import UTC, datetime
@@ -22,17 +21,15 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import numpy as np
 
+from bench._machine import machine_info
 from services.core.geometry import Sim3, sim3_error
 from services.core.manifest import FrameSamplingParams, Intrinsics, parse_manifest
+from services.reconstruction.align import align_scene_to_robot
+from services.reconstruction.align.appearance import align_by_robot_appearance
+from services.reconstruction.align.observations import ModelObservations, projected_robot_masks
+from services.reconstruction.align.surface import PosedRobotSurface
+from services.reconstruction.evaluation import truth_from_camera_poses
 from services.reconstruction.frames import sample_frames
-from services.reconstruction.pipeline import truth_from_camera_poses
-from services.reconstruction.robot_align import (
-    ModelObservations,
-    PosedRobotSurface,
-    align_by_robot_appearance,
-    align_scene_to_robot,
-    projected_robot_masks,
-)
 from services.reconstruction.sfm import SfmParams, SfmResult, run_sfm
 from services.synthetic.capture import synthesize_capture
 
@@ -109,7 +106,7 @@ def no_stills_summary(sfm, manifest, truth: Sim3, points: np.ndarray) -> dict:
     segmentation (the posed model at the true pose: what a segmentation backend would give),
     FPFH + RANSAC, scaled ICP, then the silhouette term; and the same without the term."""
 
-    from services.reconstruction.robot_align import RobotAlignParams
+    from services.reconstruction.align.params import RobotAlignParams
 
     surface = PosedRobotSurface.from_manifest(manifest)
     observations = ModelObservations.from_model(sfm.load_model())
@@ -156,6 +153,7 @@ def main() -> None:
     parser.add_argument("--skip-no-stills", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench" / "align.json")
     args = parser.parse_args()
+    machine = machine_info()
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="dream-bench-align-") as tmp:
         work = Path(tmp)
@@ -214,11 +212,7 @@ def main() -> None:
     result = {
         "benchmark": "align",
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": {
-            "platform": platform.platform(),
-            "cpus": os.cpu_count(),
-            "load_average_at_end": list(os.getloadavg()),
-        },
+        "machine": {**machine, "load_average_at_end": list(os.getloadavg())},
         "config": vars(args) | {"out": str(args.out), "example": EXAMPLE.parent.name},
         "capture": shot.summary() | {"robot_textured": not args.plain_robot},
         "ingest": {"seconds": ingest_s, "kept": len(report.frames)},

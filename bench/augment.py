@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -18,6 +17,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from bench._machine import machine_info
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ("block_into_bowl", "fruit_packing")
@@ -54,8 +55,8 @@ def _shard(args) -> dict:
 
 
 def run(task: str, sources: int, trials: int, work: Path) -> dict:
+    from services.cli.stages import plan_main
     from services.planner.augment.shards import merge_augment_reports
-    from services.planner.tamp.shards import plan_main
 
     source_dir = work / task / "sources"
     t0 = time.perf_counter()
@@ -106,15 +107,12 @@ def main() -> int:
     ap.add_argument("--tasks", default=",".join(TASKS))
     ap.add_argument("--out", type=Path, default=ROOT / "build/bench/augment.json")
     args = ap.parse_args()
+    machine = machine_info()
     work = args.out.parent / "augment-work"
     rows = [run(t, args.sources, args.trials, work) for t in args.tasks.split(",")]
     result = {
         "timestamp": datetime.now(UTC).isoformat(),
-        "machine": {
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "load_avg_at_end": os.getloadavg(),
-        },
+        "machine": {**machine, "load_average_at_end": os.getloadavg()},
         "config": vars(args) | {"out": str(args.out)},
         "tasks": rows,
         "notes": (

@@ -9,7 +9,6 @@ import asyncio
 import contextlib
 import json
 import os
-import platform
 import signal
 import socket
 import struct
@@ -22,26 +21,27 @@ from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
+import h11
+import httpx
+import numpy as np
+import psutil
+from sqlalchemy import select, text
+
+from bench._machine import machine_info
+from bench._servers import ProcessGroup, Started, missing_env
+from services.reconstruction.frames import probe_video
+from services.settings import Settings
+from services.store import repo
+from services.store.db import get_engine, session_scope
+from services.store.models import Job, StageRun
+from services.workers.runner import Runtime, build_runtime
+from tests.factories.manifest import make_manifest
+from tests.factories.video import make_video
+from tests.integration.helpers import node, submit_dag
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script: `python bench/backbone.py`
-    sys.path.insert(0, str(ROOT))
-
-import h11  # noqa: E402
-import httpx  # noqa: E402
-import numpy as np  # noqa: E402
-import psutil  # noqa: E402
-from sqlalchemy import select, text  # noqa: E402
-
-from bench._servers import ProcessGroup, Started, missing_env  # noqa: E402
-from services.reconstruction.frames import probe_video  # noqa: E402
-from services.settings import Settings  # noqa: E402
-from services.store import repo  # noqa: E402
-from services.store.db import get_engine, session_scope  # noqa: E402
-from services.store.models import Job, StageRun  # noqa: E402
-from services.workers.runner import Runtime, build_runtime  # noqa: E402
-from tests.factories.manifest import make_manifest  # noqa: E402
-from tests.factories.video import make_video  # noqa: E402
-from tests.integration.helpers import node, submit_dag  # noqa: E402
+# What the machine block records the versions of: the servers' stack, not torch.
+WEB_STACK = ("uvicorn", "starlette", "minio", "celery", "httpx")
 
 MIB = 1024 * 1024
 SAMPLE_INTERVAL_S = 0.02
@@ -609,21 +609,6 @@ def measure_orchestrator(group: ProcessGroup, rt: Runtime, tenant_id: str, video
 # --- the run -------------------------------------------------------------------------------
 
 
-def machine_info() -> dict:
-    import celery
-    import minio
-    import starlette
-    import uvicorn
-
-    return {"cpu_count": os.cpu_count(), "python": platform.python_version(),
-            "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
-            "platform": platform.platform(), "hostname": socket.gethostname(),
-            "memory_gib": round(psutil.virtual_memory().total / 1024**3, 1),
-            "versions": {"uvicorn": uvicorn.__version__, "starlette": starlette.__version__,
-                         "minio": minio.__version__, "celery": celery.__version__,
-                         "httpx": httpx.__version__}}
-
-
 def _cleanup_uploads(rt: Runtime, job_ids: list[str]) -> None:
     """Cancels the upload jobs (nothing should ingest a padded file later) and deletes their
     objects; best effort, the servers are usually throw-away."""
@@ -654,7 +639,8 @@ def run(config: BenchConfig) -> dict:
     results: dict = {
         "benchmark": "backbone",
         "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": machine_info(),
+        "machine": {**machine_info(WEB_STACK), "hostname": socket.gethostname(),
+                    "memory_gib": round(psutil.virtual_memory().total / 1024**3, 1)},
         "config": {**asdict(config), "out": str(config.out)},
         "notes": [
             "MiB = 2**20 bytes; mib_per_s = file MiB / seconds.",

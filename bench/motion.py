@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -17,6 +16,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
+from bench._machine import machine_info
 from services.core.scene import SceneDescription
 from services.planner.sim.world import World
 from services.planner.tamp.collision import CollisionChecker
@@ -85,13 +85,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench" / "motion.json")
     args = parser.parse_args()
+    machine = machine_info()
     rows = [r for name in SCENES for r in run_scene(name, args.queries, args.seed)]
     ms = np.array([r["total_s"] for r in rows]) * 1000
     planned = [r for r in rows if r["status"] == "planned"]
     result = {
         "benchmark": "motion",
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": platform.platform(),
+        "machine": {**machine, "load_average_at_end": os.getloadavg()},
         "robot": "xarm7",
         "queries": len(rows),
         "success_rate": sum(r["success"] for r in rows) / len(rows),

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from datetime import UTC, datetime
@@ -26,22 +25,17 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import numpy as np
 
+from bench._machine import machine_info
+from bench.align import error_of, sfm_summary
+from services.core.manifest import FrameSamplingParams, parse_manifest
+from services.reconstruction.align import align_scene_to_robot
+from services.reconstruction.align.surface import PosedRobotSurface
+from services.reconstruction.evaluation import truth_from_camera_poses
+from services.reconstruction.frames import sample_frames
+from services.reconstruction.sfm import run_sfm
+from services.synthetic.capture import FPS, synthesize_capture
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script: `python bench/reconstruction.py`
-    sys.path.insert(0, str(ROOT))
-
-from bench._machine import machine_info  # noqa: E402
-from bench.align import error_of, sfm_summary  # noqa: E402
-from services.core.manifest import FrameSamplingParams, parse_manifest  # noqa: E402
-from services.reconstruction.frames import sample_frames  # noqa: E402
-from services.reconstruction.pipeline import truth_from_camera_poses  # noqa: E402
-from services.reconstruction.robot_align import (  # noqa: E402
-    PosedRobotSurface,
-    align_scene_to_robot,
-)
-from services.reconstruction.sfm import run_sfm  # noqa: E402
-from services.synthetic.capture import FPS, synthesize_capture  # noqa: E402
-
 EXAMPLES = ROOT / "examples"
 # The targets on this 2-core CPU for a 30 s capture (seconds, dB, mm, deg, %).
 TARGETS = {
@@ -127,7 +121,7 @@ def sfm_and_alignment(capture, manifest, ground_truth, sampled: int, work: Path)
 
 
 def train(sfm, frames: Path, preset: str, **overrides) -> tuple[dict, object]:
-    from services.reconstruction.splat_train import SplatTrainParams, train_from_colmap
+    from services.reconstruction.splat import SplatTrainParams, train_from_colmap
 
     params = SplatTrainParams.preset(preset, **overrides)
     t0 = time.perf_counter()
@@ -156,7 +150,8 @@ def one_thread_baseline(result, frames: Path, sfm) -> dict:
     import torch
     from PIL import Image
 
-    from services.reconstruction.splat_train import colmap_training_data, ssim
+    from services.reconstruction.splat.colmap_data import colmap_training_data
+    from services.reconstruction.splat.losses import ssim
     from services.renderer import GaussianSet, render
 
     data = colmap_training_data(sfm.load_model(), frames)

@@ -11,7 +11,6 @@ import json
 import math
 import os
 import statistics
-import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -22,14 +21,11 @@ import numba
 import numpy as np
 import torch
 
+from bench._machine import machine_info
 from services.renderer import Camera, GaussianSet, render
 from services.renderer.random_scene import random_gaussians_in_view
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script: `python bench/render.py`
-    sys.path.insert(0, str(ROOT))
-
-from bench._machine import machine_info  # noqa: E402
 
 SCENE = {  # a random splat-like scene in front of the camera
     "depth_range_m": (1.0, 4.0),

@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 import pybullet as p
 import torch
 
+from bench._machine import machine_info
 from services.core.scene import SceneDescription
 from services.planner.sim.world import World
 from services.robots import get_robot
@@ -115,6 +115,7 @@ def main() -> None:
     if args.quick:
         args.steps, args.repeats = 480, 1
     torch.set_num_threads(1)
+    machine = {**machine_info(), "torch_threads": torch.get_num_threads()}
 
     scene = SceneDescription.model_validate_json(SCENE.read_text())
     bare = scene.model_copy(update={"objects": []})
@@ -123,9 +124,7 @@ def main() -> None:
     result = {
         "benchmark": "sim",
         "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(),
-                    "torch_threads": torch.get_num_threads(),
-                    "load_average_at_start": [round(x, 2) for x in os.getloadavg()]},
+        "machine": machine,
         "stepping": {
             "scene": f"{scene.robot.name} + {len(scene.objects)} objects "
                      f"({', '.join(o.name for o in scene.objects)}), 240 Hz, one core",

@@ -9,7 +9,6 @@ import argparse
 import json
 import logging
 import shutil
-import sys
 import tempfile
 import time
 from datetime import UTC, datetime
@@ -19,24 +18,18 @@ import numba
 import numpy as np
 import torch
 
+from bench._machine import machine_info
 from services.core.manifest import FrameSamplingParams, Intrinsics
 from services.reconstruction.frames import sample_frames
 from services.reconstruction.sfm import run_sfm
-from services.reconstruction.splat_train import (
-    SplatTrainParams,
-    colmap_training_data,
-    save_splats,
-    ssim,
-    train_splats,
-)
+from services.reconstruction.splat import SplatTrainParams, save_splats
+from services.reconstruction.splat.colmap_data import colmap_training_data
+from services.reconstruction.splat.losses import ssim
+from services.reconstruction.splat.trainer import train_splats
 from services.renderer import GaussianSet, render
 from services.synthetic.capture import synthesize_capture
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script: `python bench/splat_train.py`
-    sys.path.insert(0, str(ROOT))
-
-from bench._machine import machine_info  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "block_into_bowl" / "manifest.json"
 # The CPU targets for splat training (2-core machine, 30 s capture, 320x240).

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -17,6 +16,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from bench._machine import machine_info
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ("block_into_bowl", "fruit_packing")
@@ -65,7 +66,7 @@ def scripted_baseline(runs: int) -> dict:
 
 
 def run_task(task: str, demos: int, workers: int, out: Path) -> dict:
-    from services.planner.tamp.shards import plan_main
+    from services.cli.stages import plan_main
 
     t0 = time.perf_counter()
     code = plan_main(ROOT / "examples" / task / "manifest.json", demos, out / task, workers=workers)
@@ -102,16 +103,13 @@ def main() -> int:
     ap.add_argument("--baseline-runs", type=int, default=10)
     ap.add_argument("--out", type=Path, default=ROOT / "build/bench/tamp.json")
     args = ap.parse_args()
+    machine = machine_info()
     work = args.out.parent / "tamp-demos"
     baseline = scripted_baseline(args.baseline_runs)
     rows = [run_task(t, args.demos, args.workers, work) for t in args.tasks.split(",")]
     result = {
         "timestamp": datetime.now(UTC).isoformat(),
-        "machine": {
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "load_avg_at_end": os.getloadavg(),
-        },
+        "machine": {**machine, "load_average_at_end": os.getloadavg()},
         "config": vars(args) | {"out": str(args.out)},
         "baseline_scripted_pick_place": baseline,
         "tasks": rows,

@@ -6,13 +6,14 @@ import typer
 
 from services.cli.app import admin, db
 from services.settings import get_settings
+from services.store import repo
+from services.store.db import session_scope
+from services.store.migrate import upgrade_database
 
 
 @db.command("upgrade")
 def db_upgrade(revision: str = "head") -> None:
     """Apply migrations to DREAM_DATABASE_URL."""
-    from services.store.migrate import upgrade_database
-
     upgrade_database(get_settings().database_url, revision)
     typer.echo("database is at " + revision, err=True)
 
@@ -20,9 +21,6 @@ def db_upgrade(revision: str = "head") -> None:
 @admin.command("create-tenant")
 def create_tenant(name: str) -> None:
     """Create a tenant; prints its id."""
-    from services.store import repo
-    from services.store.db import session_scope
-
     with session_scope(get_settings().database_url) as s:
         if repo.get_tenant_by_name(s, name=name):
             raise typer.BadParameter(f"tenant {name!r} exists")
@@ -32,9 +30,6 @@ def create_tenant(name: str) -> None:
 @admin.command("create-key")
 def create_key(tenant: str, label: str = "") -> None:
     """Create an API key for a tenant (by name); prints the key once, it is stored hashed."""
-    from services.store import repo
-    from services.store.db import session_scope
-
     with session_scope(get_settings().database_url) as s:
         record = repo.get_tenant_by_name(s, name=tenant)
         if record is None:

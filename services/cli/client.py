@@ -6,15 +6,15 @@ from __future__ import annotations
 import json
 import time
 
+import httpx
 import typer
 
 from services.settings import get_settings
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
 
-def _client(api: str | None, key: str | None):
-    import httpx
 
+def _client(api: str | None, key: str | None) -> httpx.Client:
     settings = get_settings()
     key = key or (settings.api_key.get_secret_value() if settings.api_key else None)
     if not key:

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
+import shutil
 from pathlib import Path
 from typing import Annotated
+from urllib.parse import unquote, urlparse
 
+import httpx
 import typer
 
 from services.cli.app import dataset
@@ -20,10 +24,6 @@ def dataset_pull(
 ) -> None:
     """Download a job's published dataset (every file checked against its sha256), ready for
     `lerobot-train --dataset.repo_id=REPO --dataset.root=TO`."""
-    import hashlib
-    import shutil
-    from urllib.parse import unquote, urlparse
-
     with _client(api, key) as client:
         resp = client.get(f"/v1/jobs/{job_id}/dataset")
         if resp.status_code != 200:
@@ -37,8 +37,7 @@ def dataset_pull(
             if url.startswith("file://"):  # embedded store: presigned URLs are local paths
                 shutil.copyfile(unquote(urlparse(url).path), dest)
             else:
-                import httpx  # a bare request: presigned URLs carry their own credentials
-
+                # A bare request: presigned URLs carry their own credentials.
                 with httpx.stream("GET", url, timeout=600) as r:
                     r.raise_for_status()
                     with dest.open("wb") as fh:

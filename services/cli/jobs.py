@@ -11,6 +11,10 @@ import typer
 
 from services.cli.app import _echo_invalid, _setup_logging, app
 from services.cli.client import _client, _fail_http, _print_job, _watch
+from services.core.errors import InvalidInput
+from services.core.manifest import parse_manifest
+from services.dataset.contact_sheet import write_contact_sheet
+from services.workers.executor import run_embedded
 
 
 @app.command()
@@ -83,10 +87,6 @@ def run(
     """Run the whole job in this process (SQLite + a local directory); prints the outputs.
     Deployment-camera stills default to fixed_camera.png / wrist_camera.png next to the
     video."""
-    from services.core.errors import InvalidInput
-    from services.core.manifest import parse_manifest
-    from services.workers.executor import run_embedded
-
     _setup_logging("WARNING")
     data = json.loads(manifest.read_text())
     if instruction:
@@ -127,8 +127,6 @@ def run(
     typer.echo(f"outputs: {result.store_dir}/jobs/{result.job_id}/")
     typer.echo(f"records: {result.workdir / 'dream.db'}")
     if result.status == "succeeded" and result.dataset_dir is not None:
-        from services.dataset.contact_sheet import write_contact_sheet
-
         episodes, frames, sheet = write_contact_sheet(
             result.dataset_dir,
             f"dream/{result.job_id}",

@@ -2,12 +2,55 @@
 
 from __future__ import annotations
 
+import json
+import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from services.cli.app import _echo_invalid, capture, scene
+from services.core.errors import InvalidInput
+
+if TYPE_CHECKING:
+    from services.synthetic.capture import CaptureResult
+
+# The simulator and the capture generator (pybullet, trimesh) are imported inside the commands:
+# they are a worker extra, and every `dream` command loads this module.
+
+
+def capture_main(
+    scene_path: str | Path,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    robot: str | None = None,
+    frames: int = 120,
+    size: tuple[int, int] = (640, 480),
+    textured_robot: bool = True,
+    low_light: bool = False,
+    motion_blur: bool = False,
+    robot_in_video: bool = True,
+) -> CaptureResult:
+    """`dream capture synth`: synthesise a capture from a scene.json or manifest.json path
+    into `out` and print a JSON summary on stdout; returns the CaptureResult."""
+    from services.synthetic.capture import synthesize_capture
+
+    result = synthesize_capture(
+        scene_path,
+        out,
+        seed=seed,
+        robot=robot,
+        frames=frames,
+        size=size,
+        textured_robot=textured_robot,
+        low_light=low_light,
+        motion_blur=motion_blur,
+        robot_in_video=robot_in_video,
+    )
+    json.dump(result.summary(), sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return result
 
 
 @scene.command("compose")
@@ -19,7 +62,6 @@ def scene_compose(
 ) -> None:
     """Build a scene description from a manifest + the asset library, validate it (reach,
     interpenetration, support, camera view) and render a preview from the fixed camera."""
-    from services.core.errors import InvalidInput
     from services.planner.sim.preview import write_scene_preview
 
     try:
@@ -52,9 +94,6 @@ def capture_synth(
 ) -> None:
     """Render a hand-held capture of the workspace (video, deployment-camera stills,
     manifest.json, ground_truth.json), deterministic per seed."""
-    from services.core.errors import InvalidInput
-    from services.synthetic.capture import capture_main
-
     try:
         capture_main(
             scene_path,

@@ -7,6 +7,8 @@ from typing import Annotated
 import typer
 
 from services.cli.app import _setup_logging, app
+from services.core.dag import Queue
+from services.workers.celery_app import get_celery
 
 
 @app.command()
@@ -14,7 +16,7 @@ def serve(
     host: str = "127.0.0.1", port: int = 8000, workers: int = 1, log_level: str = "info"
 ) -> None:
     """Run the HTTP API (uvicorn)."""
-    import uvicorn
+    import uvicorn  # the api extra; workers and clients run without it
 
     _setup_logging(log_level.upper())
     uvicorn.run(
@@ -36,9 +38,6 @@ def worker(
     log_level: str = "info",
 ) -> None:
     """Run a Celery worker on the given queues."""
-    from services.core.dag import Queue
-    from services.workers.celery_app import get_celery
-
     wanted = [q.strip() for q in queues.split(",") if q.strip()]
     unknown = [q for q in wanted if q not in {x.value for x in Queue}]
     if unknown:
@@ -64,14 +63,13 @@ def worker(
 @app.command()
 def beat(log_level: str = "info") -> None:
     """Run Celery beat (periodic reconciliation; fine-tune schedules when they exist)."""
-    from services.workers.celery_app import get_celery
-
     get_celery().start(["beat", "--loglevel", log_level])
 
 
 @app.command()
 def reconcile() -> None:
     """Re-send stalled shards once (what the workers' reconciler thread does periodically)."""
+    # Here only: importing the tasks module builds the Celery app from settings.
     from services.workers.tasks import reconcile_once
 
     typer.echo(f"re-sent {reconcile_once()} shards")

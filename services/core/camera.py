@@ -1,6 +1,6 @@
-"""Pure camera maths: poses as 4x4 matrices (OpenCV camera axes: x right, y down, z forward),
-look-at, the pinhole matrix K and projection, and OpenGL view/projection matrices built exactly
-from pinhole intrinsics (pybullet's renderer takes those)."""
+"""Pure camera maths: manifest Poses <-> 4x4 matrices (OpenCV camera axes: x right, y down,
+z forward), look-at, the pinhole matrix K and projection, and OpenGL view/projection matrices
+built exactly from pinhole intrinsics (pybullet's renderer takes those)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from services.core.geometry import pose_matrix, rotation_to_wxyz
 from services.core.manifest import Intrinsics, Pose
 
 Matrix4 = npt.NDArray[np.float64]
@@ -22,21 +23,9 @@ _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 _TINY_RENDERER_ROW_SHIFT = 1.0
 
 
-def pose_matrix(position, orientation_wxyz=(1.0, 0.0, 0.0, 0.0)) -> Matrix4:
-    """4x4 rigid transform from a position (meters) and a unit quaternion (w, x, y, z)."""
-    w, x, y, z = orientation_wxyz
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
-    out[:3, 3] = position
-    return out
-
-
 def matrix_to_pose(matrix: Matrix4) -> Pose:
     """The manifest Pose (meters, wxyz with w >= 0) of a 4x4 rigid transform."""
-    x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
-    q = np.array([w, x, y, z])
-    if q[0] < 0:
-        q = -q
+    q = np.array(rotation_to_wxyz(matrix[:3, :3]))
     q /= np.linalg.norm(q)
     return Pose(
         position=tuple(float(round(v, 6)) for v in matrix[:3, 3]),
@@ -45,7 +34,9 @@ def matrix_to_pose(matrix: Matrix4) -> Pose:
 
 
 def pose_to_matrix(pose: Pose) -> Matrix4:
-    return pose_matrix(pose.position, pose.orientation_wxyz)
+    """The 4x4 rigid transform of a manifest Pose (scipy's rounding: the capture generator and
+    the pybullet world were built on it, see services.core.geometry.Rounding)."""
+    return pose_matrix(pose.position, pose.orientation_wxyz, rounding="scipy")
 
 
 def look_at(eye, target, *, up=(0.0, 0.0, 1.0), roll_rad: float = 0.0) -> Matrix4:

@@ -1,13 +1,13 @@
-"""Pure SE(3)/SIM(3) math with numpy: the `Sim3` similarity, Umeyama's closed form, the
-similarity between two frames from camera poses known in both, and the error between two
-similarities. Poses are 4x4 `frame_from_camera` matrices; quaternions are wxyz."""
+"""Pure pose maths with numpy, the one home for it: quaternion orders (wxyz ours, xyzw
+pybullet's), quaternion <-> rotation, `pose_matrix`, one `yaw_of`, and SE(3)/SIM(3): the `Sim3`
+similarity, Umeyama's closed form, similarities from camera pairs and their errors."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -37,6 +37,19 @@ def rotation_angle_deg(rotation: npt.ArrayLike) -> float:
     return math.degrees(math.atan2(sin, cos))
 
 
+IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
+
+# Two roundings of the same quaternion -> rotation formula run on the job path, and the demo
+# dataset depends on each bit for bit (they differ in the last bit for most quaternions):
+# "closed_form" (1 - 2 (y^2 + z^2), ...: TAMP particles, augmentation, render composition,
+# reconstruction) and "scipy" (scipy's w^2 + x^2 - y^2 - z^2, ...: the capture generator,
+# the pybullet world, the collision checker, the MJCF converter). Merging them changes the
+# demo dataset: do it only together with a new demo baseline.
+Rounding = Literal["closed_form", "scipy"]
+# The same for the yaw (see `yaw_of`): scipy's Euler angles, or atan2 of scipy's matrix.
+YawRounding = Literal["euler", "atan2"]
+
+
 def wxyz_to_xyzw(q: Sequence[float]) -> list[float]:
     """A (w, x, y, z) quaternion in pybullet's and scipy's (x, y, z, w) order."""
     return [float(q[1]), float(q[2]), float(q[3]), float(q[0])]
@@ -47,8 +60,15 @@ def xyzw_to_wxyz(q: Sequence[float]) -> Array:
     return np.array([q[3], q[0], q[1], q[2]], dtype=np.float64)
 
 
-def rotation_from_wxyz(q: Sequence[float]) -> Array:
-    """3x3 rotation of a quaternion (w, x, y, z); normalised first, so any non-zero q works."""
+def rotation_from_wxyz(q: Sequence[float], *, rounding: Rounding = "closed_form") -> Array:
+    """3x3 rotation of a quaternion (w, x, y, z); normalised first, so any non-zero q works.
+    `rounding` picks which of the two last-bit roundings to reproduce (see `Rounding`)."""
+    if rounding == "scipy":
+        from scipy.spatial.transform import Rotation  # scipy: worker extra, not in the API
+
+        return Rotation.from_quat(wxyz_to_xyzw(q)).as_matrix()
+    if rounding != "closed_form":
+        raise ValueError(f"rounding must be 'closed_form' or 'scipy', got {rounding!r}")
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
     return np.array(
         [
@@ -61,7 +81,7 @@ def rotation_from_wxyz(q: Sequence[float]) -> Array:
 
 def rotation_to_wxyz(rotation: npt.ArrayLike) -> tuple[float, float, float, float]:
     """Unit quaternion (w, x, y, z) with w >= 0 of a 3x3 rotation."""
-    from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation  # scipy: worker extra, not in the API
 
     x, y, z, w = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_quat()
     q = np.array([w, x, y, z])
@@ -70,12 +90,41 @@ def rotation_to_wxyz(rotation: npt.ArrayLike) -> tuple[float, float, float, floa
     return tuple(float(v) for v in q)  # type: ignore[return-value]
 
 
-def pose_from_wxyz(position: Sequence[float], orientation_wxyz: Sequence[float]) -> Array:
-    """4x4 rigid transform from a position (meters) and a quaternion (w, x, y, z)."""
+def pose_matrix(
+    position: Sequence[float],
+    orientation_wxyz: Sequence[float] = IDENTITY_WXYZ,
+    *,
+    rounding: Rounding = "closed_form",
+) -> Array:
+    """4x4 rigid transform from a position (meters) and a quaternion (w, x, y, z), in
+    whatever frame both are given (see `rotation_from_wxyz` for `rounding`)."""
     out = np.eye(4)
-    out[:3, :3] = rotation_from_wxyz(orientation_wxyz)
+    out[:3, :3] = rotation_from_wxyz(orientation_wxyz, rounding=rounding)
     out[:3, 3] = position
     return out
+
+
+def yaw_of(orientation_wxyz: npt.ArrayLike, *, rounding: YawRounding = "euler") -> float | Array:
+    """Heading (radians, in [-pi, pi]) of a frame's x axis projected on the xy plane of the
+    frame the quaternion (w, x, y, z) is given in (robot base / world: the table plane), i.e.
+    atan2(R[1, 0], R[0, 0]): the first angle of intrinsic "ZYX" Euler angles, which holds for
+    tilted objects too. One quaternion (4,) gives a float, a stack (N, 4) gives (N,).
+
+    `rounding`: "euler" (scipy's as_euler("ZYX")) or "atan2" (atan2 of scipy's matrix), the
+    same angle up to 1 ulp; placements keep "atan2" because the demo depends on its bits."""
+    from scipy.spatial.transform import Rotation  # scipy: worker extra, not in the API
+
+    q = np.asarray(orientation_wxyz, dtype=np.float64)
+    rotation = Rotation.from_quat(q[..., [1, 2, 3, 0]])
+    if rounding == "atan2":
+        m = rotation.as_matrix()
+        if q.ndim == 1:
+            return math.atan2(m[1, 0], m[0, 0])
+        return np.arctan2(m[..., 1, 0], m[..., 0, 0])
+    if rounding != "euler":
+        raise ValueError(f"rounding must be 'euler' or 'atan2', got {rounding!r}")
+    yaw = rotation.as_euler("ZYX")[..., 0]
+    return float(yaw) if q.ndim == 1 else yaw
 
 
 def invert_rigid(pose: npt.ArrayLike) -> Array:

@@ -1,7 +1,7 @@
-"""Assembling a job's dataset: merge the render shards' LeRobot datasets in shard order with
-`lerobot.datasets.aggregate.aggregate_datasets`, then write the dataset card (README.md with
-lineage: video sha256, scene, seeds, code version, rubric, costs) and, last, the completion
-manifest that tells readers the dataset is whole."""
+"""Assembling a job's dataset (the assemble stage, `run_assemble`): merge the render shards'
+LeRobot datasets in shard order with `lerobot.datasets.aggregate.aggregate_datasets`, then
+write the dataset card (README.md with lineage: video sha256, scene, seeds, code version,
+rubric); and the file listing and completion manifest that tell readers the dataset is whole."""
 
 from __future__ import annotations
 
@@ -10,8 +10,13 @@ import json
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
+
+import services
+from services.core.manifest import Generation
+from services.core.scene import SceneDescription
 
 COMPLETION_MANIFEST = "_dream_complete.json"
 
@@ -31,6 +36,7 @@ def merge_shard_datasets(
     shard_roots: Sequence[Path], repo_id: str, out_root: Path
 ) -> DatasetSummary:
     """Aggregate shard datasets (in the given order) into out_root (replaced if present)."""
+    # lerobot: heavy (torch, datasets), and the API imports this module for COMPLETION_MANIFEST.
     from lerobot.datasets.aggregate import aggregate_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
@@ -96,10 +102,14 @@ def write_dataset_card(root: Path, summary: DatasetSummary, lineage: dict[str, A
     return path
 
 
-def completion_manifest(summary: DatasetSummary, files: list[dict[str, Any]]) -> dict[str, Any]:
-    """The object written last under the dataset prefix: counts and every file's digest."""
+def completion_manifest(
+    summary: DatasetSummary, prefix: str, files: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The object written last under the dataset prefix: the repo id, the prefix, counts and
+    every file's digest (what the API's /dataset endpoint serves)."""
     return {
         "repo_id": summary.repo_id,
+        "prefix": prefix,
         "episodes": summary.episodes,
         "frames": summary.frames,
         "fps": summary.fps,
@@ -107,11 +117,65 @@ def completion_manifest(summary: DatasetSummary, files: list[dict[str, Any]]) ->
     }
 
 
+def completion_manifest_bytes(manifest: dict[str, Any]) -> bytes:
+    """The completion manifest as stored (indented JSON, newline-terminated)."""
+    return (json.dumps(manifest, indent=2) + "\n").encode()
+
+
+@dataclass(frozen=True)
+class AssembleInputs:
+    """The render shards' dataset roots in shard order, the merged dataset's id and root
+    (replaced if present), and the job's lineage: its id, instruction, uploaded video, scene,
+    goals and rubric (the task spec's JSON) and generation settings."""
+
+    shard_roots: Sequence[Path]
+    repo_id: str
+    out_dir: Path
+    job_id: str
+    instruction: str
+    video: Path
+    scene: SceneDescription
+    goals: Sequence[str]
+    rubric: dict[str, Any]
+    generation: Generation
+
+
+def run_assemble(inputs: AssembleInputs) -> DatasetSummary:
+    """The assemble stage: merge the shards into one dataset and write its card."""
+    summary = merge_shard_datasets(inputs.shard_roots, inputs.repo_id, inputs.out_dir)
+    gen = inputs.generation
+    lineage = {
+        "job": inputs.job_id,
+        "instruction": inputs.instruction,
+        "video_sha256": hashlib.sha256(Path(inputs.video).read_bytes()).hexdigest(),
+        "scene": json.loads(inputs.scene.model_dump_json()),
+        "goals": list(inputs.goals),
+        "rubric": inputs.rubric,
+        "seeds": {"generation": gen.seed},
+        "generation": json.loads(gen.model_dump_json()),
+        "code_version": getattr(services, "__version__", None) or _package_version(),
+        "render_shards": len(inputs.shard_roots),
+        "renderer": "Gaussian splats (mesh fallback until reconstruction publishes assets)",
+    }
+    write_dataset_card(summary.root, summary, lineage)
+    return summary
+
+
+def _package_version() -> str:
+    try:
+        return version("dream")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 __all__ = [
     "COMPLETION_MANIFEST",
+    "AssembleInputs",
     "DatasetSummary",
     "completion_manifest",
+    "completion_manifest_bytes",
     "file_listing",
     "merge_shard_datasets",
+    "run_assemble",
     "write_dataset_card",
 ]

@@ -14,12 +14,17 @@ from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
+import open3d as o3d
 import torch
+import trimesh
+from scipy.spatial import cKDTree
 
-from services.core.geometry import Sim3, invert_rigid, pose_from_wxyz
+from services.assets import get_asset
+from services.core.geometry import Sim3, invert_rigid, pose_matrix
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription
 from services.renderer.compose import (
+    FrameComposer,
     RobotRig,
     SceneSplats,
     object_gaussians,
@@ -27,6 +32,8 @@ from services.renderer.compose import (
 )
 from services.renderer.gaussians import GaussianSet, subset, transform_gaussians
 from services.renderer.ply import read_ply, write_ply
+from services.robots import robot_link_meshes
+from services.robots.kinematics import RobotKinematics
 
 Array = npt.NDArray[np.float64]
 LinkSource = Literal["reconstruction", "mesh"]
@@ -205,10 +212,6 @@ class PosedLinkMeshes:
     whether the point lies inside a watertight mesh (open3d Embree scenes)."""
 
     def __init__(self, robot: RobotConfig, base_from_link: Mapping[str, Array]) -> None:
-        import trimesh
-
-        from services.robots import robot_link_meshes
-
         self.links: list[str] = []
         self.vertices: list[Array] = []
         self.faces: list[npt.NDArray[np.int64]] = []
@@ -227,8 +230,6 @@ class PosedLinkMeshes:
     ) -> tuple[Array, npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
         """For points (N, 3): (distance (N,) meters, 0 inside a mesh; index (N,) into
         self.links of the nearest mesh, or of the mesh containing the point; inside (N,))."""
-        import open3d as o3d
-
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         n = len(p)
         if n == 0:
@@ -283,8 +284,6 @@ def capture_link_poses(
     """link -> base_from_link 4x4 (robot base frame, meters) by FK at arm joints (radians,
     robot.arm_joints order) and a gripper opening (0 closed .. 1 open), then base_pose (the
     base link's pose in the robot base frame; identity by default)."""
-    from services.robots.kinematics import RobotKinematics
-
     if len(joints) != len(robot.arm_joints):
         raise ValueError(
             f"{robot.name} has {len(robot.arm_joints)} arm joints, got {len(joints)} values"
@@ -304,7 +303,7 @@ def _inside_object_boxes(points: Array, scene: SceneDescription, params: Decompo
     for obj in scene.objects:
         if not obj.movable:
             continue
-        pose = pose_from_wxyz(obj.initial_pose.position, obj.initial_pose.orientation_wxyz)
+        pose = pose_matrix(obj.initial_pose.position, obj.initial_pose.orientation_wxyz)
         local = (points - pose[:3, 3]) @ pose[:3, :3]
         half = np.asarray(obj.size_m, dtype=np.float64) / 2 + params.object_margin_m
         bottom = pose[2, 3] - float(np.abs(pose[2, :3]) @ (np.asarray(obj.size_m) / 2))
@@ -316,8 +315,6 @@ def _inside_object_boxes(points: Array, scene: SceneDescription, params: Decompo
 
 def _coverage(link_means: torch.Tensor, fallback_means: torch.Tensor, radius: float) -> float:
     """Share of fallback surface samples (link frame) with a captured mean within radius."""
-    from scipy.spatial import cKDTree
-
     if len(link_means) == 0 or len(fallback_means) == 0:
         return 0.0
     tree = cKDTree(link_means.double().numpy())
@@ -344,14 +341,10 @@ def decompose_scene(
     the mesh fallback (robot_rig_from_meshes). Objects get object_gaussians at their metric
     size and their asset's collision meshes with the scale for that size.
     """
-    from services.assets import get_asset
-
     params = params or DecomposeParams()
     g = g_base.detach().to("cpu")
-    n = len(g)
-    means = g.means.double().numpy()
     base = scene.robot.base_pose
-    base_pose = pose_from_wxyz(base.position, base.orientation_wxyz)
+    base_pose = pose_matrix(base.position, base.orientation_wxyz)
     link_poses = capture_link_poses(
         robot, capture_joints, params.capture_gripper_opening, base_pose=base_pose
     )
@@ -360,7 +353,69 @@ def decompose_scene(
         seed=params.seed,
     )  # fmt: skip
     rig_links = tuple(fallback.links)
+    labelled = _label_gaussians(g, robot, link_poses, base_pose, rig_links, scene, params)
+    labels, distance = labelled.labels, labelled.distance
+    background_mask = labels == LABEL_BACKGROUND
+    links, sources, per_link, coverage = _link_splats(
+        g, labels, rig_links, link_poses, fallback, params
+    )
+    objects, collision = _object_assets(scene, params)
 
+    background_count = int(background_mask.sum())
+    near_in_background = int((distance[background_mask] < params.near_robot_report_m).sum())
+    stats = DecompositionStats(
+        total=len(g),
+        background=background_count,
+        removed_outliers=int(labelled.outlier.sum()),
+        removed_near_robot=int(labelled.near_robot.sum()),
+        captured_by_links=int(labelled.captured.sum()),
+        removed_in_objects=int(labelled.in_object.sum()),
+        per_link=per_link,
+        link_coverage=coverage,
+        background_near_robot_fraction=near_in_background / max(background_count, 1),
+        near_robot_m=params.near_robot_report_m,
+    )
+    return DecompositionResult(
+        background=subset(g, torch.from_numpy(background_mask)),
+        rig=RobotRig(links),
+        objects=objects,
+        object_collision=collision,
+        stats=stats,
+        link_sources=sources,
+        rig_links=rig_links,
+        labels=labels,
+        capture_joints=tuple(float(v) for v in capture_joints),
+        params=params,
+    )
+
+
+@dataclass(frozen=True)
+class _Labelled:
+    """Per input Gaussian: its label (LABEL_* or a rig link index), its distance to the posed
+    robot (meters; inf for outliers) and the masks the labels were made from."""
+
+    labels: npt.NDArray[np.int64]
+    distance: npt.NDArray[np.float64]
+    outlier: npt.NDArray[np.bool_]
+    near_robot: npt.NDArray[np.bool_]
+    captured: npt.NDArray[np.bool_]
+    in_object: npt.NDArray[np.bool_]
+
+
+def _label_gaussians(
+    g: GaussianSet,
+    robot: RobotConfig,
+    link_poses: dict[str, Array],
+    base_pose: Array,
+    rig_links: tuple[str, ...],
+    scene: SceneDescription,
+    params: DecomposeParams,
+) -> _Labelled:
+    """Outliers (non-finite or beyond the workspace radius), Gaussians near the posed robot
+    (mean distance within the margin plus their extent), those a link captures, those inside
+    the movable objects' initial boxes, and the background that is left."""
+    n = len(g)
+    means = g.means.double().numpy()
     finite = np.isfinite(means).all(axis=1) & torch.isfinite(g.log_scales).all(dim=1).numpy()
     origin = base_pose[:3, 3]
     with np.errstate(invalid="ignore"):
@@ -393,8 +448,19 @@ def decompose_scene(
     labels[near_robot] = LABEL_NEAR_ROBOT
     labels[captured] = nearest[captured]
     labels[in_object] = LABEL_IN_OBJECT
-    background_mask = labels == LABEL_BACKGROUND
+    return _Labelled(labels, distance, outlier, near_robot, captured, in_object)
 
+
+def _link_splats(
+    g: GaussianSet,
+    labels: npt.NDArray[np.int64],
+    rig_links: tuple[str, ...],
+    link_poses: dict[str, Array],
+    fallback: RobotRig,
+    params: DecomposeParams,
+) -> tuple[dict[str, GaussianSet], dict[str, LinkSource], dict[str, int], dict[str, float]]:
+    """Each link's splat in its own frame: the Gaussians it captured when there are enough
+    and they cover its mesh, else the mesh fallback; (links, sources, counts, coverage)."""
     links: dict[str, GaussianSet] = {}
     sources: dict[str, LinkSource] = {}
     per_link: dict[str, int] = {}
@@ -413,7 +479,13 @@ def decompose_scene(
             links[name], sources[name] = local, "reconstruction"
         else:
             links[name], sources[name] = fallback.links[name], "mesh"
+    return links, sources, per_link, coverage
 
+
+def _object_assets(
+    scene: SceneDescription, params: DecomposeParams
+) -> tuple[dict[str, GaussianSet], dict[str, ObjectCollision]]:
+    """Each movable object's Gaussians at its metric size and its collision meshes."""
     objects: dict[str, GaussianSet] = {}
     collision: dict[str, ObjectCollision] = {}
     for i, obj in enumerate(scene.objects):
@@ -427,33 +499,7 @@ def decompose_scene(
             scale=tuple(float(v) for v in asset.scale_for(obj.size_m)),
             meshes=tuple(asset.collision_meshes),
         )
-
-    background_count = int(background_mask.sum())
-    near_in_background = int((distance[background_mask] < params.near_robot_report_m).sum())
-    stats = DecompositionStats(
-        total=n,
-        background=background_count,
-        removed_outliers=int(outlier.sum()),
-        removed_near_robot=int(near_robot.sum()),
-        captured_by_links=int(captured.sum()),
-        removed_in_objects=int(in_object.sum()),
-        per_link=per_link,
-        link_coverage=coverage,
-        background_near_robot_fraction=near_in_background / max(background_count, 1),
-        near_robot_m=params.near_robot_report_m,
-    )
-    return DecompositionResult(
-        background=subset(g, torch.from_numpy(background_mask)),
-        rig=RobotRig(links),
-        objects=objects,
-        object_collision=collision,
-        stats=stats,
-        link_sources=sources,
-        rig_links=rig_links,
-        labels=labels,
-        capture_joints=tuple(float(v) for v in capture_joints),
-        params=params,
-    )
+    return objects, collision
 
 
 def render_capture_view(
@@ -463,8 +509,6 @@ def render_capture_view(
     the fixed camera at the capture-time joints (background + robot, gripper open), against
     the fixed camera's still (H, W, 3 uint8, taken at those joints). The movable objects are
     left out: the capture shows the static workspace (they are placed per episode)."""
-    from services.renderer.compose import FrameComposer
-
     h, w = still_rgb.shape[:2]
     composer = FrameComposer(splats, robot, manifest.cameras, size=(w, h), backend="numba")
     front, _ = composer.render_frame(manifest.robot.capture_joint_positions, 1.0, {})
@@ -487,8 +531,6 @@ def save_decomposition(result: DecompositionResult, out_dir: str | Path) -> Path
     (link frame), objects/{name}.ply (object frame, metric), objects/{name}/collision_KK.obj
     (the collision pieces scaled to the object's metric size, object frame) and
     decomposition.json (frames, units, link sources, stats, params). Returns the JSON path."""
-    import trimesh
-
     out = Path(out_dir)
     (out / "links").mkdir(parents=True, exist_ok=True)
     (out / "objects").mkdir(parents=True, exist_ok=True)

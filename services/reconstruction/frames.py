@@ -620,6 +620,16 @@ class IngestResult:
     def to_dict(self) -> dict[str, Any]:
         return {"probe": self.probe.to_dict(), "report": self.report.to_dict()}
 
+    @property
+    def metrics(self) -> dict[str, Any]:
+        """The stage's headline numbers: the probe, frames kept, decoded and rejected."""
+        return {
+            "probe": self.probe.to_dict(),
+            "frames_kept": len(self.report.frames),
+            "frames_decoded": self.report.decoded_frames,
+            "rejected_blurry": len(self.report.rejected_blurry),
+        }
+
 
 def ingest_video(
     video_path: str | Path,
@@ -636,6 +646,25 @@ def ingest_video(
     _write_json(out_dir / "probe.json", probe.to_dict())
     _write_json(out_dir / "frames.json", report.to_dict())
     return IngestResult(probe=probe, report=report)
+
+
+def run_ingest(
+    video_path: str | Path,
+    out_dir: str | Path,
+    params: FrameSamplingParams,
+    progress: ProgressCallback | None = None,
+) -> IngestResult:
+    """The ingest stage on local files (the worker adapter and `dream reconstruct` both call
+    it): out_dir/frames/ (the sampled frames) with out_dir/probe.json and out_dir/frames.json
+    beside it. Raises as ingest_video."""
+    out_dir = Path(out_dir)
+    frames = out_dir / "frames"
+    frames.mkdir(parents=True, exist_ok=True)
+    result = ingest_video(video_path, frames, params, progress=progress)
+    # Reports live beside the frames directory, not inside it.
+    for name in ("probe.json", "frames.json"):
+        (frames / name).replace(out_dir / name)
+    return result
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:

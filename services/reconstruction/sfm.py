@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from PIL import Image
 
 from services.core.errors import InvalidInput
 from services.core.manifest import Intrinsics
@@ -259,11 +260,71 @@ def run_sfm(
             f"{params.min_registered_images} (the capture is too short or too blurry)",
         )
 
+    reader = _reader_options(pycolmap, frames_dir / names[0], intrinsics, params)
+    _extract_and_match(pycolmap, database, frames_dir, names, reader, params, timings)
+
+    t0 = time.perf_counter()
+    models = _map(pycolmap, database, frames_dir, sparse, params, intrinsics is not None)
+    timings["map_s"] = time.perf_counter() - t0
+    if not models:
+        return fail(
+            "no_model",
+            "SfM could not initialise a model: the frames share too few matched features "
+            "(featureless, blurry, or too little overlap between neighbouring frames)",
+        )
+    model_path, best = _largest_model(models, sparse)
+    registered = best.num_reg_images()
+    stats = _model_stats(best, len(models))
+    if registered < params.min_registered_images:
+        return fail(
+            "too_few_registered",
+            f"only {registered} of {len(names)} frames registered; need at least "
+            f"{params.min_registered_images}",
+            **stats,
+        )
+    timings["total_s"] = time.perf_counter() - started
+    result = SfmResult(
+        success=True,
+        status="ok",
+        reason=f"{registered} of {len(names)} frames registered",
+        report=_report(names, params, timings, **stats),
+        out_dir=out_dir,
+        database_path=database,
+        model_path=model_path,
+        image_dir=frames_dir,
+        image_names=tuple(names),
+    )
+    _write_report(out_dir, result)
+    return result
+
+
+def load_sfm_result(sfm_dir: str | Path, frames_dir: str | Path) -> SfmResult:
+    """run_sfm's result rebuilt from its files (sfm_report.json, database.db, sparse/) in
+    sfm_dir, e.g. another worker's scratch directory downloaded here; frames_dir holds the
+    frames it was built from."""
+    sfm_dir = Path(sfm_dir)
+    data = json.loads((sfm_dir / "sfm_report.json").read_text())
+    models = sorted((sfm_dir / "sparse").iterdir()) if (sfm_dir / "sparse").is_dir() else []
+    model = Path(data["model_path"]).name if data.get("model_path") else None
+    return SfmResult(
+        success=data["success"],
+        status=data["status"],
+        reason=data["reason"],
+        report=SfmReport(**data["report"]),
+        out_dir=sfm_dir,
+        database_path=sfm_dir / "database.db",
+        model_path=(sfm_dir / "sparse" / model) if model else (models[0] if models else None),
+        image_dir=Path(frames_dir),
+        image_names=tuple(data.get("image_names", ())),
+    )
+
+
+def _reader_options(pycolmap, first_frame: Path, intrinsics: Intrinsics | None, params: SfmParams):
+    """How COLMAP reads the frames: the capture intrinsics (rescaled to the frames' size) as
+    one fixed camera when declared, else params.camera_model to be estimated."""
     reader = pycolmap.ImageReaderOptions()
     if intrinsics is not None:
-        from PIL import Image
-
-        with Image.open(frames_dir / names[0]) as first:
+        with Image.open(first_frame) as first:
             width, height = first.size
         model, _ = _camera_model_for(intrinsics)
         reader.camera_model = model
@@ -273,6 +334,19 @@ def run_sfm(
         reader.camera_params = ",".join(repr(float(v)) for v in values)
     else:
         reader.camera_model = params.camera_model
+    return reader
+
+
+def _extract_and_match(
+    pycolmap,
+    database: Path,
+    frames_dir: Path,
+    names: list[str],
+    reader,
+    params: SfmParams,
+    timings: dict[str, float],
+) -> None:
+    """SIFT features of every frame (CPU) and sequential matching into the database."""
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = params.num_threads
     extraction.use_gpu = False
@@ -304,43 +378,16 @@ def run_sfm(
     )
     timings["match_s"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    models = _map(pycolmap, database, frames_dir, sparse, params, intrinsics is not None)
-    timings["map_s"] = time.perf_counter() - t0
-    if not models:
-        return fail(
-            "no_model",
-            "SfM could not initialise a model: the frames share too few matched features "
-            "(featureless, blurry, or too little overlap between neighbouring frames)",
-        )
+
+def _largest_model(models: dict, sparse: Path) -> tuple[Path, Any]:
+    """(its folder, the model) of the model with most registered images (the lowest index
+    among equals), written out when the mapper did not."""
     best_key, best = max(models.items(), key=lambda kv: (kv[1].num_reg_images(), -kv[0]))
     model_path = sparse / str(best_key)
     if not (model_path / "cameras.bin").exists():  # the global mapper may not write them
         model_path.mkdir(parents=True, exist_ok=True)
         best.write(str(model_path))
-    registered = best.num_reg_images()
-    stats = _model_stats(best, len(models))
-    if registered < params.min_registered_images:
-        return fail(
-            "too_few_registered",
-            f"only {registered} of {len(names)} frames registered; need at least "
-            f"{params.min_registered_images}",
-            **stats,
-        )
-    timings["total_s"] = time.perf_counter() - started
-    result = SfmResult(
-        success=True,
-        status="ok",
-        reason=f"{registered} of {len(names)} frames registered",
-        report=_report(names, params, timings, **stats),
-        out_dir=out_dir,
-        database_path=database,
-        model_path=model_path,
-        image_dir=frames_dir,
-        image_names=tuple(names),
-    )
-    _write_report(out_dir, result)
-    return result
+    return model_path, best
 
 
 def _map(pycolmap, database: Path, images: Path, sparse: Path, params: SfmParams, fixed: bool):

@@ -2,8 +2,8 @@
 backends behind `render`, and mesh -> Gaussians conversion. Pure stage code (no I/O
 frameworks); heavy backends (numba kernels, gsplat) load on first use."""
 
-from services.renderer._gsplat_raster import GsplatUnavailable
 from services.renderer.camera import Camera
+from services.renderer.errors import GsplatUnavailable
 from services.renderer.gaussians import (
     GaussianSet,
     concat_gaussians,

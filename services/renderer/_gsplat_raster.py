@@ -11,6 +11,7 @@ import torch
 
 from services.renderer import _rules as rules
 from services.renderer.camera import Camera
+from services.renderer.errors import GsplatUnavailable
 from services.renderer.gaussians import GaussianSet
 
 INSTALL_HINT = (
@@ -18,10 +19,6 @@ INSTALL_HINT = (
     "`pip install gsplat` (it compiles its CUDA kernels on first use; see "
     "https://docs.gsplat.studio), or render with backend='numba' (CPU) or 'torch'"
 )
-
-
-class GsplatUnavailable(ImportError):
-    """gsplat could not be imported; the message says how to install it."""
 
 
 def load_gsplat() -> ModuleType:

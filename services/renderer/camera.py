@@ -8,6 +8,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import numpy.typing as npt
 
+from services.core.camera import look_at
 from services.renderer.gaussians import rotation_of
 
 
@@ -64,14 +65,8 @@ class Camera:
         forward = target - eye
         if np.linalg.norm(forward) < 1e-12:
             raise ValueError("look_at: eye and target coincide")
-        z = forward / np.linalg.norm(forward)
-        x = np.cross(z, up)
-        if np.linalg.norm(x) < 1e-9:
+        if np.linalg.norm(np.cross(forward / np.linalg.norm(forward), up)) < 1e-9:
             raise ValueError("look_at: up is parallel to the viewing direction")
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        pose = np.eye(4)
-        pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
         return cls(
             fx=fx,
             fy=fx if fy is None else fy,
@@ -79,7 +74,7 @@ class Camera:
             cy=(height - 1) / 2.0,
             width=width,
             height=height,
-            world_from_camera=pose,
+            world_from_camera=look_at(eye, target, up=up),
         )
 
     @property

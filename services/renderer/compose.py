@@ -18,7 +18,7 @@ import numpy.typing as npt
 import torch
 import trimesh
 
-from services.core.geometry import pose_from_wxyz as pose_matrix
+from services.core.geometry import pose_matrix
 from services.core.manifest import Cameras, Intrinsics, Pose
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription, SceneObject

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from services.core.geometry import rotation_from_wxyz
+
 # Bump when the output for the same sources changes (cache keys include it).
 CONVERTER_VERSION = 2
 # Collision hulls: at most this far (meters) inside the full mesh's hull, or this many vertices.
@@ -141,13 +143,8 @@ def reduced_hull(points: np.ndarray, tolerance: float, max_vertices: int) -> np.
     return points[chosen]
 
 
-def quat_wxyz_to_matrix(q: Sequence[float]) -> np.ndarray:
-    """3x3 rotation of a (not necessarily unit) wxyz quaternion, normalised as MuJoCo does."""
-    w, x, y, z = q
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
-
-
-def pose_matrix(xyz: Sequence[float], rot: np.ndarray | None = None) -> np.ndarray:
+def _transform(xyz: Sequence[float], rot: np.ndarray | None = None) -> np.ndarray:
+    """4x4 transform of a translation and an optional 3x3 rotation."""
     t = np.eye(4)
     t[:3, 3] = xyz
     if rot is not None:
@@ -244,7 +241,8 @@ class _Mjcf:
         """4x4 pose of an element relative to its parent body from pos + one orientation."""
         rot = np.eye(3)
         if "quat" in a:
-            rot = quat_wxyz_to_matrix(_floats(a["quat"]))
+            # A non-unit quat is normalised, as MuJoCo does.
+            rot = rotation_from_wxyz(_floats(a["quat"]), rounding="scipy")
         elif "axisangle" in a:
             v = _floats(a["axisangle"])
             rot = _axis_angle(np.array(v[:3]), self.angle(v[3]))
@@ -262,7 +260,7 @@ class _Mjcf:
             z = np.array(_floats(a["zaxis"]))
             rot = Rotation.align_vectors([z / np.linalg.norm(z)], [[0.0, 0.0, 1.0]])[0]
             rot = rot.as_matrix()
-        return pose_matrix(_floats(a.get("pos")) or (0.0, 0.0, 0.0), rot)
+        return _transform(_floats(a.get("pos")) or (0.0, 0.0, 0.0), rot)
 
     def motor_efforts(self) -> dict[str, float]:
         """Joint name -> |torque| bound of a <motor> acting on it directly."""
@@ -345,7 +343,7 @@ class _UrdfWriter:
             axis /= np.linalg.norm(axis)
             anchor = np.array(_floats(j.get("pos")) or (0.0, 0.0, 0.0))
             ref = float(j.get("ref", 0.0))
-            shift = pose_matrix(anchor)
+            shift = _transform(anchor)
             if kind == "hinge":
                 ref = model.angle(ref)
                 shift[:3, :3] = _axis_angle(axis, -ref) if ref else np.eye(3)
@@ -366,7 +364,7 @@ class _UrdfWriter:
                 damping=float(j.get("damping", 0.0)),
                 friction=float(j.get("frictionloss", 0.0)),
             )
-            pending, link = pose_matrix(-anchor), child
+            pending, link = _transform(-anchor), child
         if link != name:
             self._joint(f"{link}_to_{name}", "fixed", link, name, pending)
 
@@ -453,7 +451,7 @@ class _UrdfWriter:
         if "fromto" in g:
             p0, p1 = np.split(np.array(_floats(g["fromto"])), 2)
             rot = Rotation.align_vectors([p1 - p0], [[0.0, 0.0, 1.0]])[0].as_matrix()
-            t = pose_matrix((p0 + p1) / 2, rot)
+            t = _transform((p0 + p1) / 2, rot)
             size = [size[0], float(np.linalg.norm(p1 - p0)) / 2, 0.0]
         if kind == "mesh":
             file, scale = model.meshes[g["mesh"]]

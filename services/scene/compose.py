@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial.transform import Rotation
 
 from services.assets import asset_spec, color_from_name
 from services.assets.library import MESH_SUFFIXES
 from services.core.errors import InvalidInput
+from services.core.geometry import rotation_from_wxyz
 from services.core.manifest import ObjectSpec, WorkspaceManifest, parse_manifest
 from services.core.scene import SceneDescription, SceneObject, SceneRobot, Support
 
@@ -100,8 +100,7 @@ def derive_support(manifest: WorkspaceManifest) -> Support:
 def world_half_extents(size_m, orientation_wxyz) -> npt.NDArray[np.float64]:
     """Half extents (3,) in the robot base frame of a box of `size_m` (object frame) rotated
     by `orientation_wxyz`: the axis-aligned box around the rotated box."""
-    w, x, y, z = orientation_wxyz
-    rot = Rotation.from_quat([x, y, z, w]).as_matrix()
+    rot = rotation_from_wxyz(orientation_wxyz, rounding="scipy")
     return np.abs(rot) @ (np.asarray(size_m, dtype=np.float64) / 2)
 
 

@@ -9,11 +9,11 @@ from itertools import combinations
 import numpy as np
 import pybullet as p
 from pybullet_utils.bullet_client import BulletClient
-from scipy.spatial.transform import Rotation
 
 from services.assets import AssetUnavailable, get_asset
 from services.core.camera import pose_to_matrix, project_points
 from services.core.errors import InvalidInput
+from services.core.geometry import rotation_from_wxyz
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription, SceneObject
 from services.robots import get_robot
@@ -139,8 +139,7 @@ def _object_bottom(obj: SceneObject) -> float:
     """Lowest z (m) of the object's scaled, posed collision pieces."""
     asset = get_asset(obj.asset)
     scale = asset.scale_for(obj.size_m)
-    w, x, y, z = obj.initial_pose.orientation_wxyz
-    rot = Rotation.from_quat([x, y, z, w]).as_matrix()
+    rot = rotation_from_wxyz(obj.initial_pose.orientation_wxyz, rounding="scipy")
     lowest = min(float((rot @ (hull * scale).T)[2].min()) for hull in asset.collision_hulls)
     return obj.initial_pose.position[2] + lowest
 

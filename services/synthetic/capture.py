@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import platform
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -676,35 +675,3 @@ def _save_png(path: Path, rgb: npt.NDArray[np.uint8]) -> None:
     from PIL import Image
 
     Image.fromarray(rgb).save(path, compress_level=6)
-
-
-def capture_main(
-    scene: str | Path,
-    out: str | Path,
-    *,
-    seed: int = 0,
-    robot: str | None = None,
-    frames: int = 120,
-    size: tuple[int, int] = (640, 480),
-    textured_robot: bool = True,
-    low_light: bool = False,
-    motion_blur: bool = False,
-    robot_in_video: bool = True,
-) -> CaptureResult:
-    """`dream capture synth`: synthesise a capture from a scene.json or manifest.json path
-    into `out` and print a JSON summary on stdout."""
-    result = synthesize_capture(
-        scene,
-        out,
-        seed=seed,
-        robot=robot,
-        frames=frames,
-        size=size,
-        textured_robot=textured_robot,
-        low_light=low_light,
-        motion_blur=motion_blur,
-        robot_in_video=robot_in_video,
-    )
-    json.dump(result.summary(), sys.stdout, indent=2)
-    sys.stdout.write("\n")
-    return result

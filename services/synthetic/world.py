@@ -17,7 +17,8 @@ import numpy as np
 import numpy.typing as npt
 from PIL import Image
 
-from services.core.camera import Matrix4, gl_projection, gl_view, pose_matrix
+from services.core.camera import Matrix4, gl_projection, gl_view
+from services.core.geometry import pose_matrix, xyzw_to_wxyz
 from services.core.manifest import Intrinsics
 from services.core.robot import RobotConfig
 from services.core.scene import Support
@@ -296,6 +297,7 @@ class CaptureWorld:
             pose = pose_matrix(
                 (cx + dx, cy + dy, floor_z + height / 2),
                 (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)),
+                rounding="scipy",
             )
             self._add_box(
                 scratch,
@@ -373,6 +375,7 @@ class CaptureWorld:
                 pose = pose_matrix(
                     (x, y, support.top_z + size[2] / 2),
                     (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)),
+                    rounding="scipy",
                 )
                 name = f"clutter_{'book' if book else 'box'}_{side:+d}_{k}"
                 self._add_box(
@@ -394,6 +397,7 @@ class CaptureWorld:
             pose = pose_matrix(
                 (where[0], where[1], floor_z + size[2] / 2),
                 (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)),
+                rounding="scipy",
             )
             self._add_box(
                 scratch, name, size, pose, tex.printed_box_texture(rng, (384, 576)), _ATLAS_2X3
@@ -501,10 +505,6 @@ class CaptureWorld:
             p.disconnect(self.client)
 
 
-def _xyzw_to_wxyz(q) -> tuple[float, float, float, float]:
-    return (q[3], q[0], q[1], q[2])
-
-
 def _matrix_to_pybullet(matrix: Matrix4) -> tuple[list[float], list[float]]:
     from scipy.spatial.transform import Rotation
 
@@ -529,7 +529,7 @@ def _posed_visuals(
             mesh = _visual_mesh(trimesh, geom, dims, filename)
             if mesh is None:
                 continue
-            local = pose_matrix(vis[5], _xyzw_to_wxyz(vis[6]))
+            local = pose_matrix(vis[5], xyzw_to_wxyz(vis[6]), rounding="scipy")
             parts.append((mesh, _link_frame(body, link, fk) @ local, vis[7]))
     finally:
         p.disconnect(fk)
@@ -572,7 +572,7 @@ def _load_posed_robot(
     )
     # loadURDF's basePosition places the base's inertial frame; place the link frame instead.
     dyn = p.getDynamicsInfo(body, -1, physicsClientId=client)
-    world_from_inertial = pose @ pose_matrix(dyn[3], _xyzw_to_wxyz(dyn[4]))
+    world_from_inertial = pose @ pose_matrix(dyn[3], xyzw_to_wxyz(dyn[4]), rounding="scipy")
     pos, orn = _matrix_to_pybullet(world_from_inertial)
     p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=client)
     joints = {
@@ -606,11 +606,13 @@ def _link_frame(body: int, link: int, client: int) -> Matrix4:
         pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=client)
         # getBasePositionAndOrientation reports the base's inertial frame; undo its offset.
         dyn = p.getDynamicsInfo(body, -1, physicsClientId=client)
-        world_from_inertial = pose_matrix(pos, _xyzw_to_wxyz(orn))
-        inertial_from_link = np.linalg.inv(pose_matrix(dyn[3], _xyzw_to_wxyz(dyn[4])))
+        world_from_inertial = pose_matrix(pos, xyzw_to_wxyz(orn), rounding="scipy")
+        inertial_from_link = np.linalg.inv(
+            pose_matrix(dyn[3], xyzw_to_wxyz(dyn[4]), rounding="scipy")
+        )
         return world_from_inertial @ inertial_from_link
     state = p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=client)
-    return pose_matrix(state[4], _xyzw_to_wxyz(state[5]))
+    return pose_matrix(state[4], xyzw_to_wxyz(state[5]), rounding="scipy")
 
 
 def _visual_mesh(trimesh, geom: int, dims, filename: str):

@@ -4,10 +4,9 @@ prefetch 1, per-queue time limits. Tasks carry only ids; Postgres holds the stat
 from __future__ import annotations
 
 import logging
-import threading
 from functools import lru_cache
 
-from celery import Celery, signals
+from celery import Celery
 from kombu import Queue as KombuQueue
 
 from services.core.dag import Queue
@@ -34,7 +33,9 @@ TIME_LIMITS: dict[Queue, tuple[int, int]] = {
 @lru_cache(maxsize=1)
 def get_celery() -> Celery:
     settings = get_settings()
-    app = Celery("dream", broker=settings.broker_url, include=["services.workers.tasks"])
+    # By name: the worker imports them at start; this module imports neither (no cycle).
+    tasks = ["services.workers.tasks", "services.workers.reconciler"]
+    app = Celery("dream", broker=settings.broker_url, include=tasks)
     longest = max(hard for _, hard in TIME_LIMITS.values())
     app.conf.update(
         task_queues=[KombuQueue(q.value) for q in Queue],
@@ -94,60 +95,3 @@ def ping_broker(timeout_s: float = 3.0) -> None:
     with get_celery().connection_for_write() as conn:
         conn.ensure_connection(max_retries=1, timeout=timeout_s)
         conn.default_channel.client.ping()
-
-
-class _ReconcilerThread(threading.Thread):
-    """Inside every worker: periodically re-sends shards whose message may be lost."""
-
-    def __init__(self, interval_s: float) -> None:
-        super().__init__(daemon=True, name="dream-reconciler")
-        self.interval_s = interval_s
-        self._stop_event = threading.Event()
-
-    def run(self) -> None:
-        from services.workers.tasks import reconcile_once
-
-        while not self._stop_event.wait(self.interval_s):
-            try:
-                reconcile_once()
-            except Exception as exc:  # keep the thread alive; the next tick retries
-                log.warning("reconcile failed: %s", exc)
-
-    def stop(self) -> None:
-        self._stop_event.set()
-
-
-_reconciler: _ReconcilerThread | None = None
-
-
-def _start_reconciler_here() -> None:
-    global _reconciler
-    interval = get_settings().reconcile_interval_s
-    if interval > 0 and _reconciler is None:
-        _reconciler = _ReconcilerThread(interval)
-        _reconciler.start()
-
-
-# The reconciler thread runs where no fork() follows: in each prefork pool child, or in the
-# worker itself for solo/thread pools. A thread in the prefork parent could hold a lock (the
-# DB pool's, a socket's) at the moment a replacement child is forked, and that child then hung
-# on its first query (seen when a poison shard made the pool re-fork children).
-@signals.worker_process_init.connect
-def _start_reconciler_in_pool_child(**_kwargs) -> None:
-    global _reconciler
-    _reconciler = None  # a thread object inherited through fork is not running here
-    _start_reconciler_here()
-
-
-@signals.worker_ready.connect
-def _start_reconciler_without_prefork(sender=None, **_kwargs) -> None:
-    pool = getattr(sender, "pool", None)
-    if pool is not None and type(pool).__module__.endswith("prefork"):
-        return
-    _start_reconciler_here()
-
-
-@signals.worker_shutdown.connect
-def _stop_reconciler(**_kwargs) -> None:
-    if _reconciler is not None:
-        _reconciler.stop()

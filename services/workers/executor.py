@@ -16,6 +16,7 @@ from services.settings import Settings
 from services.store import repo
 from services.store.migrate import upgrade_database
 from services.store.models import Job
+from services.workers.job_report import job_public
 from services.workers.runner import Runtime, build_runtime, execute_shard
 from services.workers.submission import UploadedVideo, submit_job
 
@@ -129,7 +130,6 @@ def run_embedded(
         stills=stills,
     )
     run_job_to_completion(rt, result.job_id, ready, show_progress=show_progress)
-    from services.workers.job_report import job_public
 
     with rt.session() as s:
         job = s.get(Job, result.job_id)

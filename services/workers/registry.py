@@ -14,17 +14,22 @@ from typing import Any
 from services.core.costs import CostItem
 from services.core.dag import stage_key
 from services.core.manifest import WorkspaceManifest
-from services.store.objects import ObjectInfo
+from services.settings import Settings
+from services.store.objects import ObjectInfo, ObjectStore
 
 log = logging.getLogger(__name__)
 
-# Built-in stage adapters; each module registers itself on import.
+# Built-in stage adapters; each module registers itself on import. They are imported by name,
+# on first use, because they import the stage packages (torch, pybullet, pycolmap): the API
+# process imports this module and must not load them.
 BUILTIN_STAGE_MODULES = (
     "services.workers.stages.ingest",
     "services.workers.stages.taskspec",
     "services.workers.stages.tamp",
     "services.workers.stages.augment",
     "services.workers.stages.render",
+    "services.workers.stages.assemble",
+    "services.workers.stages.publish",
     "services.workers.stages.reconstruction",
 )
 
@@ -41,10 +46,11 @@ class ShardContext:
     attempt: int
     manifest: WorkspaceManifest
     upload_key: str
-    store: Any  # ObjectStore
+    store: ObjectStore
     workdir: Path
     progress: Callable[[float, str], None] = lambda fraction, message: None
-    settings: Any = None  # the runtime's Settings (embedded and distributed differ)
+    # The runtime's Settings (embedded and distributed differ); None: get_settings().
+    settings: Settings | None = None
 
     def key(self, *parts: str) -> str:
         return stage_key(self.job_id, self.stage, self.shard, *parts)
@@ -89,10 +95,13 @@ _REGISTRY: dict[str, StageImpl] = {}
 _loaded_modules: set[str] = set()
 
 
-def register_stage(name: str, description: str = ""):
+StageFn = Callable[[ShardContext], ShardOutcome]
+
+
+def register_stage(name: str, description: str = "") -> Callable[[StageFn], StageFn]:
     """Decorator: registers `fn(ctx) -> ShardOutcome` as the implementation of stage `name`."""
 
-    def wrap(fn: Callable[[ShardContext], ShardOutcome]):
+    def wrap(fn: StageFn) -> StageFn:
         _REGISTRY[name] = StageImpl(name, fn, description or (fn.__doc__ or "").strip())
         return fn
 

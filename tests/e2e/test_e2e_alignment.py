@@ -35,13 +35,13 @@ from services.core.geometry import (
     sim3_error,
 )
 from services.core.manifest import FrameSamplingParams, Intrinsics, parse_manifest
-from services.reconstruction.frames import sample_frames
-from services.reconstruction.pipeline import truth_from_camera_poses
-from services.reconstruction.robot_align import (
+from services.reconstruction.align import (
     AlignmentResult,
     align_scene_to_robot,
     write_aligned_model,
 )
+from services.reconstruction.evaluation import truth_from_camera_poses
+from services.reconstruction.frames import sample_frames
 from services.reconstruction.sfm import SfmResult, run_sfm
 from services.synthetic.capture import synthesize_capture
 

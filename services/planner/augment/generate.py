@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from services.core.geometry import pose_matrix, yaw_of
 from services.core.scene import SceneDescription
 from services.planner.augment.plausibility import PlausibilityParams, check_plausibility
 from services.planner.augment.subtasks import Subtask, segment_subtasks
@@ -26,7 +27,7 @@ from services.planner.tamp.collision import CollisionChecker
 from services.planner.tamp.demos import SIM_HZ, SourceDemo, randomise_objects
 from services.planner.tamp.execute import OPERATORS
 from services.planner.tamp.motion import densify, plan_joint_path
-from services.planner.tamp.particles import matrix_pose, pose_matrix
+from services.planner.tamp.particles import matrix_pose
 from services.planner.tamp.timing import time_parameterize
 from services.planner.taskspec import evaluate_rubric
 from services.planner.taskspec.recording import SimFrame, record_frame
@@ -105,11 +106,6 @@ class AugmentReport:
         }
 
 
-def _yaw(wxyz: Sequence[float]) -> float:
-    w, x, y, z = wxyz
-    return float(Rotation.from_quat([x, y, z, w]).as_euler("ZYX")[0])
-
-
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
@@ -137,7 +133,7 @@ def symmetric_frame(
         out = pose_matrix(*source)
         out[:3, 3] = new[0]
         return out
-    src_yaw, new_yaw = _yaw(source[1]), _yaw(new[1])
+    src_yaw, new_yaw = yaw_of(source[1]), yaw_of(new[1])
     delta = _wrap(new_yaw - src_yaw)
     k = round(delta / symmetry_rad)
     turn = Rotation.from_euler("z", -k * symmetry_rad)
@@ -310,7 +306,7 @@ class Augmenter:
             src = demo.object_poses[sub.start, i_ref]
             d = float(np.linalg.norm(src[:2] - pos[:2]))
             if self.template[s].kind == "grasp":
-                d += prm.yaw_weight_m * abs(_wrap(_yaw(src[3:]) - _yaw(wxyz)))
+                d += prm.yaw_weight_m * abs(_wrap(yaw_of(src[3:]) - yaw_of(wxyz)))
             elif held_T is not None:
                 d += prm.in_hand_weight * _pose_difference(
                     _held_pose(demo, sub.start, names.index(sub.obj)), held_T, prm.yaw_weight_m

@@ -1,20 +1,16 @@
-"""Augmentation shards: shard a runs trials [a * T, (a + 1) * T) (T trials per shard, fixed
-by the job, never by the worker count) into a directory (trials/{trial}.npz for accepted
-trials, report.json); the first N accepted trials in trial order form the dataset; and
-`dream augment`, which runs shards (optionally in parallel processes) until N are accepted
-or the trial budget is spent."""
+"""Augmentation shards: the augment stage (`run_augment`: shard a runs trials
+[a * T, (a + 1) * T), T trials per shard fixed by the job, never by the worker count, into a
+directory: trials/{trial}.npz for accepted trials, report.json, params.json); the first N
+accepted trials in trial order form the dataset; merging shard reports."""
 
 from __future__ import annotations
 
 import json
-import math
-import os
 import shutil
-import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +24,56 @@ TRIALS_DIR = "trials"
 
 def trial_name(trial: int) -> str:
     return f"{trial:07d}.npz"
+
+
+@dataclass(frozen=True)
+class AugmentInputs:
+    """One augment shard: the scene and task spec, the source demos (every tamp shard's, in
+    dataset order), which shard and how many trials each shard runs, the job's seed, and
+    where its files go."""
+
+    scene: SceneDescription
+    spec: TaskSpec
+    sources: Sequence[SourceDemo]
+    out_dir: Path
+    shard: int
+    trials_per_shard: int
+    seed: int
+
+    @property
+    def first_trial(self) -> int:
+        return self.shard * self.trials_per_shard
+
+
+@dataclass(frozen=True)
+class AugmentResult:
+    """What an augment shard wrote: the trials directory (accepted trials only) and the
+    report (trials, accepted, acceptance rate, rejections by reason, ...) as JSON."""
+
+    trials_dir: Path
+    report: dict[str, Any]
+
+
+def run_augment(
+    inputs: AugmentInputs,
+    params: AugmentParams | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> AugmentResult:
+    """The augment stage: this shard's trials, written by run_augment_shard into
+    inputs.out_dir."""
+    report = run_augment_shard(
+        inputs.scene,
+        inputs.spec,
+        inputs.sources,
+        inputs.out_dir,
+        seed=inputs.seed,
+        first_trial=inputs.first_trial,
+        trials=inputs.trials_per_shard,
+        params=params,
+        progress=progress,
+    )
+    return AugmentResult(Path(inputs.out_dir) / TRIALS_DIR, report)
 
 
 def run_augment_shard(
@@ -101,111 +147,13 @@ def merge_augment_reports(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _shard_job(args: tuple) -> dict[str, Any]:
-    manifest_path, source_dir, out, seed, shard, per_shard = args
-    import torch
-
-    torch.set_num_threads(1)
-    from services.planner.tamp.shards import load_demos
-    from services.planner.taskspec.spec import build_task_spec, load_scene
-
-    scene = load_scene(manifest_path)
-    spec = build_task_spec(scene.instruction, scene, translator="offline")
-    sources = load_demos(Path(source_dir))
-    report = run_augment_shard(
-        scene,
-        spec,
-        sources,
-        Path(out) / f"shard-{shard:04d}",
-        seed=seed,
-        first_trial=shard * per_shard,
-        trials=per_shard,
-    )
-    return report | {"shard": shard}
-
-
-def augment_main(
-    source_dir: Path,
-    manifest_path: Path,
-    accepted: int,
-    out: Path,
-    *,
-    seed: int | None = None,
-    trials_per_shard: int = 50,
-    workers: int = 1,
-    max_trials: int | None = None,
-) -> int:
-    """`dream augment`: run shards of trials_per_shard trials (in waves of `workers`
-    processes) until `accepted` trials are accepted or max_trials (default 4 x accepted)
-    were run; copy the first `accepted` in trial order to out/accepted/ and write
-    out/report.json. Exit 0 when enough were accepted, 1 when fewer, 2 on bad input."""
-    from services.core.errors import DreamError
-    from services.core.manifest import parse_manifest
-    from services.planner.tamp.shards import load_demos
-
-    try:
-        manifest = parse_manifest(Path(manifest_path).read_text())
-        if not load_demos(Path(source_dir)):
-            raise DreamError(f"no source demos (*.npz) under {source_dir}")
-    except (DreamError, OSError, ValueError) as exc:
-        print(f"augment: {exc}", file=sys.stderr)
-        return 2
-    seed = manifest.generation.seed if seed is None else seed
-    max_trials = max_trials or max(4 * accepted, trials_per_shard)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    reports: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
-    shard = 0
-    pool = (
-        ProcessPoolExecutor(max_workers=min(workers, os.cpu_count() or 1)) if workers > 1 else None
-    )
-    try:
-        while (
-            sum(r["accepted"] for r in reports) < accepted and shard * trials_per_shard < max_trials
-        ):
-            got = sum(r["accepted"] for r in reports)
-            rate = max(got / max(sum(r["trials"] for r in reports), 1), 0.05) if reports else 0.8
-            wave = max(1, min(workers, math.ceil((accepted - got) / rate / trials_per_shard)))
-            wave = min(wave, math.ceil((max_trials - shard * trials_per_shard) / trials_per_shard))
-            jobs = [
-                (manifest_path, source_dir, out, seed, s, trials_per_shard)
-                for s in range(shard, shard + wave)
-            ]
-            results = pool.map(_shard_job, jobs) if pool else map(_shard_job, jobs)
-            for r in results:
-                reports.append(r)
-                print(
-                    f"augment: shard {r['shard']}: {r['accepted']}/{r['trials']} accepted",
-                    file=sys.stderr,
-                )
-            shard += wave
-    finally:
-        if pool is not None:
-            pool.shutdown()
-    files = [p for s in range(shard) for p in (out / f"shard-{s:04d}" / TRIALS_DIR).glob("*.npz")]
-    keep = first_accepted(files, accepted)
-    dest = out / "accepted"
-    if dest.exists():
-        shutil.rmtree(dest)
-    dest.mkdir()
-    for path in keep:
-        shutil.copyfile(path, dest / path.name)
-    merged = merge_augment_reports(reports) | {
-        "requested": accepted,
-        "kept": len(keep),
-        "wall_s": round(time.perf_counter() - t0, 3),
-        "trials_per_shard": trials_per_shard,
-    }
-    (out / "report.json").write_text(json.dumps(merged, indent=2) + "\n")
-    print(json.dumps(merged, indent=2))
-    return 0 if len(keep) >= accepted else 1
-
-
 __all__ = [
-    "augment_main",
+    "TRIALS_DIR",
+    "AugmentInputs",
+    "AugmentResult",
     "first_accepted",
     "merge_augment_reports",
+    "run_augment",
     "run_augment_shard",
     "trial_name",
 ]

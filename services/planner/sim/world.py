@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from services.core.camera import gl_projection, gl_view, pose_to_matrix
 from services.core.errors import InvalidInput
-from services.core.geometry import wxyz_to_xyzw, xyzw_to_wxyz
+from services.core.geometry import pose_matrix, wxyz_to_xyzw, xyzw_to_wxyz
 from services.core.manifest import Intrinsics, Pose
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription, Support
@@ -128,9 +128,7 @@ def place_robot_base(client: BulletClient, body: int, base_pose: Pose) -> None:
     """loadURDF places the base's inertial frame; move it so the link frame lands on the pose."""
     inertial_pos, inertial_orn = client.getDynamicsInfo(body, -1)[3:5]
     world_from_link = pose_to_matrix(base_pose)
-    local = np.eye(4)
-    local[:3, :3] = Rotation.from_quat(inertial_orn).as_matrix()
-    local[:3, 3] = inertial_pos
+    local = pose_matrix(inertial_pos, xyzw_to_wxyz(inertial_orn), rounding="scipy")
     world_from_inertial = world_from_link @ local
     client.resetBasePositionAndOrientation(
         body,
@@ -406,7 +404,9 @@ class World(OwnsBulletClient):
         """Tool-centre-point position (3,) and orientation (4,) wxyz."""
         world_from_ee = self._link_matrix(self._ee)
         world_from_tcp = world_from_ee @ self._tcp_matrix()
-        return world_from_tcp[:3, 3].copy(), _matrix_wxyz(world_from_tcp)
+        # scipy's sign, not w >= 0: the quaternion is recorded in the demos as it is.
+        orientation = xyzw_to_wxyz(Rotation.from_matrix(world_from_tcp[:3, :3]).as_quat())
+        return world_from_tcp[:3, 3].copy(), orientation
 
     def contacts(self, a: str, b: str | None = None) -> list[Contact]:
         """Current contact points of body `a` (with body `b`, or with anything), by name:
@@ -447,10 +447,7 @@ class World(OwnsBulletClient):
 
     def _link_matrix(self, link: int) -> Array:
         state = self._p.getLinkState(self._robot_id, link, computeForwardKinematics=True)
-        out = np.eye(4)
-        out[:3, :3] = Rotation.from_quat(state[5]).as_matrix()
-        out[:3, 3] = state[4]
-        return out
+        return pose_matrix(state[4], xyzw_to_wxyz(state[5]), rounding="scipy")
 
     def _tcp_matrix(self) -> Array:
         return pose_to_matrix(
@@ -567,11 +564,6 @@ def _descends_from(link: int, ancestor: int, parents: dict[int, int]) -> bool:
         if link == ancestor:
             return True
     return False
-
-
-def _matrix_wxyz(matrix: Array) -> Array:
-    x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
-    return np.array([w, x, y, z])
 
 
 __all__ = [

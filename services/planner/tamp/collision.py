@@ -14,7 +14,7 @@ import pybullet as p
 from pybullet_utils.bullet_client import BulletClient
 from scipy.spatial.transform import Rotation
 
-from services.core.geometry import wxyz_to_xyzw
+from services.core.geometry import pose_matrix, wxyz_to_xyzw, xyzw_to_wxyz
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription
 from services.planner.sim.world import OwnsBulletClient, World, add_support, place_robot_base
@@ -112,7 +112,7 @@ class CollisionChecker(OwnsBulletClient):
         positions = robot.gripper_open if gripper_positions is None else gripper_positions
         self.set_gripper(positions)
         self._set_arm(robot.home)
-        tcp = pose_to_matrix_xyz(robot.tcp_xyz, robot.tcp_wxyz)
+        tcp = pose_matrix(robot.tcp_xyz, robot.tcp_wxyz, rounding="scipy")
         self._ee_from_tcp = tcp
         self._held: str | None = None
         self._held_offset: tuple[list[float], list[float]] | None = None
@@ -312,10 +312,7 @@ class CollisionChecker(OwnsBulletClient):
 
     def _ee_matrix(self) -> Array:
         state = self._p.getLinkState(self._robot, self._ee, computeForwardKinematics=1)
-        out = np.eye(4)
-        out[:3, :3] = Rotation.from_quat(state[5]).as_matrix()
-        out[:3, 3] = state[4]
-        return out
+        return pose_matrix(state[4], xyzw_to_wxyz(state[5]), rounding="scipy")
 
     def _hold(self, held_object: str | None, grasp_T: Array | None) -> None:
         if held_object is not None and grasp_T is None:
@@ -339,14 +336,6 @@ class CollisionChecker(OwnsBulletClient):
             )
 
 
-def pose_to_matrix_xyz(xyz: Sequence[float], wxyz: Sequence[float]) -> Array:
-    """(4, 4) transform from a translation (meters) and a wxyz quaternion."""
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat(wxyz_to_xyzw(wxyz)).as_matrix()
-    out[:3, 3] = xyz
-    return out
-
-
 def _split_ignore(ignore: Ignore) -> tuple[set[str], set[tuple[str, str]]]:
     names: set[str] = set()
     pairs: set[tuple[str, str]] = set()
@@ -367,4 +356,4 @@ def _descends_from(link: int, ancestor: int, parents: dict[int, int]) -> bool:
     return False
 
 
-__all__ = ["CollisionChecker", "pose_to_matrix_xyz"]
+__all__ = ["CollisionChecker"]

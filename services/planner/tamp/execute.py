@@ -11,8 +11,9 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from services.core.geometry import pose_matrix, yaw_of
 from services.planner.sim.world import World
-from services.planner.tamp.collision import CollisionChecker, pose_to_matrix_xyz
+from services.planner.tamp.collision import CollisionChecker
 from services.planner.tamp.motion import densify, plan_joint_path
 from services.planner.tamp.timing import Trajectory, time_parameterize
 from services.planner.taskspec.recording import (
@@ -184,11 +185,6 @@ def top_down_wxyz(yaw: float) -> Array:
     return np.array([w, x, y, z])
 
 
-def _yaw_of(wxyz: Sequence[float]) -> float:
-    w, x, y, z = wxyz
-    return float(Rotation.from_quat([x, y, z, w]).as_euler("zyx")[0])
-
-
 def plan_pick_and_place(
     world: World,
     checker: CollisionChecker,
@@ -216,7 +212,7 @@ def plan_pick_and_place(
     v_max = np.asarray(robot.joint_velocity_limits, dtype=np.float64)
     a_max = np.full_like(v_max, acceleration_rad_s2)
     pos, wxyz = world.object_pose(obj)
-    orientation = top_down_wxyz(_yaw_of(wxyz))
+    orientation = top_down_wxyz(yaw_of(wxyz))
     grasp_at = pos + np.array([0.0, 0.0, grasp_dz])
     hover = grasp_at + np.array([0.0, 0.0, hover_m])
     carry = np.array([target_pos[0], target_pos[1], hover[2]])
@@ -237,8 +233,8 @@ def plan_pick_and_place(
             )
         q[name] = seed = ik.joint_positions
 
-    tcp_grasp = pose_to_matrix_xyz(grasp_at, orientation)
-    grasp_T = np.linalg.inv(tcp_grasp) @ pose_to_matrix_xyz(pos, wxyz)
+    tcp_grasp = pose_matrix(grasp_at, orientation, rounding="scipy")
+    grasp_T = np.linalg.inv(tcp_grasp) @ pose_matrix(pos, wxyz, rounding="scipy")
 
     def timed(path: Array, fraction: float) -> Trajectory:
         return time_parameterize(path, v_max * fraction, a_max, dt=world.time_step_s)

@@ -19,7 +19,7 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from services.core.geometry import pose_from_wxyz as pose_matrix
+from services.core.geometry import pose_matrix, yaw_of
 from services.core.scene import SceneDescription, SceneObject
 from services.planner.tamp.domain import Skeleton
 from services.planner.tamp.grasps import (
@@ -327,7 +327,7 @@ def body_at(obj: SceneObject, pose: Pose) -> BodyState:
 
 def footprint_corners(positions: Array, wxyz: Array, size_m) -> Array:
     """(N, 4, 2) corners of upright objects' rotated footprints (extents size_m)."""
-    yaw = Rotation.from_quat(np.asarray(wxyz)[:, [1, 2, 3, 0]]).as_euler("ZYX")[:, 0]
+    yaw = yaw_of(np.asarray(wxyz))
     c, s = np.cos(yaw), np.sin(yaw)
     half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * np.asarray(size_m[:2]) / 2
     rot = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], 1)  # (N, 2, 2) row form
@@ -745,7 +745,6 @@ __all__ = [
     "grasp_matrices",
     "matrix_pose",
     "object_collision_mesh",
-    "pose_matrix",
     "sample_grasps",
     "scene_boxes",
     "skeleton_manipulations",

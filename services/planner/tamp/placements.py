@@ -12,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from services.core.geometry import yaw_of
 from services.core.manifest import Region
 from services.core.scene import SceneObject
 from services.planner.taskspec.vocabulary import BodyState
@@ -37,18 +38,11 @@ class PoseSet:
 
     def yaws(self) -> Array:
         """(N,) heading (radians) of each pose's x axis about world z."""
-        mats = Rotation.from_quat(self.orientations_wxyz[:, [1, 2, 3, 0]]).as_matrix()
-        return np.arctan2(mats[:, 1, 0], mats[:, 0, 0])
+        return yaw_of(self.orientations_wxyz, rounding="atan2")
 
 
 def _yaw_wxyz(yaw: Array) -> Array:
     return np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], 1)
-
-
-def _yaw_of(body: BodyState) -> float:
-    w, x, y, z = body.orientation_wxyz
-    mat = Rotation.from_quat([x, y, z, w]).as_matrix()
-    return math.atan2(mat[1, 0], mat[0, 0])
 
 
 def sample_placements(
@@ -82,7 +76,7 @@ def sample_placements(
     lo, hi = target.aabb()
     base_z = hi[2] if kind == "on" else lo[2] + floor_m
     z = base_z + size[2] / 2 + clearance_m
-    target_yaw = _yaw_of(target)
+    target_yaw = yaw_of(target.orientation_wxyz, rounding="atan2")
     half_target = np.asarray(target.size_m[:2], dtype=np.float64) / 2 - margin_m
     centre = np.asarray(target.position[:2], dtype=np.float64)
     rot = np.array(
@@ -138,7 +132,7 @@ def sample_region_poses(
     ys = rng.uniform(*region.y, size=n)
     yaw = rng.uniform(*region.yaw, size=n)
     # Keep the tilt: strip the initial heading (intrinsic ZYX: yaw first), then turn.
-    initial_yaw = initial.as_euler("ZYX")[0]
+    initial_yaw = yaw_of(pose.orientation_wxyz)
     tilt = Rotation.from_euler("Z", -initial_yaw) * initial
     turned = Rotation.from_euler("Z", yaw[:, None]) * tilt
     xyzw = turned.as_quat().reshape(n, 4)

@@ -13,11 +13,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from services.core.geometry import pose_matrix
 from services.planner.sim.world import World
 from services.planner.tamp.collision import CollisionChecker
 from services.planner.tamp.execute import Segment
 from services.planner.tamp.motion import densify, plan_joint_path
-from services.planner.tamp.particles import Candidate, Manipulation, matrix_pose, pose_matrix
+from services.planner.tamp.particles import Candidate, Manipulation, matrix_pose
 from services.planner.tamp.timing import Trajectory, time_parameterize
 
 Array = npt.NDArray[np.float64]

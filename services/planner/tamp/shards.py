@@ -1,19 +1,13 @@
-"""Source-demo shards: how N demos split over K shards, one shard's run written to a
-directory (demos/*.npz, report.json, params.json), merging shard reports, and `dream plan`
-(all shards of a manifest, optionally in parallel processes)."""
+"""Source-demo shards: how N demos split over K shards, the tamp stage (`run_tamp`: one
+shard's demos written to a directory: demos/*.npz, report.json, params.json) and merging
+shard reports."""
 
 from __future__ import annotations
 
 import json
-import math
-import os
-import shutil
 import statistics
-import sys
-import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,11 +37,52 @@ def demo_name(shard: int, episode: int) -> str:
 
 
 @dataclass(frozen=True)
-class ShardResult:
-    """What run_tamp_shard wrote: demo paths in order and the report (as JSON)."""
+class TampResult:
+    """What a tamp shard wrote: demo paths in order and the report (as JSON)."""
 
     demos: tuple[Path, ...]
     report: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TampInputs:
+    """One tamp shard: the scene and task spec (the taskspec stage's output), which shard of
+    how many, the job's demo total and seed, the recording rate, and where its files go."""
+
+    scene: SceneDescription
+    spec: TaskSpec
+    out_dir: Path
+    shard: int
+    shards: int
+    total_demos: int
+    seed: int
+    fps: int = 20
+
+    @property
+    def quota(self) -> int:
+        """Demos this shard owes (shard_quota of the total)."""
+        return shard_quota(self.total_demos, self.shards, self.shard)
+
+
+def run_tamp(
+    inputs: TampInputs,
+    params: TampParams | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> TampResult:
+    """The tamp stage: this shard's quota of source demos, episode seeds from the job's seed
+    and the shard index, written by run_tamp_shard into inputs.out_dir."""
+    return run_tamp_shard(
+        inputs.scene,
+        inputs.spec,
+        inputs.out_dir,
+        demos=inputs.quota,
+        seed=inputs.seed,
+        shard=inputs.shard,
+        params=params,
+        fps=inputs.fps,
+        progress=progress,
+    )
 
 
 def run_tamp_shard(
@@ -61,7 +96,7 @@ def run_tamp_shard(
     params: TampParams | None = None,
     fps: int = 20,
     progress: Callable[[int, int], None] | None = None,
-) -> ShardResult:
+) -> TampResult:
     """Generate this shard's demos into out_dir/demos/ and write out_dir/report.json and
     params.json. Stale demos of an earlier run of the same shard are removed first, so a
     rerun overwrites and never duplicates."""
@@ -91,7 +126,7 @@ def run_tamp_shard(
         body["message"] = no_plan_message(spec, report)
     (out_dir / "report.json").write_text(json.dumps(body, indent=2) + "\n")
     (out_dir / "params.json").write_text(json.dumps(params.to_json(), indent=2) + "\n")
-    return ShardResult(tuple(paths), body)
+    return TampResult(tuple(paths), body)
 
 
 def merge_reports(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -144,109 +179,14 @@ def load_demos(directory: Path) -> list[SourceDemo]:
     return [SourceDemo.load(p) for p in sorted(base.glob("*.npz"))]
 
 
-def _shard_worker(args: tuple) -> dict[str, Any]:
-    manifest_path, out, demos, seed, shard, fps = args
-    import torch
-
-    torch.set_num_threads(1)  # one process per core
-    scene, spec = _load(manifest_path)
-    result = run_tamp_shard(
-        scene,
-        spec,
-        Path(out) / f"shard-{shard:04d}",
-        demos=demos,
-        seed=seed,
-        shard=shard,
-        fps=fps,
-    )
-    return result.report
-
-
-def _load(manifest_path: Path) -> tuple[SceneDescription, TaskSpec]:
-    from services.planner.taskspec.spec import build_task_spec, load_scene
-
-    scene = load_scene(manifest_path)
-    return scene, build_task_spec(scene.instruction, scene, translator="offline")
-
-
-def plan_main(
-    manifest_path: Path,
-    demos: int,
-    out: Path,
-    *,
-    seed: int | None = None,
-    shards: int | None = None,
-    workers: int = 1,
-) -> int:
-    """`dream plan`: demos for the manifest's task (offline translator) into out/demos/
-    (all shards' files) and out/report.json (merged) with each shard's files under
-    out/shard-K/. Returns 0 when every requested demo was produced, 1 when some were
-    (the report says why the rest failed), 2 when none or the input is bad."""
-    from services.core.errors import DreamError
-    from services.core.manifest import parse_manifest
-
-    try:
-        manifest = parse_manifest(Path(manifest_path).read_text())
-    except (DreamError, OSError) as exc:
-        print(f"plan: {exc}", file=sys.stderr)
-        return 2
-    seed = manifest.generation.seed if seed is None else seed
-    fps = manifest.generation.fps
-    shards = shards or max(1, math.ceil(demos / 10))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = [
-        (manifest_path, out, shard_quota(demos, shards, k), seed, k, fps) for k in range(shards)
-    ]
-    t0 = time.perf_counter()
-    print(f"plan: {demos} demos in {shards} shard(s), {workers} worker(s)", file=sys.stderr)
-    try:
-        if workers > 1:
-            with ProcessPoolExecutor(max_workers=min(workers, os.cpu_count() or 1)) as pool:
-                reports = []
-                for report in pool.map(_shard_worker, jobs):
-                    reports.append(report)
-                    print(
-                        f"plan: shard {report['shard']}: {report['successes']}/"
-                        f"{report['requested']} demos, {report['attempts']} episodes",
-                        file=sys.stderr,
-                    )
-        else:
-            reports = []
-            for job in jobs:
-                reports.append(_shard_worker(job))
-                r = reports[-1]
-                print(
-                    f"plan: shard {r['shard']}: {r['successes']}/{r['requested']} demos, "
-                    f"{r['attempts']} episodes",
-                    file=sys.stderr,
-                )
-    except DreamError as exc:
-        print(f"plan: {exc}", file=sys.stderr)
-        return 2
-    demo_dir = out / DEMOS_DIR
-    demo_dir.mkdir(exist_ok=True)
-    for stale in demo_dir.glob("*.npz"):
-        stale.unlink()
-    for k in range(shards):
-        for path in sorted((out / f"shard-{k:04d}" / DEMOS_DIR).glob("*.npz")):
-            shutil.copyfile(path, demo_dir / path.name)
-    merged = merge_reports(reports) | {"wall_s": round(time.perf_counter() - t0, 3)}
-    (out / "report.json").write_text(json.dumps(merged, indent=2) + "\n")
-    print(json.dumps(merged, indent=2))
-    produced = merged["successes"]
-    if produced == 0:
-        message = next((r.get("message") for r in reports if r.get("message")), "")
-        print(f"plan: {message}", file=sys.stderr)
-        return 2
-    return 0 if produced >= demos else 1
-
-
 __all__ = [
-    "ShardResult",
+    "DEMOS_DIR",
+    "TampInputs",
+    "TampResult",
+    "demo_name",
     "load_demos",
     "merge_reports",
-    "plan_main",
+    "run_tamp",
     "run_tamp_shard",
     "shard_quota",
 ]

@@ -20,6 +20,7 @@ from services.planner.taskspec.vocabulary import (
     WorldView,
     object_types,
 )
+from services.robots import get_robot
 
 ParamKind = Literal[
     "movable",
@@ -655,8 +656,6 @@ def evaluate_rubric(
     if home is None and any(
         c.checker == "at_home" for s in rubric.stages for c in (s.call, *s.fail_if)
     ):
-        from services.robots import get_robot
-
         home = get_robot(scene.robot.name).home
     first = frames[0]
     first_view = view_of(first, scene)

@@ -5,25 +5,26 @@ staged rubric (the translator's, compiled, or the default for the goals). Fails 
 from __future__ import annotations
 
 import json
-import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.core.errors import DreamError, InvalidInput
+from services.core.errors import InvalidInput
+from services.core.manifest import WorkspaceManifest, parse_manifest
 from services.core.scene import SceneDescription
-from services.core.stdio import redirect_fd
 from services.planner.taskspec.atoms import Atom, TaskSpecError, check_atom
 from services.planner.taskspec.rubric import Rubric, compile_rubric, default_rubric
 from services.planner.taskspec.state import initial_state
-from services.planner.taskspec.translate import (
+from services.planner.taskspec.translators import (
     DEFAULT_TRANSLATOR,
     TaskSpecDraft,
     Translator,
     get_translator,
 )
 from services.planner.taskspec.vocabulary import WorldView, evaluate_atom
+from services.scene import validate_scene
+from services.scene.compose import absolute_mesh_paths, compose_scene
 
 # Predicates that describe the scene (types, the empty hand) and are never a task's goal.
 STATE_ONLY_PREDICATES = frozenset({"Movable", "Surface", "Container", "HandEmpty"})
@@ -180,16 +181,13 @@ def check_rubric_covers_goals(rubric: Rubric, goals: list[Atom]) -> None:
             )
 
 
-# --- the command ----------------------------------------------------------------------------
+# --- the stage: local files in, the spec out --------------------------------------------------
 
 
-def load_scene(path: str | Path) -> SceneDescription:
-    """The validated scene of a manifest.json (composed from the asset library) or of a
-    scene.json (as written by `dream scene compose`). Raises InvalidInput."""
-    from services.core.manifest import parse_manifest
-    from services.scene import validate_scene
-    from services.scene.compose import absolute_mesh_paths, compose_scene
-
+def read_workspace(path: str | Path) -> WorkspaceManifest | SceneDescription:
+    """The workspace in a manifest.json (mesh paths made absolute against its directory) or a
+    scene.json (as written by `dream scene compose`), not yet composed or validated. Raises
+    InvalidInput."""
     path = Path(path)
     if not path.is_file():
         raise InvalidInput(f"no manifest or scene file at {path}")
@@ -199,52 +197,93 @@ def load_scene(path: str | Path) -> SceneDescription:
         raise InvalidInput(f"{path} is not JSON: {exc}") from None
     if isinstance(data, dict) and "support" in data:
         try:
-            scene = SceneDescription.model_validate(data)
+            return SceneDescription.model_validate(data)
         except ValueError as exc:
             raise InvalidInput(f"{path} is not a valid scene description: {exc}") from None
-    else:
-        manifest = absolute_mesh_paths(parse_manifest(data), path.resolve().parent)
-        scene = compose_scene(manifest)
+    return absolute_mesh_paths(parse_manifest(data), path.resolve().parent)
+
+
+def validated_scene(workspace: WorkspaceManifest | SceneDescription) -> SceneDescription:
+    """The scene of a workspace (a manifest is composed from the asset library), validated
+    (reach, interpenetration, support, camera view). Raises InvalidInput."""
+    scene = workspace if isinstance(workspace, SceneDescription) else compose_scene(workspace)
     validate_scene(scene)
     return scene
 
 
-def taskspec_main(
-    manifest_path: str | Path,
-    instruction: str | None = None,
-    translator: str = DEFAULT_TRANSLATOR,
+def load_scene(path: str | Path) -> SceneDescription:
+    """The validated scene of a manifest.json (composed from the asset library) or of a
+    scene.json (as written by `dream scene compose`). Raises InvalidInput."""
+    return validated_scene(read_workspace(path))
+
+
+@dataclass(frozen=True)
+class TaskspecInputs:
+    """The workspace (a manifest, composed here, or a composed scene) and the instruction
+    (None: the manifest's, or the scene's)."""
+
+    workspace: WorkspaceManifest | SceneDescription
+    instruction: str | None = None
+
+
+@dataclass(frozen=True)
+class TaskspecParams:
+    """The translator ("offline", "llm" or a Translator) and the settings an LLM translator
+    reads (llm_base_url, llm_model, llm_api_key)."""
+
+    translator: str | Translator = DEFAULT_TRANSLATOR
+    settings: Any = None
+
+
+@dataclass(frozen=True)
+class TaskspecResult:
+    """The validated scene and the task spec; `files()` are what the stage writes."""
+
+    scene: SceneDescription
+    spec: TaskSpec
+
+    def spec_json(self) -> str:
+        return json.dumps(self.spec.to_json(), indent=2) + "\n"
+
+    def files(self) -> dict[str, bytes]:
+        """{"spec.json": ..., "scene.json": ...}, the stage's outputs in upload order."""
+        return {
+            "spec.json": self.spec_json().encode(),
+            "scene.json": (self.scene.model_dump_json(indent=2) + "\n").encode(),
+        }
+
+
+def run_taskspec(
+    inputs: TaskspecInputs,
+    params: TaskspecParams,
     *,
-    settings: Any = None,
-) -> int:
-    """`dream taskspec --manifest M.json [--instruction ...] [--translator offline|llm]`:
-    print the task spec as JSON and return 0, or print why there is none to stderr and
-    return 2. The instruction defaults to the manifest's."""
-    try:
-        with redirect_fd(1, to=2):  # pybullet prints "argv[0]=" on import; keep JSON clean
-            scene = load_scene(manifest_path)
-        spec = build_task_spec(
-            instruction if instruction is not None else scene.instruction,
-            scene,
-            translator=translator,
-            settings=settings,
-        )
-    except DreamError as exc:
-        print(f"taskspec: {exc}", file=sys.stderr)
-        errors = getattr(exc, "errors", None) or []
-        if len(errors) > 1:
-            for error in errors:
-                print(f"  {error.get('path', '')}: {error.get('message', '')}", file=sys.stderr)
-        return 2
-    print(json.dumps(spec.to_json(), indent=2))
-    return 0
+    progress: Callable[[float, str], None] | None = None,
+) -> TaskspecResult:
+    """The taskspec stage: compose and validate the scene, translate the instruction and
+    validate the spec (build_task_spec). Raises InvalidInput / TaskSpecError with the reason."""
+    report = progress or (lambda fraction, message: None)
+    report(0.0, "composing the scene")
+    scene = validated_scene(inputs.workspace)
+    report(0.3, "translating the instruction")
+    instruction = inputs.workspace.instruction if inputs.instruction is None else inputs.instruction
+    spec = build_task_spec(
+        instruction, scene, translator=params.translator, settings=params.settings
+    )
+    report(1.0, "task spec written")
+    return TaskspecResult(scene, spec)
 
 
 __all__ = [
     "TaskSpec",
+    "TaskspecInputs",
+    "TaskspecParams",
+    "TaskspecResult",
     "build_task_spec",
     "check_rubric_covers_goals",
     "load_scene",
+    "read_workspace",
+    "run_taskspec",
     "task_spec_from_json",
-    "taskspec_main",
     "validate_goals",
+    "validated_scene",
 ]

@@ -5,25 +5,20 @@ accepted) let the orchestrator add shards until the job's target is accepted."""
 
 from __future__ import annotations
 
-import json
+import torch
 
+from services.core.dag import augment_trials_per_shard
 from services.core.errors import StageError
+from services.planner.augment import shards as augment
+from services.planner.tamp.shards import load_demos
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
+from services.workers.stages.taskspec import load_scene_and_spec
 
 
 @register_stage("augment", "MimicGen-style augmentation trials with a plausibility filter")
 def run_augment(ctx: ShardContext) -> ShardOutcome:
-    import torch
-
-    from services.core.scene import SceneDescription
-    from services.planner.augment.shards import run_augment_shard
-    from services.planner.tamp.shards import load_demos
-    from services.planner.taskspec.spec import task_spec_from_json
-
     torch.set_num_threads(1)
-    prefix = ctx.input_prefix("taskspec")
-    scene = SceneDescription.model_validate_json(ctx.store.get_bytes(prefix + "scene.json"))
-    spec = task_spec_from_json(json.loads(ctx.store.get_bytes(prefix + "spec.json")), scene)
+    scene, spec = load_scene_and_spec(ctx)
     source_dir = ctx.workdir / "sources"
     source_dir.mkdir(parents=True, exist_ok=True)
     tamp_root = f"jobs/{ctx.job_id}/tamp/"
@@ -33,31 +28,26 @@ def run_augment(ctx: ShardContext) -> ShardOutcome:
     sources = load_demos(source_dir)
     if not sources:
         raise StageError("augment: the tamp stage left no source demonstrations")
-    from services.core.dag import augment_trials_per_shard
-
-    per_shard = augment_trials_per_shard(ctx.manifest.generation)
-    first = ctx.shard * per_shard
-
-    def progress(accepted: int, trials: int) -> None:
-        ctx.progress(trials / per_shard, f"{accepted} accepted of {trials} trials")
-
-    out = ctx.workdir / "augment"
-    report = run_augment_shard(
+    inputs = augment.AugmentInputs(
         scene,
         spec,
         sources,
-        out,
+        ctx.workdir / "augment",
+        shard=ctx.shard,
+        trials_per_shard=augment_trials_per_shard(ctx.manifest.generation),
         seed=ctx.manifest.generation.seed,
-        first_trial=first,
-        trials=per_shard,
-        progress=progress,
     )
+
+    def progress(accepted: int, trials: int) -> None:
+        ctx.progress(trials / inputs.trials_per_shard, f"{accepted} accepted of {trials} trials")
+
+    report = augment.run_augment(inputs, progress=progress).report
     ctx.store.delete_prefix(ctx.key() + "/")
-    artifacts = ctx.upload_dir(out)
+    artifacts = ctx.upload_dir(inputs.out_dir)
     return ShardOutcome(
         artifacts=artifacts,
         metrics={
-            "first_trial": first,
+            "first_trial": inputs.first_trial,
             "trials": report["trials"],
             "accepted": report["accepted"],
             "acceptance_rate": round(report["acceptance_rate"], 4),

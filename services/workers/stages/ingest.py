@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from services.reconstruction.frames import ingest_video
+from services.reconstruction import frames
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
 
 
@@ -14,29 +14,13 @@ def run_ingest(ctx: ShardContext) -> ShardOutcome:
     video = ctx.workdir / "upload" / "video"
     ctx.store.get_file(ctx.upload_key, video)
     out_dir = ctx.workdir / "out"
-    (out_dir / "frames").mkdir(parents=True)
-    params = ctx.manifest.generation.ingest
-
-    result = ingest_video(
+    result = frames.run_ingest(
         video,
-        out_dir / "frames",
-        params,
+        out_dir,
+        ctx.manifest.generation.ingest,
         progress=lambda done, total: ctx.progress(min(done / max(total, 1), 1.0), "decoding"),
     )
-    # Reports live beside the frames directory, not inside it.
-    for name in ("probe.json", "frames.json"):
-        (out_dir / "frames" / name).replace(out_dir / name)
     (out_dir / "manifest.json").write_text(
         json.dumps(ctx.manifest.model_dump(mode="json"), indent=2, sort_keys=True)
     )
-    artifacts = ctx.upload_dir(out_dir)
-    report = result.report
-    return ShardOutcome(
-        artifacts=artifacts,
-        metrics={
-            "probe": result.probe.to_dict(),
-            "frames_kept": len(report.frames),
-            "frames_decoded": report.decoded_frames,
-            "rejected_blurry": len(report.rejected_blurry),
-        },
-    )
+    return ShardOutcome(artifacts=ctx.upload_dir(out_dir), metrics=result.metrics)

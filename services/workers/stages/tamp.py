@@ -5,26 +5,30 @@ A shard that finds no feasible plan fails the job with the planner's reasons."""
 
 from __future__ import annotations
 
-import json
+import torch
 
 from services.core.errors import StageError
+from services.planner.tamp import shards as tamp
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
+from services.workers.stages.taskspec import load_scene_and_spec
 
 
 @register_stage("tamp", "plan source demonstrations (skeletons, particles, OMPL, pybullet)")
 def run_tamp(ctx: ShardContext) -> ShardOutcome:
-    import torch
-
-    from services.core.scene import SceneDescription
-    from services.planner.tamp.shards import run_tamp_shard, shard_quota
-    from services.planner.taskspec.spec import task_spec_from_json
-
     torch.set_num_threads(1)  # a worker process per core scales better than threads here
-    prefix = ctx.input_prefix("taskspec")
-    scene = SceneDescription.model_validate_json(ctx.store.get_bytes(prefix + "scene.json"))
-    spec = task_spec_from_json(json.loads(ctx.store.get_bytes(prefix + "spec.json")), scene)
+    scene, spec = load_scene_and_spec(ctx)
     generation = ctx.manifest.generation
-    quota = shard_quota(generation.source_demos, ctx.shards, ctx.shard)
+    inputs = tamp.TampInputs(
+        scene,
+        spec,
+        ctx.workdir / "tamp",
+        shard=ctx.shard,
+        shards=ctx.shards,
+        total_demos=generation.source_demos,
+        seed=generation.seed,
+        fps=generation.fps,
+    )
+    quota = inputs.quota
 
     def progress(successes: int, attempts: int) -> None:
         ctx.progress(
@@ -32,22 +36,12 @@ def run_tamp(ctx: ShardContext) -> ShardOutcome:
             f"{successes}/{quota} demos from {attempts} episodes",
         )
 
-    out = ctx.workdir / "tamp"
-    result = run_tamp_shard(
-        scene,
-        spec,
-        out,
-        demos=quota,
-        seed=generation.seed,
-        shard=ctx.shard,
-        fps=generation.fps,
-        progress=progress,
-    )
+    result = tamp.run_tamp(inputs, progress=progress)
     report = result.report
     if quota and not result.demos:
         raise StageError(report["message"])
     ctx.store.delete_prefix(ctx.key() + "/")  # a rerun replaces, never adds to, the last one
-    artifacts = ctx.upload_dir(out)
+    artifacts = ctx.upload_dir(inputs.out_dir)
     ctx.progress(1.0, f"{len(result.demos)}/{quota} demos")
     return ShardOutcome(
         artifacts=artifacts,

@@ -1,36 +1,28 @@
 """Adapter of the `taskspec` stage: the manifest's scene and instruction in, the validated task
-specification out (jobs/{job}/taskspec/0/{spec.json, scene.json})."""
+specification out (jobs/{job}/taskspec/0/{spec.json, scene.json}); and reading them back, as
+the later stages do."""
 
 from __future__ import annotations
 
 import json
 
+from services.core.scene import SceneDescription
+from services.planner.taskspec import spec as taskspec
+from services.settings import get_settings
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
 
 
 @register_stage("taskspec", "compose the scene, translate the instruction into goals + rubric")
 def run_taskspec(ctx: ShardContext) -> ShardOutcome:
-    from services.planner.taskspec.spec import build_task_spec
-    from services.scene import compose_scene, validate_scene
-    from services.settings import get_settings
-
     settings = ctx.settings or get_settings()
-    ctx.progress(0.0, "composing the scene")
-    scene = compose_scene(ctx.manifest)
-    validate_scene(scene)
-    ctx.progress(0.3, "translating the instruction")
     translator = getattr(settings, "taskspec_translator", None) or "offline"
-    spec = build_task_spec(
-        ctx.manifest.instruction, scene, translator=translator, settings=settings
+    result = taskspec.run_taskspec(
+        taskspec.TaskspecInputs(ctx.manifest),
+        taskspec.TaskspecParams(translator=translator, settings=settings),
+        progress=ctx.progress,
     )
-    spec_json = json.dumps(spec.to_json(), indent=2) + "\n"
-    artifacts = [
-        ctx.store.put_bytes(ctx.key("spec.json"), spec_json.encode()),
-        ctx.store.put_bytes(
-            ctx.key("scene.json"), (scene.model_dump_json(indent=2) + "\n").encode()
-        ),
-    ]
-    ctx.progress(1.0, "task spec written")
+    artifacts = [ctx.store.put_bytes(ctx.key(name), data) for name, data in result.files().items()]
+    spec = result.spec
     return ShardOutcome(
         artifacts=artifacts,
         metrics={
@@ -40,3 +32,14 @@ def run_taskspec(ctx: ShardContext) -> ShardOutcome:
             "spec_key": ctx.key("spec.json"),
         },
     )
+
+
+def load_scene_and_spec(ctx: ShardContext) -> tuple[SceneDescription, taskspec.TaskSpec]:
+    """The scene and the task spec the job's taskspec stage wrote (the spec re-validated
+    against the scene)."""
+    prefix = ctx.input_prefix("taskspec")
+    scene = SceneDescription.model_validate_json(ctx.store.get_bytes(prefix + "scene.json"))
+    spec = taskspec.task_spec_from_json(
+        json.loads(ctx.store.get_bytes(prefix + "spec.json")), scene
+    )
+    return scene, spec

@@ -1,8 +1,10 @@
-"""Unit tests of services/core/geometry.py: Sim3 algebra, Umeyama, the similarity from camera
-pairs and the error metrics, on seeded random transforms."""
+"""Unit tests of services/core/geometry.py: quaternion orders, rotations and pose matrices in
+both roundings, the one yaw (decided on a tilted object), Sim3 algebra, Umeyama, the
+similarity from camera pairs and the error metrics, on seeded random transforms."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -13,7 +15,7 @@ from services.core.geometry import (
     Sim3,
     invert_rigid,
     mean_rotation,
-    pose_from_wxyz,
+    pose_matrix,
     project_to_rotation,
     rotation_angle_deg,
     rotation_from_wxyz,
@@ -21,7 +23,11 @@ from services.core.geometry import (
     sim3_error,
     sim3_from_camera_pairs,
     umeyama,
+    wxyz_to_xyzw,
+    xyzw_to_wxyz,
+    yaw_of,
 )
+from tests.factories.paths import EXAMPLES
 
 
 def random_sim3(rng: np.random.Generator, scale_range=(0.2, 5.0)) -> Sim3:
@@ -87,7 +93,7 @@ def test_quaternion_helpers_round_trip_and_match_scipy():
     for r in Rotation.random(10, random_state=rng):
         q = rotation_to_wxyz(r.as_matrix())
         np.testing.assert_allclose(rotation_from_wxyz(q), r.as_matrix(), atol=1e-12)
-    pose = pose_from_wxyz((0.1, 0.2, 0.3), (math.cos(0.25), 0, 0, math.sin(0.25)))
+    pose = pose_matrix((0.1, 0.2, 0.3), (math.cos(0.25), 0, 0, math.sin(0.25)))
     np.testing.assert_allclose(pose[:3, 3], (0.1, 0.2, 0.3))
     assert rotation_angle_deg(pose[:3, :3]) == pytest.approx(math.degrees(0.5))
     np.testing.assert_allclose(invert_rigid(pose), np.linalg.inv(pose), atol=1e-12)
@@ -208,3 +214,139 @@ def test_sim3_error_reads_known_offsets_in_the_target_frame():
     expected = np.linalg.norm(turn.apply(points[0]) - points[0])
     assert error.max_displacement_m == pytest.approx(expected)
     assert set(error.to_dict()) >= {"translation_mm", "rotation_deg", "scale_error_percent"}
+
+
+# --------------------------------------------------------------------------- quaternions, poses
+
+
+def _unit_quaternions(n: int, seed: int) -> np.ndarray:
+    q = np.random.default_rng(seed).normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _yaw_only(yaw: np.ndarray) -> np.ndarray:
+    zero = np.zeros_like(yaw)
+    return np.stack([np.cos(yaw / 2), zero, zero, np.sin(yaw / 2)], 1)
+
+
+def _example_orientations() -> list[list[float]]:
+    """Every object's initial orientation (wxyz) in the bundled examples."""
+    out = []
+    for path in sorted(EXAMPLES.glob("*/manifest.json")):
+        out += [
+            o["initial_pose"]["orientation_wxyz"] for o in json.loads(path.read_text())["objects"]
+        ]
+    assert out
+    return out
+
+
+def test_quaternion_orders_round_trip():
+    q = (0.5, -0.1, 0.7, 0.2)
+    assert wxyz_to_xyzw(q) == [-0.1, 0.7, 0.2, 0.5]
+    np.testing.assert_array_equal(xyzw_to_wxyz(wxyz_to_xyzw(q)), q)
+
+
+def test_both_roundings_are_the_same_rotation_and_scipy_is_bit_for_bit_scipy():
+    for q in _unit_quaternions(200, seed=4):
+        closed = rotation_from_wxyz(q)
+        scipy_rounded = rotation_from_wxyz(q, rounding="scipy")
+        np.testing.assert_array_equal(
+            scipy_rounded, Rotation.from_quat(wxyz_to_xyzw(q)).as_matrix()
+        )
+        np.testing.assert_allclose(closed, scipy_rounded, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(closed.T @ closed, np.eye(3), atol=1e-15)
+    # Not unit: both normalise first.
+    np.testing.assert_allclose(
+        rotation_from_wxyz((2.0, 0, 0, 2.0)),
+        rotation_from_wxyz((math.sqrt(0.5), 0, 0, math.sqrt(0.5))),
+        atol=1e-15,
+    )
+    np.testing.assert_allclose(
+        rotation_from_wxyz((0, 0, 0, 3.0), rounding="scipy"), np.diag([-1.0, -1.0, 1.0])
+    )
+    with pytest.raises(ValueError, match="rounding"):
+        rotation_from_wxyz((1, 0, 0, 0), rounding="fast")  # type: ignore[arg-type]
+
+
+def test_the_roundings_differ_in_the_last_bit_but_agree_on_axis_aligned_turns():
+    """Why `rounding` exists: the demo dataset depends on both, bit for bit."""
+    qs = _unit_quaternions(1000, seed=5)
+    differ = sum(
+        not np.array_equal(rotation_from_wxyz(q), rotation_from_wxyz(q, rounding="scipy"))
+        for q in qs
+    )
+    assert differ > 500
+    for q in [(1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 0, 0, 1)]:  # incl. top-down
+        np.testing.assert_array_equal(
+            rotation_from_wxyz(q), rotation_from_wxyz(q, rounding="scipy")
+        )
+
+
+def test_pose_matrix_places_the_rotation_and_the_position():
+    q = (math.cos(0.3), 0.0, math.sin(0.3), 0.0)
+    for rounding in ("closed_form", "scipy"):
+        pose = pose_matrix([0.4, -0.2, 0.1], q, rounding=rounding)
+        np.testing.assert_array_equal(pose[:3, :3], rotation_from_wxyz(q, rounding=rounding))
+        np.testing.assert_array_equal(pose[:3, 3], [0.4, -0.2, 0.1])
+        np.testing.assert_array_equal(pose[3], [0, 0, 0, 1])
+    np.testing.assert_array_equal(pose_matrix((1.0, 2.0, 3.0))[:3, :3], np.eye(3))
+
+
+# ----------------------------------------------------------------------------------- yaw
+
+
+def test_yaw_of_a_tilted_object_is_the_heading_of_its_x_axis_on_the_table():
+    """An object rolled 30 deg about its x axis, then turned 40 deg about world z: what the
+    planners need (a top-down grasp along the object, a footprint on the table) is where its
+    x axis points on the table, atan2(R[1, 0], R[0, 0]) = 40 deg. Intrinsic "ZYX" gives that
+    (R = Rz(yaw) Ry Rx, yaw applied last about the world z); extrinsic "zyx", which
+    tamp/execute.py used, decomposes R = Rx Ry Rz instead and says 36 deg: wrong for tilted
+    objects. The same holds for a pitch about y."""
+    for tilt_axis in ("x", "y"):
+        r = Rotation.from_euler("z", 40, degrees=True) * Rotation.from_euler(
+            tilt_axis, 30, degrees=True
+        )
+        x, y, z, w = r.as_quat()
+        m = r.as_matrix()
+        heading = math.degrees(math.atan2(m[1, 0], m[0, 0]))
+        assert heading == pytest.approx(40.0, abs=1e-9)
+        assert math.degrees(yaw_of((w, x, y, z))) == pytest.approx(heading, abs=1e-9)
+        extrinsic = math.degrees(r.as_euler("zyx")[0])
+        assert abs(extrinsic - 40.0) > 3.0  # the rejected definition
+
+
+def test_yaw_of_is_bit_identical_to_every_former_helper_on_upright_objects():
+    """What the demo sees: yaw-only orientations (the examples' objects and random yaws). The
+    former helpers were intrinsic "ZYX" (augment/generate.py `_yaw`, particles
+    `footprint_corners`, placements' initial heading) and extrinsic "zyx" (tamp/execute.py
+    `_yaw_of`): yaw_of equals both bit for bit there. placements' `_yaw_of` / `PoseSet.yaws`
+    took atan2 of scipy's matrix: the same angle, but 1 ulp apart on some yaws (the demo's
+    settled bowl is one), so they keep that rounding through rounding="atan2"."""
+    upright = np.concatenate(
+        [
+            np.asarray(_example_orientations(), dtype=np.float64),
+            _yaw_only(np.random.default_rng(6).uniform(-math.pi, math.pi, 10_000)),
+        ]
+    )
+    mine = np.array([yaw_of(q) for q in upright])
+    xyzw = [wxyz_to_xyzw(q) for q in upright]
+    intrinsic = np.array([Rotation.from_quat(q).as_euler("ZYX")[0] for q in xyzw])
+    extrinsic = np.array([Rotation.from_quat(q).as_euler("zyx")[0] for q in xyzw])
+    np.testing.assert_array_equal(mine, intrinsic)
+    np.testing.assert_array_equal(mine, extrinsic)
+    np.testing.assert_array_equal(yaw_of(upright), mine)  # batched, as footprint_corners calls it
+    m = Rotation.from_quat(xyzw).as_matrix()
+    matrix_yaws = np.arctan2(m[:, 1, 0], m[:, 0, 0])
+    np.testing.assert_array_equal(yaw_of(upright, rounding="atan2"), matrix_yaws)
+    scalar = [yaw_of(q, rounding="atan2") for q in upright]
+    np.testing.assert_array_equal(scalar, [math.atan2(r[1, 0], r[0, 0]) for r in m])
+    np.testing.assert_allclose(mine, matrix_yaws, rtol=0, atol=5e-16)
+    assert not np.array_equal(mine, matrix_yaws)  # why the rounding is kept
+
+
+def test_yaw_of_shapes_and_misuse():
+    for rounding in ("euler", "atan2"):
+        assert isinstance(yaw_of((1.0, 0.0, 0.0, 0.0), rounding=rounding), float)
+        assert yaw_of(np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)), rounding=rounding).shape == (3,)
+    with pytest.raises(ValueError, match="rounding"):
+        yaw_of((1.0, 0.0, 0.0, 0.0), rounding="zyx")  # type: ignore[arg-type]

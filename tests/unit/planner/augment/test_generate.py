@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from services.core.geometry import pose_matrix
 from services.core.manifest import parse_manifest
 from services.planner.augment.generate import (
     Augmenter,
@@ -32,7 +33,7 @@ from services.planner.augment.shards import run_augment_shard
 from services.planner.augment.subtasks import segment_subtasks, skeleton_steps
 from services.planner.tamp.demos import TampParams, generate_source_demos
 from services.planner.tamp.motion import densify
-from services.planner.tamp.particles import ParticleParams, pose_matrix
+from services.planner.tamp.particles import ParticleParams
 from services.planner.taskspec.recording import SimFrame
 from services.planner.taskspec.spec import build_task_spec
 from services.scene.compose import compose_scene

@@ -180,7 +180,7 @@ def test_world_refuses_reserved_object_names():
 
 
 def test_robot_base_pose_moves_the_whole_arm_rigidly():
-    from services.core.camera import pose_matrix
+    from services.core.geometry import pose_matrix
 
     with World(grasp_scene("panda")) as world:
         home = pose_matrix(*world.tcp_pose())

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from services.core.geometry import pose_matrix
 from services.core.manifest import parse_manifest
 from services.planner.sim.world import World
 from services.planner.tamp.collision import CollisionChecker
@@ -23,7 +24,6 @@ from services.planner.tamp.particles import (
     diverse_first,
     footprint_corners,
     footprints_overlap,
-    pose_matrix,
     rest_heights,
     skeleton_manipulations,
 )

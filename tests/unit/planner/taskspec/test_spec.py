@@ -1,7 +1,6 @@
 """Unit tests of the task specification (services/planner/taskspec/spec.py): the two examples'
 specs, goal validation that fails closed (already satisfied, contradictions, cycles, scene
-facts as goals, rubrics that skip a goal), `taskspec_main`'s output and exit codes, and the
-`taskspec` stage adapter (services/workers/stages/taskspec.py)."""
+facts as goals, rubrics that skip a goal) and loading a manifest or scene file."""
 
 from __future__ import annotations
 
@@ -13,11 +12,9 @@ from services.core.manifest import parse_manifest
 from services.core.scene import SceneDescription
 from services.planner.taskspec.atoms import Atom, TaskSpecError
 from services.planner.taskspec.rubric import default_rubric
-from services.planner.taskspec.spec import build_task_spec, load_scene, taskspec_main
-from services.planner.taskspec.translate import TaskSpecDraft
+from services.planner.taskspec.spec import build_task_spec, load_scene
+from services.planner.taskspec.translators import TaskSpecDraft
 from services.scene.compose import compose_scene
-from services.store.objects import LocalObjectStore
-from services.workers.registry import ShardContext, load_stages
 from tests.factories.paths import REPO_ROOT
 
 ROOT = REPO_ROOT
@@ -137,34 +134,7 @@ def test_blank_instruction_and_unknown_translator_fail_closed():
         build_task_spec(scene.instruction, scene, translator="magic")
 
 
-# --- the command -----------------------------------------------------------------------------
-
-
-def test_taskspec_main_prints_the_spec_as_json(capfd):
-    assert taskspec_main(EXAMPLES / "fruit_packing" / "manifest.json") == 0
-    out = capfd.readouterr().out
-    data = json.loads(out)  # nothing but the JSON on stdout
-    assert data["goals"] == ["On(banana, red_plate)", "On(peach, red_plate)"]
-    assert set(data) == {"instruction", "goals", "initial_state", "rubric", "translator"}
-
-
-def test_taskspec_main_takes_an_instruction_and_a_scene_json(capfd):
-    path = EXAMPLES / "block_into_bowl" / "scene.json"
-    assert taskspec_main(path, instruction="Please place the blue cube in the bowl.") == 0
-    assert json.loads(capfd.readouterr().out)["goals"] == ["In(blue_block, red_bowl)"]
-
-
-def test_taskspec_main_reports_why_and_returns_2(capfd, tmp_path):
-    manifest = EXAMPLES / "fruit_packing" / "manifest.json"
-    assert taskspec_main(manifest, instruction="put the teapot on the plate") == 2
-    captured = capfd.readouterr()
-    assert "'the teapot': no object in the scene is called 'teapot'" in captured.err
-    assert captured.out == ""
-    assert taskspec_main(tmp_path / "missing.json") == 2
-    assert "no manifest or scene file" in capfd.readouterr().err
-    (tmp_path / "bad.json").write_text("{not json")
-    assert taskspec_main(tmp_path / "bad.json") == 2
-    assert "is not JSON" in capfd.readouterr().err
+# --- loading a workspace file ----------------------------------------------------------------
 
 
 def test_load_scene_validates_the_scene(tmp_path):
@@ -176,54 +146,3 @@ def test_load_scene_validates_the_scene(tmp_path):
     path.write_text(json.dumps(data))
     with pytest.raises(Exception, match=r"interpenetrat|penetrat"):
         load_scene(path)
-
-
-# --- the stage adapter -----------------------------------------------------------------------
-
-
-def test_taskspec_stage_writes_spec_and_scene(tmp_path):
-    stages = load_stages("services.workers.stages.taskspec")
-    manifest = parse_manifest((EXAMPLES / "fruit_packing" / "manifest.json").read_text())
-    store = LocalObjectStore(tmp_path / "store")
-    ctx = ShardContext(
-        job_id="job1",
-        tenant_id="t1",
-        stage="taskspec",
-        shard=0,
-        shards=1,
-        attempt=1,
-        manifest=manifest,
-        upload_key="uploads/job1/video",
-        store=store,
-        workdir=tmp_path / "work",
-    )
-    outcome = stages["taskspec"].run(ctx)
-    keys = sorted(a.key for a in outcome.artifacts)
-    assert keys == [ctx.key("scene.json"), ctx.key("spec.json")]
-    spec = json.loads(store.get_bytes(ctx.key("spec.json")))
-    assert spec["goals"] == ["On(banana, red_plate)", "On(peach, red_plate)"]
-    scene = SceneDescription.model_validate_json(store.get_bytes(ctx.key("scene.json")))
-    assert [o.name for o in scene.objects] == ["banana", "peach", "red_plate"]
-    assert outcome.metrics["goals"] == spec["goals"]
-    assert outcome.metrics["translator"] == "offline"
-    assert outcome.metrics["rubric_stages"][:2] == ["reach:banana", "grasp:banana"]
-
-
-def test_taskspec_stage_fails_closed_on_an_untranslatable_instruction(tmp_path):
-    stages = load_stages("services.workers.stages.taskspec")
-    data = json.loads((EXAMPLES / "fruit_packing" / "manifest.json").read_text())
-    data["instruction"] = "juggle the fruits"
-    ctx = ShardContext(
-        job_id="job2",
-        tenant_id="t1",
-        stage="taskspec",
-        shard=0,
-        shards=1,
-        attempt=1,
-        manifest=parse_manifest(data),
-        upload_key="uploads/job2/video",
-        store=LocalObjectStore(tmp_path / "store"),
-        workdir=tmp_path / "work",
-    )
-    with pytest.raises(TaskSpecError, match="known action"):
-        stages["taskspec"].run(ctx)

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 import torch
+from scipy.spatial import cKDTree
 
 from services.renderer import Camera, GaussianSet
 from services.renderer.gaussians import SH_COEFFS_BY_DEGREE, rgb_to_sh_dc
@@ -41,8 +42,6 @@ def gaussians_from_points(
     deviation the mean distance (meters) to its `neighbours` nearest other points, identity
     rotation, peak opacity `opacity`, SH degree-0 term reproducing `colors` (M, 3) in [0, 1]
     and zero higher bands up to `sh_degree`. float32 on the CPU."""
-    from scipy.spatial import cKDTree
-
     xyz = np.asarray(points, dtype=np.float64)
     rgb = np.asarray(colors, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) == 0:

@@ -1,4 +1,4 @@
-"""Unit tests of services/reconstruction/gates.py: thresholds validate, each gate compares in
+"""Unit tests of services/reconstruction/align/gates.py: thresholds validate, each gate compares in
 the right direction, messages carry the measured value and the threshold, and the cross-check
 gates know when they could not be measured."""
 
@@ -10,14 +10,16 @@ import numpy as np
 import pytest
 
 from services.core.geometry import Sim3, Sim3Error
-from services.reconstruction.anchor import AnchorResult, StillRegistration
-from services.reconstruction.gates import (
+from services.reconstruction.align.anchor import AnchorResult, StillRegistration
+from services.reconstruction.align.appearance import RobotAlignResult
+from services.reconstruction.align.gates import (
     GateResult,
     QualityGates,
+    check_decomposition_gates,
     check_reconstruction_gates,
+    check_splat_gates,
     failed_gates,
 )
-from services.reconstruction.robot_align import RobotAlignResult
 from services.reconstruction.sfm import SfmReport
 
 
@@ -284,3 +286,27 @@ def test_gate_results_are_json_ready():
     data = [g.to_dict() for g in gates]
     assert data[0]["name"] == "registered_frames" and data[0]["kind"] == "min"
     assert np.isfinite(data[0]["value"])
+
+
+def test_splat_gate_fails_below_the_psnr_floor_with_the_adapters_message():
+    gates = QualityGates()
+    (low,) = check_splat_gates(gates, 17.04)
+    assert not low.passed
+    assert low.message == (
+        "splat held-out PSNR 17.0 dB < 18.0 dB: the capture does not explain unseen views; "
+        "film more slowly with more overlap"
+    )
+    assert check_splat_gates(gates, 18.0)[0].passed
+    assert check_splat_gates(gates, None)[0].passed  # no held-out views: not measured
+
+
+def test_decomposition_gate_fails_when_background_stays_near_the_robot():
+    gates = QualityGates()
+    (near,) = check_decomposition_gates(gates, 0.023)
+    assert not near.passed
+    assert near.message == (
+        "2.3% of the background lies within 1 cm of the robot (limit 1%): the alignment is off"
+    )
+    assert check_decomposition_gates(gates, 0.01)[0].passed
+    with pytest.raises(ValueError, match="max_background_near_robot_fraction"):
+        QualityGates(max_background_near_robot_fraction=1.5)

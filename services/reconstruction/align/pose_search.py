@@ -8,7 +8,7 @@ hypothesis places the posed robot model over the cluster, is scored by how many 
 points then lie on the model's surface, and the best few run scaled ICP and are re-scored by
 free-space consistency (points on the surface minus observations that would see their point
 through the posed robot). The winner starts the robot-appearance method's mask-vote-ICP
-rounds (robot_align.align_by_robot_appearance)."""
+rounds (appearance.align_by_robot_appearance)."""
 
 from __future__ import annotations
 
@@ -19,9 +19,15 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import open3d as o3d
+from scipy.spatial import cKDTree
 
 from services.core.geometry import Sim3
 from services.core.manifest import WorkspaceManifest
+from services.reconstruction.align.icp import icp_options, scaled_icp
+from services.reconstruction.align.observations import ModelObservations, count_seen_through
+from services.reconstruction.align.params import RobotAlignParams
+from services.reconstruction.align.surface import PosedRobotSurface
 
 
 @dataclass(frozen=True)
@@ -93,24 +99,15 @@ def _rot_z(angle: float) -> npt.NDArray[np.float64]:
 
 
 def search_robot_pose(
-    observations,
-    surface,
+    observations: ModelObservations,
+    surface: PosedRobotSurface,
     support_z_m: float,
     params: PoseSearchParams | None = None,
-    robot_params=None,
+    robot_params: RobotAlignParams | None = None,
 ) -> tuple[Sim3 | None, dict[str, Any]]:
     """A robot_base_from_sfm hypothesis from the model alone (see the module docstring), and
     what the search saw (plane, cluster, the shortlist's scores, timings). (None, info with
     a `reason`) when the model has no support plane or nothing stands on it."""
-    import open3d as o3d
-
-    from services.reconstruction.robot_align import (
-        RobotAlignParams,
-        count_seen_through,
-        icp_options,
-        scaled_icp,
-    )
-
     params = params or PoseSearchParams()
     robot_params = robot_params or RobotAlignParams()
     started = time.perf_counter()
@@ -121,50 +118,11 @@ def search_robot_pose(
         return None, info
     centre = np.median(xyz, axis=0)
     extent = float(np.median(np.linalg.norm(xyz - centre, axis=1)))
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-    o3d.utility.random.seed(params.seed)
-    plane, inliers = cloud.segment_plane(params.plane_threshold * extent, 3, 2000)
-    normal = np.asarray(plane[:3], dtype=np.float64)
-    normal_norm = float(np.linalg.norm(normal))
-    normal, offset = normal / normal_norm, float(plane[3]) / normal_norm
-    cameras = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
-    if float(np.mean(cameras @ normal + offset)) < 0:  # the cameras look down on the support
-        normal, offset = -normal, -offset
+    normal, offset, inliers = _support_plane(observations, params, extent)
     heights = xyz @ normal + offset
     info["plane_inlier_fraction"] = len(inliers) / len(xyz)
-    candidates = np.flatnonzero(heights > params.above_plane * extent)
-    if len(candidates) < robot_params.min_robot_points:
-        info["reason"] = (
-            f"only {len(candidates)} reconstructed points stand above the support plane: "
-            "the robot is out of view or has too little surface detail"
-        )
-        return None, info
-    labels = np.asarray(
-        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[candidates])).cluster_dbscan(
-            params.cluster_eps * extent, params.cluster_min_points
-        )
-    )
-    # The robot stands on the support: of the clusters above the plane, the one with most
-    # points over it (walls and furniture around the support are above the plane too, but
-    # beside it); "over": the point's foot within support_radius of a support point's.
-    from scipy.spatial import cKDTree
-
-    tilt = _rotation_between(normal, np.array([0.0, 0.0, 1.0]))
-    feet = (xyz @ tilt.T)[:, :2]
-    support = cKDTree(feet[np.asarray(inliers, dtype=np.int64)])
-    radius = params.support_radius * extent
-    near = support.query(feet[candidates], distance_upper_bound=radius)[0] < np.inf
-    over = np.bincount(labels[(labels >= 0) & near], minlength=max(int(labels.max()) + 1, 1))
-    if over.max() == 0:
-        info["reason"] = "no cluster of reconstructed points stands on the support plane"
-        return None, info
-    cluster = candidates[labels == over.argmax()]
-    info["cluster_points"] = len(cluster)
-    if len(cluster) < robot_params.min_robot_points:
-        info["reason"] = (
-            f"the biggest cluster on the support has {len(cluster)} points, need "
-            f"{robot_params.min_robot_points}: the robot is out of view"
-        )
+    cluster = _robot_cluster(xyz, heights, normal, inliers, params, robot_params, extent, info)
+    if cluster is None:
         return None, info
     rng = np.random.default_rng(params.seed)
     if len(cluster) > params.max_points:
@@ -177,10 +135,104 @@ def search_robot_pose(
     base_scale = robot_height / max(cluster_height, 1e-12)
     # Where the placed cluster's footprint centre goes: the model's visible-ish centre.
     model_xy = surface.sample(4000, rng)[:, :2].mean(axis=0)
-    cluster_xy_sfm = on_plane.mean(axis=0)
     info["base_scale"] = base_scale
 
     t0 = time.perf_counter()
+    tilt = _rotation_between(normal, np.array([0.0, 0.0, 1.0]))
+    scored = _placement_hypotheses(
+        points, surface, support_z_m, tilt, base_scale, model_xy, on_plane.mean(axis=0), params
+    )
+    info["hypotheses"] = len(scored)
+    info["coarse_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    best, shortlist = _refine_shortlist(points, observations, surface, scored, params, robot_params)
+    info["shortlist"] = shortlist
+    info["refine_s"] = time.perf_counter() - t0
+    info["total_s"] = time.perf_counter() - started
+    if best is None:
+        info["reason"] = "no pose hypothesis put the cluster above the support on the robot"
+    return best, info
+
+
+def _support_plane(
+    observations: ModelObservations, params: PoseSearchParams, extent: float
+) -> tuple[npt.NDArray[np.float64], float, list[int]]:
+    """The model's dominant plane (RANSAC, seeded) as (unit normal pointing towards the
+    cameras, offset, inlier indices): normal . x + offset is a point's height over it."""
+    xyz = observations.xyz
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    o3d.utility.random.seed(params.seed)
+    plane, inliers = cloud.segment_plane(params.plane_threshold * extent, 3, 2000)
+    normal = np.asarray(plane[:3], dtype=np.float64)
+    normal_norm = float(np.linalg.norm(normal))
+    normal, offset = normal / normal_norm, float(plane[3]) / normal_norm
+    cameras = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
+    if float(np.mean(cameras @ normal + offset)) < 0:  # the cameras look down on the support
+        normal, offset = -normal, -offset
+    return normal, offset, inliers
+
+
+def _robot_cluster(
+    xyz: npt.NDArray[np.float64],
+    heights: npt.NDArray[np.float64],
+    normal: npt.NDArray[np.float64],
+    inliers: list[int],
+    params: PoseSearchParams,
+    robot_params: RobotAlignParams,
+    extent: float,
+    info: dict[str, Any],
+) -> npt.NDArray[np.int64] | None:
+    """Indices of the points taken for the robot: of the DBSCAN clusters above the support
+    plane, the one with most points standing over the support. None (info["reason"] says
+    why) when too few points stand above the plane or on the support."""
+    candidates = np.flatnonzero(heights > params.above_plane * extent)
+    if len(candidates) < robot_params.min_robot_points:
+        info["reason"] = (
+            f"only {len(candidates)} reconstructed points stand above the support plane: "
+            "the robot is out of view or has too little surface detail"
+        )
+        return None
+    labels = np.asarray(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[candidates])).cluster_dbscan(
+            params.cluster_eps * extent, params.cluster_min_points
+        )
+    )
+    # The robot stands on the support: of the clusters above the plane, the one with most
+    # points over it (walls and furniture around the support are above the plane too, but
+    # beside it); "over": the point's foot within support_radius of a support point's.
+    tilt = _rotation_between(normal, np.array([0.0, 0.0, 1.0]))
+    feet = (xyz @ tilt.T)[:, :2]
+    support = cKDTree(feet[np.asarray(inliers, dtype=np.int64)])
+    radius = params.support_radius * extent
+    near = support.query(feet[candidates], distance_upper_bound=radius)[0] < np.inf
+    over = np.bincount(labels[(labels >= 0) & near], minlength=max(int(labels.max()) + 1, 1))
+    if over.max() == 0:
+        info["reason"] = "no cluster of reconstructed points stands on the support plane"
+        return None
+    cluster = candidates[labels == over.argmax()]
+    info["cluster_points"] = len(cluster)
+    if len(cluster) < robot_params.min_robot_points:
+        info["reason"] = (
+            f"the biggest cluster on the support has {len(cluster)} points, need "
+            f"{robot_params.min_robot_points}: the robot is out of view"
+        )
+        return None
+    return cluster
+
+
+def _placement_hypotheses(
+    points: npt.NDArray[np.float64],
+    surface: PosedRobotSurface,
+    support_z_m: float,
+    tilt: npt.NDArray[np.float64],
+    base_scale: float,
+    model_xy: npt.NDArray[np.float64],
+    cluster_xy_sfm: npt.NDArray[np.float64],
+    params: PoseSearchParams,
+) -> list[tuple[float, Sim3, float, float]]:
+    """Every (scale factor, yaw) placement of the cluster over the posed robot as (share of
+    cluster points within surface_distance_m of the surface, placement, yaw, factor)."""
     scored: list[tuple[float, Sim3, float, float]] = []
     for factor in params.scale_factors:
         scale = base_scale * factor
@@ -196,10 +248,20 @@ def search_robot_pose(
             _, distances = surface.closest_points(guess.apply(points))
             share = float((distances < params.surface_distance_m).mean())
             scored.append((share, guess, yaw, factor))
-    info["hypotheses"] = len(scored)
-    info["coarse_s"] = time.perf_counter() - t0
+    return scored
 
-    t0 = time.perf_counter()
+
+def _refine_shortlist(
+    points: npt.NDArray[np.float64],
+    observations: ModelObservations,
+    surface: PosedRobotSurface,
+    scored: list[tuple[float, Sim3, float, float]],
+    params: PoseSearchParams,
+    robot_params: RobotAlignParams,
+) -> tuple[Sim3 | None, list[dict[str, Any]]]:
+    """The best placement per yaw, best first, refined by scaled ICP and scored by
+    free-space consistency (points on the surface minus observations seen through the
+    robot): (the winner or None, the shortlist's scores)."""
     # One hypothesis per yaw (its best scale), best first: a shortlist of distinct yaws.
     per_yaw: dict[float, tuple[float, Sim3, float, float]] = {}
     for item in scored:
@@ -228,9 +290,4 @@ def search_robot_pose(
         )
         if score > best[0]:
             best = (score, icp.sim3)
-    info["shortlist"] = shortlist
-    info["refine_s"] = time.perf_counter() - t0
-    info["total_s"] = time.perf_counter() - started
-    if best[1] is None:
-        info["reason"] = "no pose hypothesis put the cluster above the support on the robot"
-    return best[1], info
+    return best[1], shortlist

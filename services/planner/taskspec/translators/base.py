@@ -1,5 +1,5 @@
-"""Translators from a language instruction to a task-spec draft (goal atoms as text plus an
-optional staged rubric as JSON): the interface, the draft, and the registry by name."""
+"""What every translator shares: the Translator interface, the TaskSpecDraft it returns (goal
+atoms as text plus an optional staged rubric as JSON), the translator errors and the names."""
 
 from __future__ import annotations
 
@@ -45,21 +45,6 @@ class TranslatorRejected(StageError):
     or URL); retrying will not help until the configuration changes."""
 
 
-def get_translator(name: str = DEFAULT_TRANSLATOR, settings: Any = None) -> Translator:
-    """The translator called `name`: "offline" (deterministic, no network; the default) or
-    "llm" (an OpenAI-compatible chat endpoint configured from `settings`: llm_base_url,
-    llm_model, llm_api_key). Raises ValueError for an unknown name."""
-    if name == "offline":
-        from services.planner.taskspec.translate_offline import OfflineTranslator
-
-        return OfflineTranslator()
-    if name == "llm":
-        from services.planner.taskspec.translate_llm import LLMTranslator
-
-        return LLMTranslator.from_settings(settings)
-    raise ValueError(f"unknown translator {name!r}; known: {', '.join(TRANSLATORS)}")
-
-
 __all__ = [
     "DEFAULT_TRANSLATOR",
     "TRANSLATORS",
@@ -67,5 +52,4 @@ __all__ = [
     "Translator",
     "TranslatorRejected",
     "TranslatorUnavailable",
-    "get_translator",
 ]

@@ -12,17 +12,23 @@ from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
+import torch
+from PIL import Image
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from services.core.errors import InvalidInput
 from services.core.geometry import (
     Sim3,
     invert_rigid,
-    pose_from_wxyz,
+    pose_matrix,
     rotation_angle_deg,
     sim3_from_camera_pairs,
 )
 from services.core.manifest import Intrinsics, WorkspaceManifest
 from services.reconstruction.sfm import colmap_pinhole_params, require_pycolmap
+from services.robots import get_robot
+from services.robots.kinematics import RobotKinematics
 
 Matrix4 = npt.NDArray[np.float64]
 StillStatus = Literal["ok", "no_features", "too_few_matches", "no_pose", "too_few_inliers"]
@@ -179,11 +185,6 @@ def wrist_camera_pose(manifest: WorkspaceManifest, robot=None) -> Matrix4 | None
     wrist = manifest.cameras.wrist
     if wrist is None:
         return None
-    import torch
-
-    from services.robots import get_robot
-    from services.robots.kinematics import RobotKinematics
-
     config = robot or get_robot(manifest.robot.name)
     link = config.wrist_camera_link or config.ee_link
     q = torch.tensor([manifest.robot.capture_joint_positions], dtype=torch.float64)
@@ -191,9 +192,9 @@ def wrist_camera_pose(manifest: WorkspaceManifest, robot=None) -> Matrix4 | None
     base_pose = manifest.robot.base_pose
     hand_eye = wrist.hand_eye
     return (
-        pose_from_wxyz(base_pose.position, base_pose.orientation_wxyz)
+        pose_matrix(base_pose.position, base_pose.orientation_wxyz)
         @ base_from_link
-        @ pose_from_wxyz(hand_eye.position, hand_eye.orientation_wxyz)
+        @ pose_matrix(hand_eye.position, hand_eye.orientation_wxyz)
     )
 
 
@@ -211,7 +212,7 @@ def deployment_stills(
     stills = []
     if fixed_image is not None:
         fixed = manifest.cameras.fixed
-        pose = pose_from_wxyz(fixed.extrinsics.position, fixed.extrinsics.orientation_wxyz)
+        pose = pose_matrix(fixed.extrinsics.position, fixed.extrinsics.orientation_wxyz)
         stills.append(DeploymentStill("fixed", Path(fixed_image), fixed.intrinsics, pose))
     if wrist_image is not None:
         if manifest.cameras.wrist is None:
@@ -308,8 +309,6 @@ def _unit(desc: npt.NDArray) -> npt.NDArray[np.float32]:
 
 
 def _load_gray(path: Path) -> npt.NDArray[np.uint8]:
-    from PIL import Image
-
     if not path.is_file():
         raise InvalidInput(f"no still image at {path}")
     with Image.open(path) as image:
@@ -528,9 +527,6 @@ def refine_sim3_on_reprojection(
     keypoints. 7 parameters (rotation vector, translation in meters, log scale) perturb the
     similarity about the points' centroid in the robot frame; scipy least squares with a
     Huber loss of loss_scale_px pixels."""
-    from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
-
     cams = [
         (invert_rigid(r.robot_base_from_camera), r.camera_params, r.inlier_xy, r.inlier_xyz)
         for r in registrations

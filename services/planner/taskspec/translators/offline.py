@@ -26,7 +26,7 @@ from pathlib import Path
 from services.assets.colors import COLOR_RGBA
 from services.core.scene import SceneDescription
 from services.planner.taskspec.atoms import Atom, TaskSpecError
-from services.planner.taskspec.translate import TaskSpecDraft
+from services.planner.taskspec.translators.base import TaskSpecDraft
 from services.planner.taskspec.vocabulary import object_types
 
 # --- the lexicon ---------------------------------------------------------------------------

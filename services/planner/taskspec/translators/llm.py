@@ -27,7 +27,7 @@ from tenacity import (
 from services.core.scene import SceneDescription
 from services.planner.taskspec.atoms import Atom, TaskSpecError, check_atom
 from services.planner.taskspec.rubric import CHECKERS, compile_rubric
-from services.planner.taskspec.translate import (
+from services.planner.taskspec.translators.base import (
     TaskSpecDraft,
     TranslatorRejected,
     TranslatorUnavailable,
@@ -98,6 +98,7 @@ class LLMTranslator:
         be a pydantic SecretStr), with explicit keyword overrides on top. Without settings,
         the project's get_settings()."""
         if settings is None:
+            # Here only: settings are passed in as data; services.settings pulls in sqlalchemy.
             from services.settings import get_settings
 
             settings = get_settings()

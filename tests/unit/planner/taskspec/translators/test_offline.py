@@ -1,4 +1,4 @@
-"""Unit tests of the offline translator (services/planner/taskspec/translate_offline.py): every
+"""Unit tests of the offline translator (services/planner/taskspec/translators/offline.py): every
 instruction/scene case of taskspec_cases.json (paraphrases, categories, colours, sizes,
 several objects, stacking, and negatives that must fail closed naming the phrase), an
 accuracy report over them, and the translator registry."""
@@ -16,8 +16,8 @@ import pytest
 from services.core.manifest import parse_manifest
 from services.core.scene import SceneDescription
 from services.planner.taskspec.atoms import Atom, TaskSpecError, check_atom
-from services.planner.taskspec.translate import TaskSpecDraft, Translator, get_translator
-from services.planner.taskspec.translate_offline import OfflineTranslator, translate_offline
+from services.planner.taskspec.translators import TaskSpecDraft, Translator, get_translator
+from services.planner.taskspec.translators.offline import OfflineTranslator, translate_offline
 from services.scene.compose import compose_scene
 from tests.factories.paths import REPO_ROOT
 

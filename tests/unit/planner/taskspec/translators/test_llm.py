@@ -1,4 +1,4 @@
-"""Unit tests of the LLM translator (services/planner/taskspec/translate_llm.py) against a tiny
+"""Unit tests of the LLM translator (services/planner/taskspec/translators/llm.py) against a tiny
 chat-completions server on loopback that plays recorded replies: the request (model, JSON
 response format, prompt contents, bearer key), strict reply parsing that fails closed on
 every malformed reply, retries on 5xx/429/timeouts, and settings handling."""
@@ -22,12 +22,12 @@ from services.core.scene import SceneDescription
 from services.planner.taskspec.atoms import TaskSpecError
 from services.planner.taskspec.rubric import CHECKERS, default_rubric
 from services.planner.taskspec.spec import build_task_spec
-from services.planner.taskspec.translate import (
+from services.planner.taskspec.translators import (
     TranslatorRejected,
     TranslatorUnavailable,
     get_translator,
 )
-from services.planner.taskspec.translate_llm import (
+from services.planner.taskspec.translators.llm import (
     DEFAULT_MODEL,
     LLMTranslator,
     extract_json,

@@ -1,0 +1,425 @@
+"""Quality gates of reconstruction, alignment, splat training and decomposition: every
+threshold in one validated dataclass, and the checks that turn measured values into pass/fail
+results with messages a user can act on ("registered fraction 0.42 < 0.80"), before any
+planning or rendering compute is spent."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from services.core.geometry import Sim3Error
+from services.reconstruction.align.anchor import AnchorResult
+from services.reconstruction.align.appearance import RobotAlignResult
+from services.reconstruction.sfm import SfmReport
+
+
+@dataclass(frozen=True)
+class QualityGates:
+    """Thresholds a reconstruction must meet (pixels, millimetres, degrees, percent).
+
+    min_registered_fraction: registered frames / sampled frames.
+    min_registered_frames: registered frames at all: splat training holds some out, and a
+        handful of views cannot constrain a workspace (checked before any training).
+    max_reprojection_error_px: mean SfM reprojection error.
+    max_alignment_residual_mm: RMS distance of the robot points to the posed robot surface.
+    min_inlier_ratio: share of the robot points within the inlier distance of the surface.
+    min_anchor_inlier_ratio: absolute-pose inliers / 2D-3D matches over the stills.
+    max_anchor_reprojection_px: RMS reprojection error of the stills' inliers after the fit.
+    max_disagreement_mm / _deg / _scale_percent: between the anchoring and robot-appearance
+        estimates, measured in the robot base frame (see services.core.geometry.sim3_error).
+    disagreement_sigmas: each disagreement threshold grows to this many times the
+        robot-appearance estimate's bootstrap spread when that is larger. A plain white arm
+        gives so few, noisy SfM points that its estimate is 10-25 mm / 2-3 deg off
+        (measured, spread 8-10 mm / 1.1-1.4 deg) while anchoring stays near 2 mm; a still
+        registered into the wrong place moves the estimates apart by decimetres or degrees.
+    min_robot_points: reconstructed points found on the robot (0: not checked). A textured
+        arm gave about 1,400 in a 48-frame capture, a plain white one 170-420; a capture
+        that missed the robot none, or a few of clutter.
+    require_cross_check: fail when only one estimate exists (else the disagreement gates
+        are reported as not measured and pass).
+    max_robot_spread_mm / _deg: when the robot-appearance estimate is the answer (anchoring
+        failed), its bootstrap spread must stay below these: a textured arm measured
+        1.6-2.8 mm / 0.2-0.3 deg, a plain white one 8-10 mm / 1.1-1.4 deg with 14-32 mm of
+        actual error, too far off to plan with.
+    min_splat_psnr_db: the trained splat's held-out PSNR (dB); below it the splat cannot
+        render the workspace recognisably (a capture that failed).
+    max_background_near_robot_fraction: a decomposed background may keep at most this share
+        of its Gaussians within 1 cm of the posed robot (more: the alignment is off).
+    """
+
+    min_registered_fraction: float = 0.8
+    min_registered_frames: int = 12
+    max_reprojection_error_px: float = 1.5
+    max_alignment_residual_mm: float = 6.0
+    min_inlier_ratio: float = 0.5
+    min_anchor_inlier_ratio: float = 0.3
+    max_anchor_reprojection_px: float = 3.0
+    max_disagreement_mm: float = 10.0
+    max_disagreement_deg: float = 1.5
+    max_disagreement_scale_percent: float = 1.5
+    disagreement_sigmas: float = 3.0
+    min_robot_points: int = 30
+    require_cross_check: bool = False
+    max_robot_spread_mm: float = 5.0
+    max_robot_spread_deg: float = 0.5
+    min_splat_psnr_db: float = 18.0
+    max_background_near_robot_fraction: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("min_registered_fraction", "min_inlier_ratio", "min_anchor_inlier_ratio"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1]")
+        if self.min_registered_frames < 2:
+            raise ValueError("min_registered_frames must be at least 2")
+        if not 0.0 <= self.max_background_near_robot_fraction <= 1.0:
+            raise ValueError("max_background_near_robot_fraction must be in [0, 1]")
+        if self.min_robot_points < 0:
+            raise ValueError("min_robot_points must be >= 0")
+        for name in (
+            "max_reprojection_error_px",
+            "max_alignment_residual_mm",
+            "max_anchor_reprojection_px",
+            "max_disagreement_mm",
+            "max_disagreement_deg",
+            "max_disagreement_scale_percent",
+            "disagreement_sigmas",
+            "max_robot_spread_mm",
+            "max_robot_spread_deg",
+            "min_splat_psnr_db",
+        ):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """One gate: the measured value (None when it could not be measured), the threshold, the
+    direction ("min": value must be >= threshold, "max": <=), whether it passed, and a
+    message saying what was found and what it means."""
+
+    name: str
+    value: float | None
+    threshold: float
+    kind: Literal["min", "max"]
+    passed: bool
+    message: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _gate(
+    name: str,
+    label: str,
+    value: float | None,
+    threshold: float,
+    kind: Literal["min", "max"],
+    *,
+    fmt: str = ".2f",
+    unit: str = "",
+    hint: str = "",
+    missing: str | None = None,
+    missing_passes: bool = False,
+) -> GateResult:
+    """A gate result; `missing` is the message when value is None (passes if missing_passes)."""
+    if value is None or not math.isfinite(value):
+        message = missing or f"{label} was not measured"
+        return GateResult(name, None, threshold, kind, missing_passes, message)
+    passed = value >= threshold if kind == "min" else value <= threshold
+    op = (">=" if passed else "<") if kind == "min" else ("<=" if passed else ">")
+    message = f"{label} {value:{fmt}}{unit} {op} {threshold:{fmt}}{unit}"
+    if not passed and hint:
+        message += f": {hint}"
+    return GateResult(name, float(value), threshold, kind, passed, message)
+
+
+def check_reconstruction_gates(
+    gates: QualityGates,
+    *,
+    sfm: SfmReport | None = None,
+    anchor: AnchorResult | None = None,
+    robot: RobotAlignResult | None = None,
+    disagreement: Sim3Error | None = None,
+    robot_is_final: bool = False,
+    robot_points_seen: int | None = None,
+) -> list[GateResult]:
+    """Every applicable gate, in pipeline order: SfM (when `sfm` is given), an alignment
+    exists, the robot is in view (robot_points_seen: reconstructed points on the posed robot
+    under the anchored estimate, when there is one; else the robot method's voted points),
+    each method's own quality (when it succeeded), the robot estimate's spread when
+    it is the answer (`robot_is_final`: anchoring failed), and the disagreement between
+    the two estimates (when both exist; `disagreement` = sim3_error(robot, anchor))."""
+    out: list[GateResult] = []
+    if sfm is not None:
+        out.extend(sfm_gates(gates, sfm))
+    if anchor is not None or robot is not None:
+        out.append(_estimate_gate(anchor, robot))
+    if (robot is not None or robot_points_seen is not None) and gates.min_robot_points > 0:
+        out.append(_robot_points_gate(gates, robot, robot_points_seen))
+    if anchor is not None and anchor.success:
+        out.extend(_anchor_gates(gates, anchor))
+    if robot is not None and robot.success:
+        out.extend(_robot_fit_gates(gates, robot))
+    if robot_is_final and robot is not None and robot.success and robot.spread:
+        out.extend(_robot_spread_gates(gates, robot))
+    both = anchor is not None and anchor.success and robot is not None and robot.success
+    if both and disagreement is None:
+        raise ValueError("both estimates exist: pass their disagreement")
+    out.extend(_disagreement_gates(gates, robot, disagreement if both else None, both))
+    return out
+
+
+def sfm_gates(gates: QualityGates, sfm: SfmReport) -> list[GateResult]:
+    """Registered frames (count and fraction) and the mean reprojection error."""
+    return [
+        _gate(
+            "registered_frames",
+            "registered frames",
+            sfm.registered,
+            gates.min_registered_frames,
+            "min",
+            fmt="d",
+            hint="the capture is too short: film 20-30 s around the workspace",
+        ),
+        _gate(
+            "registered_fraction",
+            "registered fraction",
+            sfm.registered_fraction,
+            gates.min_registered_fraction,
+            "min",
+            hint=f"only {sfm.registered} of {sfm.frames} frames registered; film slower, "
+            "with more overlap between views and more texture in the scene",
+        ),
+        _gate(
+            "reprojection_error_px",
+            "mean reprojection error",
+            sfm.mean_reprojection_error_px,
+            gates.max_reprojection_error_px,
+            "max",
+            unit=" px",
+            hint="the camera intrinsics or the frames are inconsistent (rolling shutter, "
+            "zoom or focus changes during the capture?)",
+            missing="mean reprojection error not measured: SfM built no model",
+        ),
+    ]
+
+
+def _estimate_gate(anchor: AnchorResult | None, robot: RobotAlignResult | None) -> GateResult:
+    """At least one of the methods that ran produced an estimate."""
+    methods = [m for m in (anchor, robot) if m is not None]
+    succeeded = sum(bool(m.success) for m in methods)
+    reasons = "; ".join(m.reason for m in methods if not m.success)
+    return GateResult(
+        "alignment_estimate",
+        float(succeeded),
+        1.0,
+        "min",
+        succeeded >= 1,
+        f"{succeeded} of {len(methods)} alignment methods succeeded"
+        + (f" ({reasons})" if reasons else ""),
+    )
+
+
+def _robot_points_gate(
+    gates: QualityGates, robot: RobotAlignResult | None, robot_points_seen: int | None
+) -> GateResult:
+    """The robot is in the capture: enough reconstructed points on it."""
+    # The robot must be in the capture even when the stills anchor the model: its
+    # appearance is the cross-check and its Gaussians become the robot's splats.
+    return _gate(
+        "robot_points",
+        "reconstructed points on the robot",
+        robot_points_seen if robot_points_seen is not None else robot.robot_points,
+        gates.min_robot_points,
+        "min",
+        fmt="d",
+        hint="the robot is not in view: film the robot too, from all sides, at its capture joints",
+    )
+
+
+def _anchor_gates(gates: QualityGates, anchor: AnchorResult) -> list[GateResult]:
+    """The stills' inlier ratio and reprojection error after the fit."""
+    return [
+        _gate(
+            "anchor_inlier_ratio",
+            "deployment-still inlier ratio",
+            anchor.inlier_ratio,
+            gates.min_anchor_inlier_ratio,
+            "min",
+            hint="the stills match the model poorly; retake them with the robot at the "
+            "capture joints and the scene unchanged",
+        ),
+        _gate(
+            "anchor_reprojection_px",
+            "deployment-still reprojection error",
+            anchor.reprojection_rms_px,
+            gates.max_anchor_reprojection_px,
+            "max",
+            unit=" px",
+            hint="the camera calibration in the manifest does not fit the stills",
+        ),
+    ]
+
+
+def _robot_fit_gates(gates: QualityGates, robot: RobotAlignResult) -> list[GateResult]:
+    """How well the robot's points fit the posed robot model: residual and inlier ratio."""
+    residual_mm = None if robot.residual_rms_m is None else 1000.0 * robot.residual_rms_m
+    return [
+        _gate(
+            "alignment_residual_mm",
+            "robot alignment residual",
+            residual_mm,
+            gates.max_alignment_residual_mm,
+            "max",
+            fmt=".1f",
+            unit=" mm",
+            hint="the reconstructed robot does not fit the robot model at the capture "
+            "joints; check capture_joint_positions and that the robot did not move",
+        ),
+        _gate(
+            "alignment_inlier_ratio",
+            "robot alignment inlier ratio",
+            robot.inlier_ratio,
+            gates.min_inlier_ratio,
+            "min",
+            hint="too few reconstructed robot points lie on the posed robot model",
+        ),
+    ]
+
+
+def _robot_spread_gates(gates: QualityGates, robot: RobotAlignResult) -> list[GateResult]:
+    """The robot-appearance estimate's bootstrap spread, when it is the answer."""
+    hint = (
+        "the robot-appearance estimate is too uncertain to use alone; upload both "
+        "deployment-camera stills, or film a robot with more surface detail"
+    )
+    return [
+        _gate(
+            "robot_spread_mm",
+            "robot-appearance spread",
+            robot.spread.get("translation_mm"),
+            gates.max_robot_spread_mm,
+            "max",
+            fmt=".1f",
+            unit=" mm",
+            hint=hint,
+        ),
+        _gate(
+            "robot_spread_deg",
+            "robot-appearance spread",
+            robot.spread.get("rotation_deg"),
+            gates.max_robot_spread_deg,
+            "max",
+            unit=" deg",
+            hint=hint,
+        ),
+    ]
+
+
+def _disagreement_gates(
+    gates: QualityGates,
+    robot: RobotAlignResult | None,
+    disagreement: Sim3Error | None,
+    both: bool,
+) -> list[GateResult]:
+    """Anchoring vs robot appearance (`both`: each succeeded; then `disagreement` is theirs),
+    each threshold widened to disagreement_sigmas x the robot estimate's spread when that is
+    larger; not measured (passing unless require_cross_check) with only one estimate."""
+    out: list[GateResult] = []
+    missing = "not measured: only one alignment estimate exists"
+    values = (
+        (None, None, None)
+        if not both or disagreement is None
+        else (
+            disagreement.translation_mm,
+            disagreement.rotation_deg,
+            disagreement.scale_error_percent,
+        )
+    )
+    spread = robot.spread if both and robot is not None and robot.spread else {}
+    for name, label, value, floor, unit, fmt, key in (
+        ("disagreement_mm", "alignment disagreement", values[0], gates.max_disagreement_mm,
+         " mm", ".1f", "translation_mm"),
+        ("disagreement_deg", "alignment disagreement", values[1], gates.max_disagreement_deg,
+         " deg", ".2f", "rotation_deg"),
+        ("disagreement_scale_percent", "alignment scale disagreement", values[2],
+         gates.max_disagreement_scale_percent, " %", ".2f", "scale_percent"),
+    ):  # fmt: skip
+        hint = "the anchoring and robot-appearance estimates disagree; one of them is wrong"
+        threshold = floor
+        sigma = spread.get(key)
+        if sigma is not None and gates.disagreement_sigmas * sigma > floor:
+            # The robot estimate itself is this uncertain: a tighter check would only flag
+            # its noise. Say so, so a reader knows the cross-check was weak.
+            threshold = gates.disagreement_sigmas * sigma
+            hint += f" (threshold widened from {floor:{fmt}}{unit} by the robot estimate's spread)"
+        gate = _gate(
+            name,
+            label,
+            value,
+            threshold,
+            "max",
+            fmt=fmt,
+            unit=unit,
+            hint=hint,
+            missing=missing,
+            missing_passes=not gates.require_cross_check,
+        )
+        if gate.passed and threshold > floor:
+            gate = dataclasses.replace(
+                gate,
+                message=gate.message
+                + f" (widened from {floor:{fmt}}{unit}: {gates.disagreement_sigmas:g} x the "
+                f"robot estimate's bootstrap spread {sigma:{fmt}}{unit}; a weak cross-check)",
+            )
+        out.append(gate)
+    return out
+
+
+def check_splat_gates(gates: QualityGates, heldout_psnr_db: float | None) -> list[GateResult]:
+    """The trained splat explains views it never saw (held-out PSNR, dB); passes when there
+    were no held-out views to measure it on."""
+    return [
+        _gate(
+            "splat_heldout_psnr_db",
+            "splat held-out PSNR",
+            heldout_psnr_db,
+            gates.min_splat_psnr_db,
+            "min",
+            fmt=".1f",
+            unit=" dB",
+            hint="the capture does not explain unseen views; film more slowly with more overlap",
+            missing="splat held-out PSNR not measured: no held-out views",
+            missing_passes=True,
+        )
+    ]
+
+
+def check_decomposition_gates(
+    gates: QualityGates, background_near_robot_fraction: float
+) -> list[GateResult]:
+    """The robot left the background: at most max_background_near_robot_fraction of the
+    background's Gaussians lie within 1 cm of the posed robot."""
+    near, limit = background_near_robot_fraction, gates.max_background_near_robot_fraction
+    passed = not near > limit  # as the adapter checked it: NaN passes
+    message = f"{near:.1%} of the background lies within 1 cm of the robot (limit {limit:.0%})" + (
+        "" if passed else ": the alignment is off"
+    )
+    return [
+        GateResult("background_near_robot_fraction", float(near), limit, "max", passed, message)
+    ]
+
+
+def failed_gates(results: list[GateResult]) -> list[GateResult]:
+    return [g for g in results if not g.passed]
+
+
+def failure_message(results: list[GateResult]) -> str:
+    """The failed gates' messages joined by "; " (empty when all passed)."""
+    return "; ".join(g.message for g in results if not g.passed)

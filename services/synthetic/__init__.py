@@ -1,0 +1,1 @@
+"""Synthetic workspace and object captures with ground truth (the demo's and the tests' input)."""

@@ -1,0 +1,86 @@
+"""Deployment-camera anchoring: the reprojection refinement on simulated stills, 2D-3D
+descriptor matching, and the wrist camera's pose against the capture's pybullet FK."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.core.geometry import sim3_error, sim3_from_camera_pairs
+from services.reconstruction.align.anchor import (
+    ModelFeatureIndex,
+    refine_sim3_on_reprojection,
+    wrist_camera_pose,
+)
+from services.robots import get_robot
+from tests.unit.reconstruction.align.conftest import (
+    ROBOT_FROM_SFM,
+    look_at,
+    make_manifest,
+    simulated_still,
+)
+
+pytest.importorskip("open3d")
+
+
+def test_anchoring_refinement_beats_the_closed_form_on_simulated_stills():
+    rng = np.random.default_rng(5)
+    world = np.c_[rng.uniform(0.0, 0.8, 400), rng.uniform(-0.4, 0.4, 400), rng.uniform(0, 0.3, 400)]
+    fixed = look_at(np.array([1.15, 0.0, 0.65]), (0.4, 0.0, 0.05))
+    wrist = look_at(np.array([0.45, 0.05, 0.45]), (0.45, 0.0, 0.0))
+    stills = [
+        simulated_still("fixed", fixed, world, rng),
+        simulated_still("wrist", wrist, world, rng),
+    ]
+    closed = sim3_from_camera_pairs(
+        np.stack([s.sfm_from_camera for s in stills]),
+        np.stack([s.robot_base_from_camera for s in stills]),
+    )
+    refined = refine_sim3_on_reprojection(closed, stills)
+    closed_error = sim3_error(closed, ROBOT_FROM_SFM)
+    error = sim3_error(refined, ROBOT_FROM_SFM)
+    assert closed_error.translation_mm > 1.0  # the PnP noise shows in the closed form
+    assert error.translation_mm < 0.5 and error.rotation_deg < 0.05
+    assert error.scale_error_percent < 0.1
+
+
+def test_descriptor_matching_keeps_distinct_points_and_drops_ambiguous_ones():
+    rng = np.random.default_rng(6)
+    points = rng.normal(size=(50, 128)).astype(np.float32)
+    points[1] = points[0] + 0.01 * rng.normal(size=128)  # two look-alike points
+    # Each point observed twice (slightly different views).
+    observed = np.repeat(points, 2, axis=0) + 0.05 * rng.normal(size=(100, 128))
+    owner = np.repeat(np.arange(50), 2)
+    index = ModelFeatureIndex(
+        descriptors=(observed / np.linalg.norm(observed, axis=1, keepdims=True)).astype(np.float32),
+        starts=np.arange(0, 100, 2),
+        point_ids=np.arange(50) + 1000,
+        xyz=rng.normal(size=(50, 3)),
+    )
+    assert np.array_equal(owner[index.starts], np.arange(50))
+    queries = points[[0, 5, 7, 9]] + 0.05 * rng.normal(size=(4, 128))
+    distractor = rng.normal(size=(1, 128))
+    rows, cols = index.match(np.vstack([queries, distractor]), max_ratio=0.8, max_distance=0.7)
+    matched = dict(zip(rows.tolist(), cols.tolist(), strict=True))
+    assert matched == {1: 5, 2: 7, 3: 9}  # the look-alike and the distractor are dropped
+
+
+@pytest.mark.parametrize(
+    ("robot", "joints"),
+    [
+        ("panda", [0.1, -0.6, 0.2, -2.2, 0.1, 1.7, 0.7]),
+        ("xarm7", [0.2, 0.1, -0.1, 1.1, 0.1, 1.2, 0.3]),
+    ],
+)
+def test_wrist_camera_pose_matches_the_captures_pybullet_fk(robot, joints):
+    pytest.importorskip("pybullet")
+    from services.core.geometry import pose_matrix
+    from services.synthetic.world import _posed_visuals
+
+    manifest = make_manifest(robot, joints)
+    base = pose_matrix(manifest.robot.base_pose.position, (1, 0, 0, 0))
+    # The capture renders the wrist still from pybullet's FK of the same link (ground truth).
+    base_from_link, _ = _posed_visuals(get_robot(robot), joints, base, meshes=False)
+    hand_eye = manifest.cameras.wrist.hand_eye
+    expected = base_from_link @ pose_matrix(hand_eye.position, hand_eye.orientation_wxyz)
+    np.testing.assert_allclose(wrist_camera_pose(manifest), expected, atol=1e-6)

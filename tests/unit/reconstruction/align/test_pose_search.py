@@ -1,0 +1,56 @@
+"""The no-stills pose search finds the robot standing on the support, and says why when
+nothing stands there."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.core.geometry import sim3_error
+from services.reconstruction.align.observations import (
+    ModelObservations,
+)
+from services.reconstruction.align.pose_search import PoseSearchParams, search_robot_pose
+from tests.unit.reconstruction.align.conftest import (
+    ROBOT_FROM_SFM,
+    make_observations,
+    make_robot_surface,
+)
+
+pytest.importorskip("open3d")
+
+
+def test_the_pose_search_finds_the_robot_standing_on_the_floor_without_any_estimate():
+    rng = np.random.default_rng(5)
+    surface = make_robot_surface()
+    observations, _ = make_observations(surface, rng)
+    found, info = search_robot_pose(observations, surface, support_z_m=0.0)
+    assert found is not None, info
+    error = sim3_error(found, ROBOT_FROM_SFM)
+    assert error.translation_mm < 2.0 and error.rotation_deg < 0.3, (error.to_dict(), info)
+    assert error.scale_error_percent < 0.3
+    assert info["cluster_points"] >= 400 and info["hypotheses"] == 36 * 7
+    # Every shortlisted yaw was refined and scored by free-space consistency.
+    assert len(info["shortlist"]) == 36
+    assert max(s["score"] for s in info["shortlist"]) > 0
+
+
+def test_the_pose_search_says_why_when_nothing_stands_on_the_support():
+    rng = np.random.default_rng(6)
+    surface = make_robot_surface()
+    observations, is_robot = make_observations(surface, rng)
+    keep = np.flatnonzero(~is_robot)
+    floor_only = ModelObservations(
+        views=observations.views,
+        point_ids=observations.point_ids[keep],
+        xyz=observations.xyz[keep],
+        obs_point=np.zeros(0, dtype=np.int64),
+        obs_view=np.zeros(0, dtype=np.int64),
+        obs_xy=np.zeros((0, 2)),
+    )
+    found, info = search_robot_pose(floor_only, surface, support_z_m=0.0)
+    assert found is None
+    assert "stand above the support plane" in info["reason"]
+    assert "out of view" in info["reason"]
+    with pytest.raises(ValueError):
+        PoseSearchParams(yaw_steps=2)
