@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from services.assets.convex import DecompositionParams, convex_pieces
+from services.assets.convex import DecompositionParams, convex_pieces, obj_object_vertices
 from services.assets.procedural import BUILDERS, PROCEDURAL_VERSION
 from services.assets.scanned import ScanSource, copy_recentred_obj
 from services.core.errors import InvalidInput
@@ -58,8 +58,6 @@ class Asset:
     @cached_property
     def collision_hulls(self) -> tuple[npt.NDArray[np.float64], ...]:
         """Vertices (N_i, 3) of each convex collision piece, asset frame, native size."""
-        from services.assets.convex import obj_object_vertices
-
         return tuple(obj_object_vertices(path)[0] for path in self.collision_meshes)
 
 

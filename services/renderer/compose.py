@@ -18,6 +18,7 @@ import numpy.typing as npt
 import torch
 import trimesh
 
+from services.assets import get_asset, rgba
 from services.core.geometry import pose_matrix
 from services.core.manifest import Cameras, Intrinsics, Pose
 from services.core.robot import RobotConfig
@@ -31,6 +32,8 @@ from services.renderer.gaussians import (
 )
 from services.renderer.mesh_gaussians import mesh_to_gaussians
 from services.renderer.raster import render
+from services.robots.kinematics import RobotKinematics
+from services.robots.link_meshes import robot_link_meshes
 
 Array = npt.NDArray[np.float64]
 SH_C0 = 0.28209479177387814
@@ -121,8 +124,6 @@ def robot_rig_from_meshes(
     the mesh, else the URDF material, else light grey). Discs are kept small (std 0.6 x the
     spacing), and links beyond the wrist camera's link (the gripper, a few cm from that
     camera) are sampled at hand_spacing_m, so silhouettes stay on the links' outlines."""
-    from services.robots.link_meshes import robot_link_meshes
-
     colours = _urdf_visual_colours(config.urdf)
     hand = _descendants(config.urdf, config.wrist_camera_link or config.ee_link)
     per_link: dict[str, list[GaussianSet]] = {}
@@ -153,8 +154,6 @@ def object_gaussians(obj: SceneObject, *, spacing_m: float = 0.004, seed: int = 
     """An object's Gaussians in its own frame at its metric size, coloured as the simulator
     shows it (an untextured asset takes the object's colour; a textured scan of another
     colour is tinted)."""
-    from services.assets import get_asset, rgba
-
     asset = get_asset(obj.asset)
     mesh = trimesh.load(asset.visual_mesh, force="mesh")
     mesh.apply_scale(asset.scale_for(obj.size_m))
@@ -214,8 +213,6 @@ class FrameComposer:
         background_rgb: Sequence[float] = (0.0, 0.0, 0.0),
         near_m: float = 0.02,
     ) -> None:
-        from services.robots.kinematics import RobotKinematics
-
         self.splats, self.robot, self.backend = splats, robot, backend
         self.kin = RobotKinematics(robot)
         self.background_rgb = tuple(background_rgb)

@@ -36,6 +36,7 @@ from services.core.manifest import (
 )
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription, Support
+from services.robots import get_robot
 from services.synthetic.orbit import HandHeldOrbit, phone_intrinsics
 
 FPS = 30
@@ -235,8 +236,6 @@ def _capture_spec(loaded: WorkspaceManifest | SceneDescription, robot: RobotConf
 def _resolve_robot(
     robot: str | RobotConfig | None, loaded: WorkspaceManifest | SceneDescription
 ) -> RobotConfig:
-    from services.robots import get_robot
-
     if isinstance(robot, RobotConfig):
         return robot
     return get_robot(robot or loaded.robot.name)
@@ -401,6 +400,7 @@ class CapturePlan:
 
     def build_world(self):
         """The static world this capture films (a CaptureWorld; close() it when done)."""
+        # pybullet: heavy, and only building the world needs it (not reading a capture)
         from services.synthetic.world import CaptureWorld, StaticObject
 
         manifest = self.manifest

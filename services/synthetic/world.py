@@ -17,6 +17,8 @@ import numpy as np
 import numpy.typing as npt
 from PIL import Image
 
+from services.assets import color_from_name, get_asset
+from services.assets import rgba as color_rgba
 from services.core.camera import Matrix4, gl_projection, gl_view
 from services.core.geometry import pose_matrix, xyzw_to_wxyz
 from services.core.manifest import Intrinsics
@@ -242,8 +244,6 @@ class CaptureWorld:
         import pybullet as p
 
         try:
-            from services.assets import color_from_name, get_asset, rgba
-
             asset = get_asset(obj.asset)
         except Exception:  # an unknown or unbuildable asset still gets a stand-in
             return self._add_box(
@@ -259,7 +259,7 @@ class CaptureWorld:
             p.GEOM_MESH,
             fileName=str(asset.visual_mesh),
             meshScale=asset.scale_for(obj.size_m).tolist(),
-            rgbaColor=list(rgba(color)),
+            rgbaColor=list(color_rgba(color)),
             physicsClientId=self.client,
         )
         pos, orn = _matrix_to_pybullet(self.world_from_base @ obj.base_from_object)

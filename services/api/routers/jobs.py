@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from datetime import UTC, datetime, timedelta
 from typing import Annotated
@@ -20,7 +21,9 @@ from services.api.schemas import (
 )
 from services.api.uploads import parse_job_upload
 from services.core.dag import JobState
+from services.core.errors import ObjectNotFound
 from services.core.manifest import parse_manifest
+from services.dataset.assemble import COMPLETION_MANIFEST
 from services.store import repo
 from services.store.models import Job
 from services.workers import orchestrator
@@ -232,11 +235,6 @@ def list_artifacts(
 @router.get("/{job_id}/dataset", response_model=DatasetPublic)
 def get_dataset(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> DatasetPublic:
     """The published dataset of a succeeded job; 409 while the job has none yet."""
-    import json
-
-    from services.core.errors import ObjectNotFound
-    from services.dataset.assemble import COMPLETION_MANIFEST
-
     with rt.session() as s:
         job = _own_job(s, tenant.id, job_id)
         job_status = job.status

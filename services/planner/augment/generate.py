@@ -32,6 +32,7 @@ from services.planner.tamp.timing import time_parameterize
 from services.planner.taskspec import evaluate_rubric
 from services.planner.taskspec.recording import SimFrame, record_frame
 from services.planner.taskspec.spec import TaskSpec
+from services.planner.taskspec.vocabulary import is_rounded
 
 Array = npt.NDArray[np.float64]
 # Trial seeds are (job seed, AUGMENT_SALT, trial index): disjoint from the TAMP episodes'.
@@ -151,8 +152,6 @@ def object_symmetry(scene: SceneDescription, name: str, kind: str) -> float | No
     things with a square footprint (a peach); pi/2 for other square footprints, pi for
     elongated boxes; 2 pi (no folding: the heading is carried in full) for elongated
     irregular things (a banana is not symmetric under a half turn)."""
-    from services.planner.taskspec.vocabulary import is_rounded
-
     if kind == "place":
         return None
     obj = scene.object(name)

@@ -21,6 +21,7 @@ from services.core.geometry import pose_matrix, wxyz_to_xyzw, xyzw_to_wxyz
 from services.core.manifest import Intrinsics, Pose
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription, Support
+from services.robots import get_robot
 from services.scene.bodies import add_object
 
 Array = npt.NDArray[np.float64]
@@ -181,8 +182,6 @@ class World(OwnsBulletClient):
         time_step_s: float = 1.0 / 240.0,
     ) -> None:
         if robot is None:
-            from services.robots import get_robot
-
             robot = get_robot(scene.robot.name)
         self.scene = scene
         self.robot = robot

@@ -18,6 +18,7 @@ from services.core.geometry import pose_matrix, wxyz_to_xyzw, xyzw_to_wxyz
 from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription
 from services.planner.sim.world import OwnsBulletClient, World, add_support, place_robot_base
+from services.robots import get_robot
 from services.scene.bodies import add_object
 
 Array = npt.NDArray[np.float64]
@@ -47,12 +48,7 @@ class CollisionChecker(OwnsBulletClient):
         world = scene if isinstance(scene, World) else None
         self.scene: SceneDescription = world.scene if world is not None else scene
         if robot is None:
-            if world is not None:
-                robot = world.robot
-            else:
-                from services.robots import get_robot
-
-                robot = get_robot(self.scene.robot.name)
+            robot = world.robot if world is not None else get_robot(self.scene.robot.name)
         self.robot = robot
         self.margin_m = float(margin_m)
         self.calls = 0

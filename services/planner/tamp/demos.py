@@ -35,7 +35,9 @@ from services.planner.tamp.placements import sample_region_poses
 from services.planner.tamp.refine import MotionParams, refine_candidate
 from services.planner.tamp.spheres import robot_link_spheres
 from services.planner.taskspec import evaluate_rubric, initial_state, object_types
+from services.planner.taskspec.recording import record_frame
 from services.planner.taskspec.spec import TaskSpec
+from services.robots.kinematics import RobotKinematics
 
 Array = npt.NDArray[np.float64]
 DEMO_FORMAT_VERSION = 1
@@ -307,8 +309,6 @@ class SourceDemoGenerator:
     ) -> None:
         if SIM_HZ % fps:
             raise ValueError(f"fps must divide {SIM_HZ} (got {fps})")
-        from services.robots.kinematics import RobotKinematics
-
         self.scene, self.spec, self.params, self.fps = scene, spec, params, fps
         self.types = object_types(scene)
         t0 = time.perf_counter()
@@ -506,8 +506,6 @@ def replay_demo(world: World, demo: SourceDemo, *, settle_steps: int = 0) -> lis
     arm at its first recorded configuration, then per frame interval the commanded arm
     target interpolated linearly and the recorded gripper command. Returns the SimFrames
     (one per recorded frame, same times) for rubric evaluation."""
-    from services.planner.taskspec.recording import record_frame
-
     if tuple(world.object_names) != tuple(demo.object_names):
         raise ValueError(f"demo objects {demo.object_names} != world {world.object_names}")
     state = world.get_state()

@@ -19,6 +19,7 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from services.assets import get_asset
 from services.core.geometry import pose_matrix, yaw_of
 from services.core.scene import SceneDescription, SceneObject
 from services.planner.tamp.domain import Skeleton
@@ -174,8 +175,6 @@ def grasp_matrices(grasps: GraspSet) -> Array:
 def object_collision_mesh(obj: SceneObject) -> trimesh.Trimesh:
     """The object's collision mesh at its size (object frame, meters): the union of its
     asset's convex pieces, each re-hulled so faces point outwards."""
-    from services.assets import get_asset
-
     asset = get_asset(obj.asset)
     scale = asset.scale_for(obj.size_m)
     hulls = [trimesh.convex.convex_hull(v * scale) for v in asset.collision_hulls]

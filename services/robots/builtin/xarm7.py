@@ -119,6 +119,7 @@ def xarm7_conversion() -> UrdfConversion:
 def measure_fingertip_tcp(config: RobotConfig) -> tuple[float, float, float]:
     """Midpoint of the two fingers' farthest mesh points along the ee_link z axis, with the
     gripper closed, in the ee_link frame (meters)."""
+    # torch and trimesh: heavy, and only this one-off measurement needs them
     import numpy as np
     import torch
     import trimesh
