@@ -11,7 +11,7 @@ SERVICES_DIR ?= /tmp/dream-services
 DEMO_DIR ?= build/demo
 PYTEST_ARGS ?=
 
-.PHONY: help setup deps venv services services-stop test unit demo bench lint clean
+.PHONY: help setup deps deps-embedded venv services services-stop test unit demo bench lint clean
 
 help:
 	@echo "make demo      run a whole job embedded on the bundled synthetic capture"
@@ -24,6 +24,9 @@ setup: deps venv
 
 deps:
 	@deploy/scripts/install-deps.sh
+
+deps-embedded:
+	@deploy/scripts/install-deps.sh --embedded
 
 venv: $(STAMP)
 
@@ -58,7 +61,7 @@ DEMO_WIDTH ?= 320
 DEMO_HEIGHT ?= 240
 DEMO_SPLAT_PRESET ?= demo
 
-demo: setup
+demo: deps-embedded venv
 	@test -f $(DEMO_DIR)/capture/capture.mp4 || $(VENV)/bin/dream capture synth \
 		--scene $(DEMO_EXAMPLE)/scene.json --out $(DEMO_DIR)/capture --seed 0 \
 		--frames $(DEMO_FRAMES) > /dev/null

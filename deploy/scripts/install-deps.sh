@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
 # Installs what `make test` / `make services` need and is missing: Debian packages and a
-# cached MinIO server binary. Idempotent: a second run only checks.
+# cached MinIO server binary. Idempotent: a second run only checks. `--embedded` installs only
+# what an embedded run (`make demo`, `dream run`) needs: no servers, no MinIO build.
 set -euo pipefail
+
+embedded=false
+[ "${1:-}" = "--embedded" ] && embedded=true
 
 MINIO_VERSION="${MINIO_VERSION:-v0.0.0-20260212201848-7aac2a2c5b7c}"
 CACHE_DIR="${DREAM_CACHE_DIR:-$HOME/.cache/dream}"
@@ -9,11 +13,13 @@ MINIO_BIN="$CACHE_DIR/bin/minio-$MINIO_VERSION"
 
 installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q "install ok installed"; }
 need_pkgs=()
-command -v redis-server >/dev/null 2>&1 || need_pkgs+=(redis-server)
-ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || need_pkgs+=(postgresql)
 command -v ffmpeg >/dev/null 2>&1 || need_pkgs+=(ffmpeg)
 installed libusb-1.0-0 || need_pkgs+=(libusb-1.0-0)
-command -v docker-compose >/dev/null 2>&1 || need_pkgs+=(docker-compose)
+if ! $embedded; then
+  command -v redis-server >/dev/null 2>&1 || need_pkgs+=(redis-server)
+  ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || need_pkgs+=(postgresql)
+  command -v docker-compose >/dev/null 2>&1 || need_pkgs+=(docker-compose)
+fi
 
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   echo "install-deps: apt-get install ${need_pkgs[*]}" >&2
@@ -24,7 +30,7 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
       --no-install-recommends "${need_pkgs[@]}"; } > "$log" 2>&1 || { tail -30 "$log" >&2; exit 1; }
 fi
 
-if [ ! -x "$MINIO_BIN" ]; then
+if ! $embedded && [ ! -x "$MINIO_BIN" ]; then
   echo "install-deps: building MinIO $MINIO_VERSION from the Go module proxy (about 5 min, cached in $CACHE_DIR)" >&2
   mkdir -p "$CACHE_DIR/bin" "$CACHE_DIR/gobuild"
   GOBIN="$CACHE_DIR/gobuild" go install "github.com/minio/minio@$MINIO_VERSION" >&2

@@ -126,6 +126,8 @@ def run(
         )
     typer.echo(f"outputs: {result.store_dir}/jobs/{result.job_id}/")
     typer.echo(f"records: {result.workdir / 'dream.db'}")
+    if result.log_dir is not None:
+        typer.echo(f"shard logs: {result.log_dir}/ (what each shard printed while it ran)")
     if result.status == "succeeded" and result.dataset_dir is not None:
         episodes, frames, sheet = write_contact_sheet(
             result.dataset_dir,

@@ -1,17 +1,24 @@
 """Embedded mode: the same DAG, orchestrator and stage adapters, in one process on SQLite and a
-local directory, with a progress bar per stage."""
+local directory, with a progress bar per stage; what native libraries print while a shard runs
+(COLMAP's glog lines, pybullet's banner) goes to that shard's log file, not between the bars."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import sys
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 from tqdm import tqdm
 
 from services.core.manifest import WorkspaceManifest
+from services.core.stdio import redirect_fd
 from services.settings import Settings
 from services.store import repo
 from services.store.migrate import upgrade_database
@@ -62,12 +69,55 @@ class EmbeddedRun:
     store_dir: Path
     report: dict  # what GET /v1/jobs/{id} would return
     dataset_dir: Path | None = None  # the published LeRobot dataset, when the job made one
+    log_dir: Path | None = None  # one log file per shard: what it printed while it ran
+
+
+@contextlib.contextmanager
+def _terminal() -> Iterator[TextIO]:
+    """A stream on the terminal's stderr that stays there while fd 2 is redirected."""
+    sys.stderr.flush()
+    stream = os.fdopen(os.dup(2), "w", buffering=1)
+    try:
+        yield stream
+    finally:
+        stream.close()
+
+
+@contextlib.contextmanager
+def _shard_log(log_dir: Path | None, stage: str, shard: int) -> Iterator[None]:
+    """Everything the shard prints goes to log_dir/{stage}-{shard}.log for the block: fds 1 and
+    2 (native code) and sys.stdout / sys.stderr (Python, wherever they point). Nothing is
+    redirected without a log_dir."""
+    if log_dir is None:
+        yield
+        return
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with (
+        (log_dir / f"{stage}-{shard:03d}.log").open("a", buffering=1) as log,
+        redirect_fd(1, to=log.fileno()),
+        redirect_fd(2, to=log.fileno()),
+        contextlib.redirect_stdout(log),
+        contextlib.redirect_stderr(log),
+    ):
+        yield
 
 
 def run_job_to_completion(
-    rt: Runtime, job_id: str, ready: list, *, show_progress: bool = True
+    rt: Runtime,
+    job_id: str,
+    ready: list,
+    *,
+    show_progress: bool = True,
+    log_dir: Path | None = None,
 ) -> Job:
-    """Runs every shard that becomes ready, in order, until the job stops moving."""
+    """Runs every shard that becomes ready, in order, until the job stops moving. With a
+    `log_dir`, each shard's output goes to its log file there and only the bars reach the
+    terminal."""
+    with _terminal() as terminal:
+        return _run_until_still(rt, job_id, ready, show_progress, log_dir, terminal)
+
+
+def _run_until_still(rt, job_id, ready, show_progress, log_dir, terminal) -> Job:
     with rt.session() as s:
         shards = {d["stage"]: int(d["shards"]) for d in s.get(Job, job_id).dag}
     bars: dict[str, tqdm] = {}  # one bar per stage, opened when its first shard runs
@@ -83,6 +133,7 @@ def run_job_to_completion(
                 disable=not show_progress,
                 unit="shard",
                 dynamic_ncols=True,
+                file=terminal,
             )
         return bars[stage]
 
@@ -95,7 +146,10 @@ def run_job_to_completion(
             def progress(fraction: float, message: str, bar=bar) -> None:
                 bar.set_postfix_str(f"{message} {fraction:.0%}", refresh=True)
 
-            result = execute_shard(rt, ref.stage_run_id, worker_id="embedded", progress=progress)
+            with _shard_log(log_dir, ref.stage, ref.shard):
+                result = execute_shard(
+                    rt, ref.stage_run_id, worker_id="embedded", progress=progress
+                )
             if result.outcome == "retry":
                 time.sleep(result.retry_in_s)
             elif result.outcome in ("succeeded", "failed"):
@@ -129,7 +183,8 @@ def run_embedded(
         enqueue=ready.extend,
         stills=stills,
     )
-    run_job_to_completion(rt, result.job_id, ready, show_progress=show_progress)
+    log_dir = Path(workdir).resolve() / "logs"
+    run_job_to_completion(rt, result.job_id, ready, show_progress=show_progress, log_dir=log_dir)
 
     with rt.session() as s:
         job = s.get(Job, result.job_id)
@@ -144,4 +199,5 @@ def run_embedded(
         store_dir,
         report,
         dataset_dir if (dataset_dir / "_dream_complete.json").is_file() else None,
+        log_dir,
     )

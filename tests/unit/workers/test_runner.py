@@ -42,6 +42,18 @@ def _unit_collect(ctx: ShardContext) -> ShardOutcome:
     return ShardOutcome(artifacts=[ctx.store.put_bytes(ctx.key("inputs.txt"), text.encode())])
 
 
+@register_stage("unit_noisy", "prints from Python and from the C level, as native libraries do")
+def _unit_noisy(ctx: ShardContext) -> ShardOutcome:
+    import os
+    import sys
+
+    print(f"python stdout of shard {ctx.shard}")
+    print("python stderr", file=sys.stderr)
+    sys.stdout.flush()
+    os.write(2, b"I20261217 glog-style line from native code\n")
+    return ShardOutcome()
+
+
 @register_stage("unit_fail")
 def _unit_fail(ctx: ShardContext) -> ShardOutcome:
     raise StageError("no feasible grasp for blue_block")
@@ -219,3 +231,16 @@ def test_embedded_loop_runs_a_fan_in_dag_to_completion(rt, submit):
     with rt.session() as s:
         states = s.scalars(select(StageRun.state).where(StageRun.job_id == job_id)).all()
     assert states == ["succeeded"] * 4
+
+
+def test_embedded_loop_sends_what_shards_print_to_their_log_files(rt, submit, tmp_path, capfd):
+    job_id, ready = submit(rt, [node("unit_noisy", shards=2)])
+    job = run_job_to_completion(rt, job_id, ready, show_progress=True, log_dir=tmp_path / "logs")
+    assert job.status == "succeeded"
+    out, err = capfd.readouterr()
+    assert "glog-style" not in out + err and "python stdout" not in out + err
+    assert "unit_noisy" in err  # the progress bar still reaches the terminal
+    for shard in (0, 1):
+        text = (tmp_path / "logs" / f"unit_noisy-{shard:03d}.log").read_text()
+        assert f"python stdout of shard {shard}" in text
+        assert "python stderr" in text and "glog-style line from native code" in text
