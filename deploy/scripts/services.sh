@@ -343,11 +343,19 @@ minio_start() {
   echo "minio_port=$MINIO_PORT" >>"$dir/state"
   echo "minio_console_port=$console" >>"$dir/state"
 
-  # Create the bucket with curl's SigV4 signing; credentials via a config on stdin.
-  local code
-  code="$(printf 'user = "%s:%s"\n' "$MINIO_USER" "$MINIO_PASS" | curl -sS -K - \
-    --aws-sigv4 "aws:amz:us-east-1:s3" -X PUT -o /dev/null -w '%{http_code}' \
-    "http://127.0.0.1:$MINIO_PORT/dream" 2>>"$logf" || true)"
+  # Create the bucket with curl's SigV4 signing; credentials via a config on stdin. A busy
+  # machine can report ready before the S3 layer takes writes (503): retry until the timeout.
+  local code deadline=$((SECONDS + SERVICES_TIMEOUT))
+  while :; do
+    code="$(printf 'user = "%s:%s"\n' "$MINIO_USER" "$MINIO_PASS" | curl -sS -K - \
+      --aws-sigv4 "aws:amz:us-east-1:s3" -X PUT -o /dev/null -w '%{http_code}' \
+      "http://127.0.0.1:$MINIO_PORT/dream" 2>>"$logf" || true)"
+    case "$code" in
+      200|409) code=200; break ;;  # 409: the bucket exists already
+      000|5??) [ "$SECONDS" -lt "$deadline" ] || break; sleep 0.5 ;;
+      *) break ;;
+    esac
+  done
   if [ "$code" != 200 ]; then
     echo "services: error: could not create bucket dream (HTTP $code)" >&2
     show_log_tail "$logf"
