@@ -6,7 +6,7 @@ from __future__ import annotations
 import importlib
 import logging
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,19 +19,22 @@ from services.store.objects import ObjectInfo, ObjectStore
 
 log = logging.getLogger(__name__)
 
-# Built-in stage adapters; each module registers itself on import. They are imported by name,
-# on first use, because they import the stage packages (torch, pybullet, pycolmap): the API
-# process imports this module and must not load them.
-BUILTIN_STAGE_MODULES = (
-    "services.workers.stages.ingest",
-    "services.workers.stages.taskspec",
-    "services.workers.stages.tamp",
-    "services.workers.stages.augment",
-    "services.workers.stages.render",
-    "services.workers.stages.assemble",
-    "services.workers.stages.publish",
-    "services.workers.stages.reconstruction",
-)
+# Built-in stages and the adapter module that registers each. A module is imported when a shard
+# of one of its stages first runs, never before: the adapters import the stage packages (torch,
+# pybullet, pycolmap), and the API process, which needs only the names (to know what is
+# available), runs without them.
+BUILTIN_STAGES: dict[str, str] = {
+    "ingest": "services.workers.stages.ingest",
+    "reconstruct": "services.workers.stages.reconstruction",
+    "align": "services.workers.stages.reconstruction",
+    "decompose": "services.workers.stages.reconstruction",
+    "taskspec": "services.workers.stages.taskspec",
+    "tamp": "services.workers.stages.tamp",
+    "augment": "services.workers.stages.augment",
+    "render": "services.workers.stages.render",
+    "assemble": "services.workers.stages.assemble",
+    "publish": "services.workers.stages.publish",
+}
 
 
 @dataclass
@@ -108,15 +111,43 @@ def register_stage(name: str, description: str = "") -> Callable[[StageFn], Stag
     return wrap
 
 
-def load_stages(extra_modules: str | tuple[str, ...] = "") -> dict[str, StageImpl]:
-    """Imports built-in and extra stage modules (comma-separated) and returns the registry."""
+class StageRegistry:
+    """Stage name -> implementation: the built-in stages (their adapters imported on first
+    `get`) and every stage registered with `register_stage` (extra modules, tests)."""
+
+    def names(self) -> frozenset[str]:
+        return frozenset(BUILTIN_STAGES) | frozenset(_REGISTRY)
+
+    def get(self, name: str) -> StageImpl | None:
+        module = BUILTIN_STAGES.get(name)
+        if name not in _REGISTRY and module is not None and module not in _loaded_modules:
+            importlib.import_module(module)
+            _loaded_modules.add(module)
+        return _REGISTRY.get(name)
+
+    def __getitem__(self, name: str) -> StageImpl:
+        impl = self.get(name)
+        if impl is None:
+            raise KeyError(name)
+        return impl
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.names()
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(sorted(self.names()))
+
+
+def load_stages(extra_modules: str | tuple[str, ...] = "") -> StageRegistry:
+    """The registry, with the extra stage modules (comma-separated) imported now; the
+    built-in adapters wait until a shard of theirs runs."""
     if isinstance(extra_modules, str):
         extra_modules = tuple(m.strip() for m in extra_modules.split(",") if m.strip())
-    for module in (*BUILTIN_STAGE_MODULES, *extra_modules):
+    for module in extra_modules:
         if module not in _loaded_modules:
             importlib.import_module(module)
             _loaded_modules.add(module)
-    return _REGISTRY
+    return StageRegistry()
 
 
 def scratch_dir(prefix: str) -> tempfile.TemporaryDirectory:
