@@ -39,6 +39,9 @@ class Settings(BaseSettings):
     max_manifest_bytes: int = Field(default=1024**2, gt=0)
     upload_tmp_dir: Path | None = None
     presign_expiry_s: int = Field(default=3600, ge=60, le=7 * 24 * 3600)
+    # Batches (POST /v1/batches): more lines is a 413 before any job is made; so is a bigger body.
+    max_batch_lines: int = Field(default=1000, gt=0)
+    max_batch_bytes: int = Field(default=64 * 1024**2, gt=0)
 
     # Orchestration.
     lease_s: float = Field(
@@ -64,9 +67,27 @@ class Settings(BaseSettings):
     # Caches of derived files (converted robots, convex decompositions).
     cache_dir: Path | None = Field(default=None, description="default ~/.cache/dream")
 
+    # Webhooks. Callbacks to loopback / private / link-local addresses are refused unless allowed.
+    webhook_allow_private: bool = False
+    webhook_backoff_s: list[float] = Field(
+        default=[5, 30, 120, 600, 1800, 3600],
+        min_length=1,
+        description="wait before retry n (JSON list); the last value repeats until the deadline",
+    )
+    webhook_give_up_after_s: float = Field(default=24 * 3600, gt=0)
+    webhook_timeout_s: float = Field(default=10.0, gt=0, description="one delivery attempt")
+    webhook_poll_interval_s: float = Field(
+        default=2.0, ge=0, description="workers' delivery loop; 0 disables it"
+    )
+
     # API.
     api_url: str = "http://127.0.0.1:8000"
     api_key: SecretStr | None = None
+
+    # Dashboard (/ui): signs the session cookie. Unset in development: a random secret per
+    # process (sessions end on restart); unset elsewhere: sign-in is refused until it is set.
+    session_secret: SecretStr | None = None
+    session_ttl_s: int = Field(default=8 * 3600, ge=60, le=30 * 24 * 3600)
 
     @model_validator(mode="after")
     def _refuse_placeholders_outside_development(self):
@@ -81,6 +102,15 @@ class Settings(BaseSettings):
             and (url.password or "").lower() in _PLACEHOLDER_SECRETS
         ):
             raise ValueError("DREAM_DATABASE_URL has a placeholder password; set a real one")
+        session_secret = self.session_secret
+        if session_secret is not None and (
+            session_secret.get_secret_value().lower() in _PLACEHOLDER_SECRETS
+            or len(session_secret.get_secret_value()) < 32
+        ):
+            raise ValueError(
+                "DREAM_SESSION_SECRET is a placeholder or shorter than 32 characters; "
+                "set a random one (python -c 'import secrets; print(secrets.token_urlsafe(32))')"
+            )
         return self
 
 

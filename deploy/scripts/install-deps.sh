@@ -19,6 +19,9 @@ if ! $embedded; then
   command -v redis-server >/dev/null 2>&1 || need_pkgs+=(redis-server)
   ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || need_pkgs+=(postgresql)
   command -v docker-compose >/dev/null 2>&1 || need_pkgs+=(docker-compose)
+  # The dashboard's browser test drives Debian's Chromium through its chromedriver.
+  installed chromium || need_pkgs+=(chromium)
+  installed chromium-driver || need_pkgs+=(chromium-driver)
 fi
 
 if [ ${#need_pkgs[@]} -gt 0 ]; then

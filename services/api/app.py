@@ -10,8 +10,9 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
+from services.api.dashboard import mount_dashboard
 from services.api.metrics import HTTP_LATENCY, HTTP_REQUESTS
-from services.api.routers import health, jobs, schemas
+from services.api.routers import batches, costs, health, jobs, schemas, uploads, webhooks
 from services.api.uploads import UploadTooLarge
 from services.core.errors import InvalidInput, TransientError
 from services.settings import Settings, get_settings
@@ -35,6 +36,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(schemas.router)
     app.include_router(jobs.router)
+    app.include_router(uploads.router)
+    app.include_router(batches.router)
+    app.include_router(costs.router)
+    app.include_router(webhooks.router)
+    mount_dashboard(app)
 
     @app.exception_handler(InvalidInput)
     async def _invalid(_: Request, exc: InvalidInput) -> JSONResponse:

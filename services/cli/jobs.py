@@ -1,13 +1,19 @@
-"""`dream submit`, `dream status` (against a running API) and `dream run` (a whole job embedded:
-SQLite, a local directory, in-process workers)."""
+"""`dream submit` (one job, or `--batch` many through /v1/uploads + /v1/batches), `dream status`
+(against a running API) and `dream run` (a whole job embedded: SQLite, a local directory,
+in-process workers)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
+import httpx
 import typer
+from tqdm import tqdm
 
 from services.cli.app import _echo_invalid, _setup_logging, app
 from services.cli.client import _client, _fail_http, _print_job, _watch
@@ -15,22 +21,40 @@ from services.core.errors import InvalidInput
 from services.core.manifest import parse_manifest
 from services.dataset.contact_sheet import write_contact_sheet
 from services.workers.executor import run_embedded
+from services.workers.submission import sha256_of_file
 
 
 @app.command()
 def submit(
-    video: Annotated[Path, typer.Argument(exists=True, dir_okay=False)],
-    manifest: Annotated[Path, typer.Option(exists=True, dir_okay=False)],
+    video: Annotated[Path | None, typer.Argument(exists=True, dir_okay=False)] = None,
+    manifest: Annotated[Path | None, typer.Option(exists=True, dir_okay=False)] = None,
     api: str | None = None,
     key: str | None = None,
     idempotency_key: str | None = None,
     watch: bool = False,
     fixed_still: Annotated[Path | None, typer.Option(exists=True, dir_okay=False)] = None,
     wrist_still: Annotated[Path | None, typer.Option(exists=True, dir_okay=False)] = None,
+    batch: Annotated[
+        Path | None,
+        typer.Option(
+            exists=True,
+            help="a directory of captures (each subdirectory: capture.mp4 + manifest.json "
+            "[+ fixed_camera.png, wrist_camera.png]) or a .jsonl whose lines name local files",
+        ),
+    ] = None,
 ) -> None:
     """Upload a video + manifest (+ the deployment-camera stills: by default
     fixed_camera.png / wrist_camera.png next to the video) to the API; with --watch, follow
-    the job to the end."""
+    the job to the end. With --batch, upload every file once (/v1/uploads) and submit one
+    batch (/v1/batches); idempotency keys come from the lines' content, so running it again
+    makes no new jobs; --watch shows one progress bar per job."""
+    if batch is not None:
+        if video is not None or manifest is not None:
+            raise typer.BadParameter("--batch takes neither VIDEO nor --manifest")
+        _submit_batch(batch, api, key, watch)
+        return
+    if video is None or manifest is None:
+        raise typer.BadParameter("give VIDEO and --manifest (or --batch DIR_OR_JSONL)")
     headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
     stills = _stills_for(video, fixed_still, wrist_still)
     with _client(api, key) as client, video.open("rb") as fh:
@@ -146,6 +170,12 @@ def run(
 def _stills_for(video: Path, fixed: Path | None, wrist: Path | None) -> dict[str, bytes]:
     """The deployment-camera stills to upload: given paths, else the files `dream capture
     synth` writes next to the video when they exist."""
+    return {name: path.read_bytes() for name, path in _still_paths_for(video, fixed, wrist).items()}
+
+
+def _still_paths_for(video: Path, fixed: Path | None, wrist: Path | None) -> dict[str, Path]:
+    """{"fixed_still": path, "wrist_still": path} of the stills that exist: given paths, else
+    fixed_camera.png / wrist_camera.png next to the video."""
     out = {}
     for name, given, default in (
         ("fixed_still", fixed, "fixed_camera.png"),
@@ -153,5 +183,202 @@ def _stills_for(video: Path, fixed: Path | None, wrist: Path | None) -> dict[str
     ):
         path = given or (video.parent / default)
         if path.is_file():
-            out[name] = path.read_bytes()
+            out[name] = path
     return out
+
+
+# --- dream submit --batch ------------------------------------------------------------------
+
+_LINE_STILLS = {"fixed_still": "fixed", "wrist_still": "wrist"}
+
+
+@dataclass(frozen=True)
+class LocalJob:
+    """One job of a local batch: where it came from (for messages), its files and manifest."""
+
+    label: str
+    video: Path
+    manifest: dict[str, Any]
+    stills: dict[str, Path] = field(default_factory=dict)  # fixed_still / wrist_still
+    idempotency_key: str | None = None
+
+
+def local_batch_jobs(source: Path) -> list[LocalJob]:
+    """The jobs of `dream submit --batch`: each subdirectory of a directory holding
+    capture.mp4 + manifest.json (as `dream capture synth` writes them, stills picked up
+    beside the video), or the lines of a .jsonl file, {"video": PATH, "manifest": PATH or
+    {...}, "stills": {"fixed": PATH, "wrist": PATH}, "idempotency_key": "..."} with paths
+    relative to the file. Raises typer.BadParameter naming the directory or line at fault."""
+    if source.is_dir():
+        jobs = [
+            LocalJob(
+                d.name,
+                d / "capture.mp4",
+                _read_manifest(d / "manifest.json", d.name),
+                _still_paths_for(d / "capture.mp4", None, None),
+            )
+            for d in sorted(source.iterdir())
+            if (d / "capture.mp4").is_file() and (d / "manifest.json").is_file()
+        ]
+        if not jobs:
+            raise typer.BadParameter(f"{source}: no subdirectory with capture.mp4 + manifest.json")
+        return jobs
+    jobs = []
+    for number, text in enumerate(source.read_text().splitlines(), start=1):
+        if text.strip():
+            jobs.append(_local_job_from_line(source.parent, f"{source.name}:{number}", text))
+    if not jobs:
+        raise typer.BadParameter(f"{source}: no lines")
+    return jobs
+
+
+def _read_manifest(path: Path, label: str) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise typer.BadParameter(f"{label}: cannot read manifest {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise typer.BadParameter(f"{label}: manifest {path} is not a JSON object")
+    return data
+
+
+def _local_job_from_line(base: Path, label: str, text: str) -> LocalJob:
+    try:
+        line = json.loads(text)
+    except ValueError as exc:
+        raise typer.BadParameter(f"{label}: malformed JSON: {exc}") from None
+    if not isinstance(line, dict) or "video" not in line or "manifest" not in line:
+        raise typer.BadParameter(f'{label}: expected {{"video": PATH, "manifest": ...}}')
+
+    def local(path: str, what: str) -> Path:
+        resolved = base / path
+        if not resolved.is_file():
+            raise typer.BadParameter(f"{label}: {what} {resolved} does not exist")
+        return resolved
+
+    manifest = line["manifest"]
+    if not isinstance(manifest, dict):
+        manifest = _read_manifest(local(str(manifest), "manifest"), label)
+    stills = {
+        name: local(path, name)
+        for name, short in _LINE_STILLS.items()
+        if (path := (line.get("stills") or {}).get(short))
+    }
+    return LocalJob(
+        label, local(line["video"], "video"), manifest, stills, line.get("idempotency_key")
+    )
+
+
+def _upload_file(client: httpx.Client, path: Path) -> dict[str, Any]:
+    with path.open("rb") as fh:
+        resp = client.post(
+            "/v1/uploads",
+            params={"filename": path.name},
+            content=fh,
+            headers={"Content-Type": "application/octet-stream"},
+        )
+    if resp.status_code not in (200, 201):
+        _fail_http(resp)
+    upload = resp.json()
+    state = "new" if resp.status_code == 201 else "already stored"
+    typer.echo(f"upload {upload['upload_id']}  {path}  ({upload['size']} bytes, {state})")
+    return upload
+
+
+def batch_line(job: LocalJob, uploads: dict[Path, dict[str, Any]]) -> dict[str, Any]:
+    """The JSON line of a job for /v1/batches; its idempotency key, unless the job names one, is
+    the sha256 of the manifest and the files' bytes, so the same line always has the same key."""
+    video = uploads[job.video]
+    stills = {_LINE_STILLS[name]: uploads[path]["upload_id"] for name, path in job.stills.items()}
+    key = job.idempotency_key
+    if key is None:
+        content = {
+            "manifest": job.manifest,
+            "video": video["sha256"],
+            "stills": {name: uploads[path]["sha256"] for name, path in job.stills.items()},
+        }
+        canonical = json.dumps(content, sort_keys=True, separators=(",", ":"))
+        key = "dream-cli-" + hashlib.sha256(canonical.encode()).hexdigest()
+    return {
+        "upload": video["upload_id"],
+        "manifest": job.manifest,
+        "stills": stills,
+        "idempotency_key": key,
+    }
+
+
+def _submit_batch(source: Path, api: str | None, key: str | None, watch: bool) -> None:
+    jobs = local_batch_jobs(source)
+    with _client(api, key) as client:
+        uploads: dict[Path, dict[str, Any]] = {}
+        by_sha256: dict[str, dict[str, Any]] = {}  # the same bytes at two paths: sent once
+        for job in jobs:
+            for path in (job.video, *job.stills.values()):
+                if path not in uploads:
+                    sha = sha256_of_file(path)
+                    if sha not in by_sha256:
+                        by_sha256[sha] = _upload_file(client, path)
+                    uploads[path] = by_sha256[sha]
+        body = "\n".join(json.dumps(batch_line(job, uploads)) for job in jobs) + "\n"
+        resp = client.post(
+            "/v1/batches", content=body, headers={"Content-Type": "application/x-ndjson"}
+        )
+        if resp.status_code != 201:
+            _fail_http(resp)
+        batch = resp.json()
+        typer.echo(f"batch {batch['batch_id']}: {len(batch['results'])} lines")
+        for result, job in zip(batch["results"], jobs, strict=True):
+            _print_line(result, job.label)
+        ok = all(r["status"] in (200, 202) for r in batch["results"])
+        if watch:
+            batch = _watch_batch(client, batch["batch_id"])
+            typer.echo(" ".join(f"{k}={v}" for k, v in sorted(batch["counts"].items())))
+            ok = ok and set(batch["counts"]) <= {"succeeded"}
+    raise typer.Exit(0 if ok else 1)
+
+
+def _print_line(result: dict[str, Any], label: str) -> None:
+    job = result.get("job")
+    if job:
+        replayed = " (replayed)" if result["replayed"] else ""
+        typer.echo(
+            f"  line {result['line']:>4}  {result['status']}  job {job['id']}  {label}{replayed}"
+        )
+    else:
+        typer.echo(f"  line {result['line']:>4}  {result['status']}  {label}")
+        for e in result["errors"]:
+            typer.echo(f"        {e['path']}: {e['message']}")
+
+
+def _watch_batch(client: httpx.Client, batch_id: str, interval: float = 2.0) -> dict[str, Any]:
+    """Polls the batch until all its jobs are terminal, one tqdm bar (stage shards done) per
+    job; returns the last batch report."""
+    bars: dict[str, tqdm] = {}
+    try:
+        while True:
+            resp = client.get(f"/v1/batches/{batch_id}")
+            if resp.status_code != 200:
+                _fail_http(resp)
+            batch = resp.json()
+            for result in batch["results"]:
+                job = result.get("job")
+                if not job:
+                    continue
+                bar = bars.get(job["id"])
+                if bar is None:
+                    bar = bars[job["id"]] = tqdm(
+                        total=job["shards"],
+                        desc=f"job {job['id'][:8]}",
+                        unit="shard",
+                        position=len(bars),
+                        leave=True,
+                    )
+                bar.n = job["shards_succeeded"]
+                bar.set_postfix_str(job["status"], refresh=False)
+                bar.refresh()
+            if batch["done"]:
+                return batch
+            time.sleep(interval)
+    finally:
+        for bar in bars.values():
+            bar.close()

@@ -7,12 +7,29 @@ import hashlib
 import secrets
 from collections.abc import Iterable
 from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any
 
-from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session, selectinload
 
 from services.core.costs import CostItem
-from services.store.models import ApiKey, Artifact, CostEntry, IdempotencyKey, Job, Tenant, utcnow
+from services.store.db import is_postgres
+from services.store.models import (
+    ApiKey,
+    Artifact,
+    Batch,
+    BatchLine,
+    CostEntry,
+    IdempotencyKey,
+    Job,
+    StageRun,
+    Tenant,
+    Upload,
+    WebhookDelivery,
+    WebhookEndpoint,
+    utcnow,
+)
 
 API_KEY_PREFIX = "dream_"
 
@@ -56,6 +73,29 @@ def tenant_for_api_key(session: Session, *, key: str) -> Tenant | None:
     return row[0] if row else None
 
 
+def active_api_key(session: Session, *, key: str) -> ApiKey | None:
+    """The unrevoked key record matching a plaintext key (the dashboard's sign-in)."""
+    return session.scalar(
+        select(ApiKey).where(ApiKey.key_hash == hash_api_key(key), ApiKey.revoked_at.is_(None))
+    )
+
+
+def active_api_key_by_id(session: Session, *, key_id: str, tenant_id: str) -> ApiKey | None:
+    """The key record with this id when it belongs to the tenant and is not revoked (a
+    dashboard session ends when its key is revoked)."""
+    return session.scalar(
+        select(ApiKey).where(
+            ApiKey.id == key_id, ApiKey.tenant_id == tenant_id, ApiKey.revoked_at.is_(None)
+        )
+    )
+
+
+def revoke_api_key(session: Session, *, key_id: str) -> None:
+    key = session.get(ApiKey, key_id)
+    if key is not None and key.revoked_at is None:
+        key.revoked_at = utcnow()
+
+
 def get_job(session: Session, *, tenant_id: str | None, job_id: str) -> Job | None:
     """A job by id; with tenant_id, only when it belongs to that tenant."""
     query = select(Job).where(Job.id == job_id)
@@ -71,16 +111,43 @@ class JobPage:
 
 
 def list_jobs(
-    session: Session, *, tenant_id: str, status: str | None, limit: int, offset: int
+    session: Session,
+    *,
+    tenant_id: str,
+    status: str | None,
+    limit: int,
+    offset: int,
+    text: str | None = None,
 ) -> JobPage:
+    """A page of the tenant's jobs, newest first; `text` matches inside the instruction
+    (case-insensitive)."""
     query = select(Job).where(Job.tenant_id == tenant_id)
     if status:
         query = query.where(Job.status == status)
+    if text:
+        escaped = text.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
+        query = query.where(Job.instruction.ilike(f"%{escaped}%", escape="\\"))
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
     items = session.scalars(
         query.order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)
     ).all()
     return JobPage(list(items), int(total))
+
+
+def shard_counts(session: Session, *, job_ids: list[str]) -> dict[str, tuple[int, int]]:
+    """Per job: (succeeded shards, all shards), in one query (the job list's progress)."""
+    if not job_ids:
+        return {}
+    rows = session.execute(
+        select(
+            StageRun.job_id,
+            func.count().filter(StageRun.state == "succeeded"),
+            func.count(),
+        )
+        .where(StageRun.job_id.in_(job_ids))
+        .group_by(StageRun.job_id)
+    ).all()
+    return {job_id: (int(done), int(total)) for job_id, done, total in rows}
 
 
 def get_idempotency_key(session: Session, *, tenant_id: str, key: str) -> IdempotencyKey | None:
@@ -154,3 +221,304 @@ def list_costs(session: Session, *, job_id: str) -> list[CostEntry]:
             select(CostEntry).where(CostEntry.job_id == job_id).order_by(CostEntry.id)
         ).all()
     )
+
+
+def list_jobs_created_between(
+    session: Session, *, tenant_id: str, since: datetime | None, until: datetime | None
+) -> list[Job]:
+    """A tenant's jobs created in [since, until) (either bound open when None), oldest first,
+    with their stage rows loaded."""
+    query = select(Job).where(Job.tenant_id == tenant_id).options(selectinload(Job.stages))
+    if since is not None:
+        query = query.where(Job.created_at >= since)
+    if until is not None:
+        query = query.where(Job.created_at < until)
+    return list(session.scalars(query.order_by(Job.created_at, Job.id)).all())
+
+
+def list_costs_of_jobs(session: Session, *, job_ids: Iterable[str]) -> dict[str, list[CostEntry]]:
+    """The cost entries of several jobs, by job id (every id present, possibly empty)."""
+    ids = list(job_ids)
+    out: dict[str, list[CostEntry]] = {job_id: [] for job_id in ids}
+    for start in range(0, len(ids), 500):  # bounded IN lists
+        chunk = ids[start : start + 500]
+        query = select(CostEntry).where(CostEntry.job_id.in_(chunk)).order_by(CostEntry.id)
+        for entry in session.scalars(query):
+            out[entry.job_id].append(entry)
+    return out
+
+
+WEBHOOK_PENDING, WEBHOOK_SENDING = "pending", "sending"
+WEBHOOK_SUCCEEDED, WEBHOOK_FAILED = "succeeded", "failed"
+
+
+def create_webhook_endpoint(
+    session: Session, *, tenant_id: str, url: str, events: list[str], secret: str
+) -> WebhookEndpoint:
+    endpoint = WebhookEndpoint(tenant_id=tenant_id, url=url, events=events, secret=secret)
+    session.add(endpoint)
+    session.flush()
+    return endpoint
+
+
+def list_webhook_endpoints(session: Session, *, tenant_id: str) -> list[WebhookEndpoint]:
+    """The tenant's active (not deleted) endpoints, oldest first."""
+    return list(
+        session.scalars(
+            select(WebhookEndpoint)
+            .where(WebhookEndpoint.tenant_id == tenant_id, WebhookEndpoint.disabled_at.is_(None))
+            .order_by(WebhookEndpoint.created_at, WebhookEndpoint.id)
+        ).all()
+    )
+
+
+def get_webhook_endpoint(
+    session: Session, *, tenant_id: str, endpoint_id: str
+) -> WebhookEndpoint | None:
+    """An active endpoint of this tenant (another tenant's is None, like a missing one)."""
+    return session.scalar(
+        select(WebhookEndpoint).where(
+            WebhookEndpoint.id == endpoint_id,
+            WebhookEndpoint.tenant_id == tenant_id,
+            WebhookEndpoint.disabled_at.is_(None),
+        )
+    )
+
+
+def disable_webhook_endpoint(session: Session, *, endpoint: WebhookEndpoint) -> None:
+    """Deletes an endpoint for its tenant: no new events, undelivered ones are given up."""
+    now = utcnow()
+    endpoint.disabled_at = now
+    session.execute(
+        update(WebhookDelivery)
+        .where(
+            WebhookDelivery.endpoint_id == endpoint.id,
+            WebhookDelivery.status.in_([WEBHOOK_PENDING, WEBHOOK_SENDING]),
+        )
+        .values(status=WEBHOOK_FAILED, last_error="endpoint deleted", finished_at=now)
+    )
+
+
+def list_webhook_deliveries(
+    session: Session, *, endpoint_id: str, limit: int, offset: int
+) -> list[WebhookDelivery]:
+    return list(
+        session.scalars(
+            select(WebhookDelivery)
+            .where(WebhookDelivery.endpoint_id == endpoint_id)
+            .order_by(WebhookDelivery.created_at.desc(), WebhookDelivery.id.desc())
+            .limit(limit)
+            .offset(offset)
+        ).all()
+    )
+
+
+def add_webhook_event(
+    session: Session, *, tenant_id: str, event_id: str, event_type: str, body: dict[str, Any]
+) -> list[WebhookDelivery]:
+    """Writes one outbox row per active endpoint of the tenant subscribed to `event_type`, in
+    the caller's transaction (the one that made the event true), due now."""
+    now = utcnow()
+    rows = []
+    for endpoint in list_webhook_endpoints(session, tenant_id=tenant_id):
+        if event_type not in (endpoint.events or []):
+            continue
+        row = WebhookDelivery(
+            endpoint_id=endpoint.id,
+            event_id=event_id,
+            event_type=event_type,
+            payload=body,
+            status=WEBHOOK_PENDING,
+            attempts=0,
+            next_attempt_at=now,
+            attempts_log=[],
+            created_at=now,
+        )
+        session.add(row)
+        rows.append(row)
+    session.flush()
+    return rows
+
+
+def claim_due_webhook_deliveries(
+    session: Session, *, now: datetime, claim_s: float, limit: int
+) -> list[tuple[WebhookDelivery, WebhookEndpoint]]:
+    """Takes up to `limit` deliveries whose next attempt is due (pending, or sending with a
+    claim that expired because its worker was lost): one more attempt counted, claimed until
+    now + claim_s. FOR UPDATE SKIP LOCKED on Postgres, so concurrent workers take disjoint rows;
+    the caller commits before sending."""
+    query = (
+        select(WebhookDelivery)
+        .where(
+            WebhookDelivery.status.in_([WEBHOOK_PENDING, WEBHOOK_SENDING]),
+            WebhookDelivery.next_attempt_at <= now,
+        )
+        .order_by(WebhookDelivery.next_attempt_at, WebhookDelivery.id)
+        .limit(limit)
+    )
+    if is_postgres(session):
+        query = query.with_for_update(skip_locked=True)
+    claimed = []
+    for row in session.scalars(query).all():
+        endpoint = session.get(WebhookEndpoint, row.endpoint_id)
+        row.status = WEBHOOK_SENDING
+        row.attempts += 1
+        row.next_attempt_at = now + timedelta(seconds=claim_s)
+        claimed.append((row, endpoint))
+    session.flush()
+    return claimed
+
+
+def record_webhook_attempt(
+    session: Session,
+    *,
+    delivery_id: int,
+    attempt: int,
+    status: str,
+    next_attempt_at: datetime | None,
+    status_code: int | None,
+    error: str | None,
+    log_entry: dict[str, Any],
+) -> bool:
+    """Stores one attempt's outcome; False (nothing written) when the row moved on meanwhile
+    (deleted endpoint, or a later claim after this one's expired)."""
+    row = session.get(WebhookDelivery, delivery_id)
+    if row is None or row.status != WEBHOOK_SENDING or row.attempts != attempt:
+        return False
+    row.status, row.next_attempt_at = status, next_attempt_at
+    row.last_status_code, row.last_error = status_code, error
+    row.attempts_log = [*(row.attempts_log or []), log_entry]
+    if status in (WEBHOOK_SUCCEEDED, WEBHOOK_FAILED):
+        row.finished_at = utcnow()
+    return True
+
+
+def get_upload(session: Session, *, tenant_id: str, upload_id: str) -> Upload | None:
+    """An upload by id, only when it belongs to that tenant."""
+    return session.scalar(
+        select(Upload).where(Upload.id == upload_id, Upload.tenant_id == tenant_id)
+    )
+
+
+def get_upload_by_sha256(session: Session, *, tenant_id: str, sha256: str) -> Upload | None:
+    return session.scalar(
+        select(Upload).where(Upload.tenant_id == tenant_id, Upload.sha256 == sha256)
+    )
+
+
+def create_upload(
+    session: Session,
+    *,
+    tenant_id: str,
+    sha256: str,
+    size: int,
+    kind: str,
+    filename: str,
+    key: str,
+    probe: dict[str, Any],
+) -> Upload:
+    """Raises IntegrityError when the tenant already has an upload with these bytes."""
+    upload = Upload(
+        tenant_id=tenant_id,
+        sha256=sha256,
+        size=size,
+        kind=kind,
+        filename=filename,
+        key=key,
+        probe=probe,
+    )
+    session.add(upload)
+    session.flush()
+    return upload
+
+
+def claim_stills_pairing(session: Session, *, upload_id: str, pairing: str) -> str:
+    """Sets the upload's stills pairing when it has none yet (one conditional UPDATE, so two
+    concurrent claims cannot both win); returns the pairing in force afterwards."""
+    session.execute(
+        update(Upload)
+        .where(Upload.id == upload_id, Upload.stills_pairing.is_(None))
+        .values(stills_pairing=pairing)
+    )
+    return session.scalar(select(Upload.stills_pairing).where(Upload.id == upload_id)) or ""
+
+
+def create_batch(session: Session, *, tenant_id: str, line_count: int) -> Batch:
+    batch = Batch(tenant_id=tenant_id, line_count=line_count)
+    session.add(batch)
+    session.flush()
+    return batch
+
+
+def get_batch(session: Session, *, tenant_id: str, batch_id: str) -> Batch | None:
+    """A batch by id, only when it belongs to that tenant."""
+    return session.scalar(select(Batch).where(Batch.id == batch_id, Batch.tenant_id == tenant_id))
+
+
+def add_batch_line(
+    session: Session,
+    *,
+    batch_id: str,
+    line: int,
+    status: int,
+    job_id: str | None = None,
+    replayed: bool = False,
+    errors: list[dict[str, Any]] | None = None,
+) -> None:
+    session.add(
+        BatchLine(
+            batch_id=batch_id,
+            line=line,
+            status=status,
+            job_id=job_id,
+            replayed=replayed,
+            errors=errors or [],
+        )
+    )
+
+
+def list_batch_lines(session: Session, *, batch_id: str) -> list[BatchLine]:
+    return list(
+        session.scalars(
+            select(BatchLine).where(BatchLine.batch_id == batch_id).order_by(BatchLine.line)
+        ).all()
+    )
+
+
+@dataclass(frozen=True)
+class BatchJobProgress:
+    job: Job
+    shards: int
+    shards_succeeded: int
+
+
+def batch_job_progress(session: Session, *, batch_id: str) -> list[BatchJobProgress]:
+    """Each distinct job of a batch with its stage-shard counts (total, succeeded), in line
+    order; two queries whatever the batch size."""
+    job_ids = list(
+        dict.fromkeys(
+            session.scalars(
+                select(BatchLine.job_id)
+                .where(BatchLine.batch_id == batch_id, BatchLine.job_id.is_not(None))
+                .order_by(BatchLine.line)
+            ).all()
+        )
+    )
+    if not job_ids:
+        return []
+    jobs = {j.id: j for j in session.scalars(select(Job).where(Job.id.in_(job_ids))).all()}
+    totals: dict[str, int] = {}
+    succeeded: dict[str, int] = {}
+    for job_id, state, n in session.execute(
+        select(StageRun.job_id, StageRun.state, func.count())
+        .where(StageRun.job_id.in_(job_ids))
+        .group_by(StageRun.job_id, StageRun.state)
+    ).all():
+        totals[job_id] = totals.get(job_id, 0) + n
+        if state == "succeeded":
+            succeeded[job_id] = n
+    return [
+        BatchJobProgress(jobs[j], totals.get(j, 0), succeeded.get(j, 0))
+        for j in job_ids
+        if j in jobs
+    ]

@@ -6,6 +6,7 @@ caller (Celery task, API route or embedded executor) enqueues them after commit.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ from services.core.manifest import Generation
 from services.store import repo
 from services.store.db import is_postgres
 from services.store.models import Job, StageRun, utcnow
+from services.workers.webhooks import emit_dataset_published, emit_job_finished
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +131,7 @@ def _fail_job(session: Session, job: Job, reason: str, now: datetime) -> None:
     job.status = JobState.FAILED
     job.error = reason
     job.finished_at = now
+    emit_job_finished(session, job=job)  # the outbox row commits with the terminal state
     session.execute(
         update(StageRun)
         .where(
@@ -199,6 +202,7 @@ def advance_job(
         job.status = JobState.SUCCEEDED
         job.finished_at = now
         job.error = None
+        emit_job_finished(session, job=job)  # the outbox row commits with the terminal state
         return []
 
     ready: list[ShardRef] = []
@@ -344,6 +348,7 @@ def claim_shard(
     row.started_at = now
     row.lease_expires_at = now + timedelta(seconds=lease_s)
     row.error = None
+    row.progress, row.progress_message, row.progress_at = None, None, None
     if job.status == JobState.QUEUED:
         job.status = JobState.RUNNING
     return Claim("run", "claimed", row.id, row.attempts)
@@ -359,6 +364,37 @@ def renew_lease(session: Session, *, stage_run_id: int, worker_id: str, lease_s:
             StageRun.state == StageState.RUNNING,
         )
         .values(lease_expires_at=utcnow() + timedelta(seconds=lease_s))
+    )
+    return result.rowcount == 1
+
+
+PROGRESS_MESSAGE_MAX_CHARS = 500
+
+
+def record_progress(
+    session: Session,
+    *,
+    stage_run_id: int,
+    worker_id: str,
+    fraction: float,
+    message: str,
+    reported_at: datetime,
+) -> bool:
+    """Stores what a running shard last reported (fraction clamped to [0, 1]); only the worker
+    holding the RUNNING row writes, so a lost worker cannot overwrite its successor's progress.
+    False when this worker no longer holds it."""
+    result = session.execute(
+        update(StageRun)
+        .where(
+            StageRun.id == stage_run_id,
+            StageRun.worker_id == worker_id,
+            StageRun.state == StageState.RUNNING,
+        )
+        .values(
+            progress=min(max(fraction, 0.0), 1.0) if math.isfinite(fraction) else 0.0,
+            progress_message=message[:PROGRESS_MESSAGE_MAX_CHARS],
+            progress_at=reported_at,
+        )
     )
     return result.rowcount == 1
 
@@ -398,6 +434,8 @@ def complete_shard(
     row.state, row.finished_at = StageState.SUCCEEDED, now
     row.metrics, row.wall_s, row.cpu_s = metrics, wall_s, cpu_s
     row.lease_expires_at, row.error = None, None
+    if row.stage == "publish":
+        emit_dataset_published(session, row=row)
     return advance_job(session, job_id=row.job_id, available=available)
 
 

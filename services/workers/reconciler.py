@@ -10,6 +10,7 @@ from celery import signals
 
 from services.settings import get_settings
 from services.workers.tasks import reconcile_once
+from services.workers.webhooks import start_delivery_loop, stop_delivery_loop
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +54,7 @@ def _start_reconciler_in_pool_child(**_kwargs) -> None:
     global _reconciler
     _reconciler = None  # a thread object inherited through fork is not running here
     _start_reconciler_here()
+    start_delivery_loop(after_fork=True)
 
 
 @signals.worker_ready.connect
@@ -61,9 +63,11 @@ def _start_reconciler_without_prefork(sender=None, **_kwargs) -> None:
     if pool is not None and type(pool).__module__.endswith("prefork"):
         return
     _start_reconciler_here()
+    start_delivery_loop()
 
 
 @signals.worker_shutdown.connect
 def _stop_reconciler(**_kwargs) -> None:
     if _reconciler is not None:
         _reconciler.stop()
+    stop_delivery_loop()

@@ -9,6 +9,7 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import datetime
 from functools import cached_property
 from pathlib import Path
 
@@ -20,11 +21,11 @@ from services.core.errors import DreamError, StageUnavailable, TransientError
 from services.core.manifest import WorkspaceManifest
 from services.settings import Settings
 from services.store.db import session_scope
-from services.store.models import Job, StageRun
+from services.store.models import Job, StageRun, utcnow
 from services.store.objects import ObjectStore, object_store_from_settings
 from services.workers import orchestrator
 from services.workers.orchestrator import ShardRef
-from services.workers.registry import ShardContext, StageImpl, load_stages, scratch_dir
+from services.workers.registry import ShardContext, StageRegistry, load_stages, scratch_dir
 
 log = logging.getLogger(__name__)
 
@@ -35,12 +36,12 @@ class Runtime:
 
     settings: Settings
     store: ObjectStore
-    stages: dict[str, StageImpl]
+    stages: StageRegistry
     worker_kind: str = "cpu"
 
     @cached_property
     def available(self) -> frozenset[str]:
-        return frozenset(self.stages)
+        return self.stages.names()
 
     def session(self):
         return session_scope(self.settings.database_url)
@@ -63,27 +64,60 @@ class ShardResult:
     message: str = ""
 
 
+# A running shard's reported progress reaches the database at most this often.
+PROGRESS_INTERVAL_S = 1.0
+
+
 class _LeaseKeeper(threading.Thread):
-    """Renews the shard's lease every lease/3 seconds while the stage runs."""
+    """Renews the shard's lease every lease/3 seconds while the stage runs, and writes the
+    latest progress the stage reported (`report`, called from the stage's thread) at most every
+    PROGRESS_INTERVAL_S, so the dashboard sees a long shard move."""
 
     def __init__(self, rt: Runtime, stage_run_id: int, worker_id: str) -> None:
         super().__init__(daemon=True, name=f"lease-{stage_run_id}")
         self._rt, self._id, self._worker = rt, stage_run_id, worker_id
         self._stop_event = threading.Event()
+        self._lock = threading.Lock()
+        self._latest: tuple[float, str, datetime] | None = None
+
+    def report(self, fraction: float, message: str) -> None:
+        with self._lock:  # only the latest report is kept; older unwritten ones are dropped
+            self._latest = (float(fraction), str(message), utcnow())
+
+    def _take_latest(self) -> tuple[float, str, datetime] | None:
+        with self._lock:
+            latest, self._latest = self._latest, None
+            return latest
 
     def run(self) -> None:
-        period = self._rt.settings.lease_s / 3
-        while not self._stop_event.wait(period):
+        lease_s = self._rt.settings.lease_s
+        renew_every = lease_s / 3
+        next_renewal = time.monotonic() + renew_every
+        while not self._stop_event.wait(min(PROGRESS_INTERVAL_S, renew_every)):
+            latest = self._take_latest()
+            renew = time.monotonic() >= next_renewal
+            if latest is None and not renew:
+                continue
             try:
                 with self._rt.session() as s:
-                    orchestrator.renew_lease(
-                        s,
-                        stage_run_id=self._id,
-                        worker_id=self._worker,
-                        lease_s=self._rt.settings.lease_s,
-                    )
-            except SQLAlchemyError as exc:  # the next renewal may succeed; the lease has slack
-                log.warning("lease renewal of shard %s failed: %s", self._id, exc)
+                    if renew:
+                        orchestrator.renew_lease(
+                            s, stage_run_id=self._id, worker_id=self._worker, lease_s=lease_s
+                        )
+                    if latest is not None:
+                        fraction, message, reported_at = latest
+                        orchestrator.record_progress(
+                            s,
+                            stage_run_id=self._id,
+                            worker_id=self._worker,
+                            fraction=fraction,
+                            message=message,
+                            reported_at=reported_at,
+                        )
+                if renew:
+                    next_renewal = time.monotonic() + renew_every
+            except SQLAlchemyError as exc:  # the next tick tries again; the lease has slack
+                log.warning("lease renewal / progress of shard %s failed: %s", self._id, exc)
 
     def stop(self) -> None:
         self._stop_event.set()
@@ -91,6 +125,20 @@ class _LeaseKeeper(threading.Thread):
 
 def retry_backoff_s(retry_number: int) -> float:
     return min(2.0**retry_number, 60.0)
+
+
+def _progress_sink(
+    keeper: _LeaseKeeper, extra: Callable[[float, str], None] | None
+) -> Callable[[float, str], None]:
+    """ctx.progress: recorded for the dashboard by the lease keeper, and passed on to the
+    caller's callback (the embedded executor's progress bars) when there is one."""
+
+    def report(fraction: float, message: str) -> None:
+        keeper.report(fraction, message)
+        if extra is not None:
+            extra(fraction, message)
+
+    return report
 
 
 def execute_shard(
@@ -145,7 +193,7 @@ def execute_shard(
                 manifest=WorkspaceManifest.model_validate(manifest_data),
                 store=rt.store,
                 workdir=Path(tmp),
-                progress=progress or (lambda fraction, message: None),
+                progress=_progress_sink(keeper, progress),
                 settings=rt.settings,
             )
             outcome = impl.run(ctx)
@@ -153,6 +201,7 @@ def execute_shard(
         error = exc
     finally:
         keeper.stop()
+        keeper.join(timeout=10)  # a progress write in flight lands before the result does
     wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
     costs = machine_costs(wall_s, cpu_s, rt.worker_kind)
 

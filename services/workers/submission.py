@@ -1,5 +1,6 @@
 """Turning an upload into a job, shared by the API and the embedded executor: probe the video,
-store it, create the job's rows, enqueue its roots -- all or nothing."""
+store it, create the job's rows, enqueue its roots -- all or nothing. Also from a video already
+stored by POST /v1/uploads (a batch line), which is referenced, not copied."""
 
 from __future__ import annotations
 
@@ -8,11 +9,13 @@ import json
 import logging
 import re
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import delete
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
 from services.core.costs import human_costs_at_submission
 from services.core.dag import DagNode, plan_job_dag
@@ -20,7 +23,7 @@ from services.core.errors import InvalidInput, TransientError
 from services.core.manifest import WorkspaceManifest
 from services.reconstruction.frames import probe_video
 from services.store import repo
-from services.store.models import Job, new_id
+from services.store.models import Job, Upload, new_id
 from services.workers import orchestrator
 from services.workers.orchestrator import ShardRef
 
@@ -50,14 +53,57 @@ class UploadedVideo:
 
 
 @dataclass(frozen=True)
+class StoredUpload:
+    """An upload already in the object store (POST /v1/uploads): a video or a still image."""
+
+    id: str
+    key: str
+    filename: str
+    size: int
+    sha256: str
+    kind: str  # video | image
+    probe: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_record(cls, record: Upload) -> StoredUpload:
+        return cls(
+            record.id,
+            record.key,
+            record.filename,
+            record.size,
+            record.sha256,
+            record.kind,
+            dict(record.probe or {}),
+        )
+
+
+@dataclass(frozen=True)
 class SubmitResult:
     job_id: str
     created: bool
 
 
-def request_fingerprint(manifest: WorkspaceManifest, video_sha256: str) -> str:
+# The deployment-camera stills a job can have (the multipart parts of POST /v1/jobs).
+STILL_NAMES = ("fixed_still", "wrist_still")
+
+
+def request_fingerprint(
+    manifest: WorkspaceManifest, video_sha256: str, stills_sha256: Mapping[str, str] | None = None
+) -> str:
+    """What an idempotency key is bound to: the manifest, the video's bytes and, when given,
+    the stills' bytes ({"fixed_still": sha256, ...}); without stills the hash of a batch line
+    equals that of the same multipart submission."""
     canonical = json.dumps(manifest.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(f"{canonical}\n{video_sha256}".encode()).hexdigest()
+    text = f"{canonical}\n{video_sha256}"
+    if stills_sha256:
+        text += "\n" + ";".join(f"{n}={stills_sha256[n]}" for n in sorted(stills_sha256))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def stills_pairing(stills_sha256: Mapping[str, str]) -> str:
+    """The stills a video's jobs read, as stored on its upload row:
+    "fixed_still=<sha256>;wrist_still=-" ("-": none)."""
+    return ";".join(f"{n}={stills_sha256.get(n) or '-'}" for n in STILL_NAMES)
 
 
 def _safe_filename(name: str) -> str:
@@ -96,7 +142,6 @@ def submit_job(
 
     probe = probe_video(video.path)
     job_id = new_id()
-    nodes = dag if dag is not None else plan_job_dag(manifest.generation)
     upload_key = f"uploads/{tenant_id}/{job_id}/{_safe_filename(video.filename)}"
     rt.store.put_file(upload_key, video.path)
     try:
@@ -106,28 +151,20 @@ def submit_job(
         _discard_upload(rt, upload_key)
         raise
     try:
-        with rt.session() as s:
-            _, ready = orchestrator.create_job(
-                s,
-                job_id=job_id,
-                tenant_id=tenant_id,
-                manifest=manifest.model_dump(mode="json"),
-                dag=nodes,
-                upload_key=upload_key,
-                upload_filename=video.filename,
-                upload_size=video.size,
-                upload_sha256=video.sha256,
-                video_probe=probe.to_dict(),
-                human_costs=human_costs_at_submission(manifest, probe.duration_s),
-            )
-            if idempotency_key:
-                repo.save_idempotency_key(
-                    s,
-                    tenant_id=tenant_id,
-                    key=idempotency_key,
-                    request_sha256=fingerprint,
-                    job_id=job_id,
-                )
+        ready = _create_job_records(
+            rt,
+            job_id=job_id,
+            tenant_id=tenant_id,
+            manifest=manifest,
+            nodes=dag if dag is not None else plan_job_dag(manifest.generation),
+            upload_key=upload_key,
+            filename=video.filename,
+            size=video.size,
+            sha256=video.sha256,
+            probe=probe.to_dict(),
+            idempotency_key=idempotency_key,
+            fingerprint=fingerprint,
+        )
     except IntegrityError:
         _discard_upload(rt, upload_key)
         existing = _idempotent_job(rt, tenant_id, idempotency_key or "", fingerprint)
@@ -144,6 +181,135 @@ def submit_job(
         _discard_job(rt, job_id, upload_key)
         raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
     return SubmitResult(job_id, created=True)
+
+
+def submit_job_from_upload(
+    rt,
+    *,
+    tenant_id: str,
+    manifest: WorkspaceManifest,
+    video: StoredUpload,
+    stills: Mapping[str, StoredUpload] | None = None,
+    idempotency_key: str | None = None,
+    enqueue: Callable[[list[ShardRef]], None],
+    dag: list[DagNode] | None = None,
+    on_created: Callable[[Session, str], None] | None = None,
+) -> SubmitResult:
+    """Creates a job from a video stored by POST /v1/uploads, with deployment stills that are
+    uploads too ("fixed_still" / "wrist_still" -> image upload). The video is not copied: the
+    job reads it at the upload's key and its stills beside it (still_key), so the first job of
+    a video fixes the stills of all its jobs and a later job naming other stills is refused
+    (InvalidInput at path "stills"). `on_created(session, job_id)` runs inside the job's own
+    transaction. Raises IdempotencyConflict, InvalidInput, StorageError or BrokerUnavailable;
+    on failure no job row is kept (the upload stays: it is shared)."""
+    stills = dict(stills or {})
+    shas = {name: still.sha256 for name, still in stills.items()}
+    fingerprint = request_fingerprint(manifest, video.sha256, shas)
+    if idempotency_key:
+        existing = _idempotent_job(rt, tenant_id, idempotency_key, fingerprint)
+        if existing:
+            return SubmitResult(existing, created=False)
+    _bind_stills(rt, video, stills)
+    job_id = new_id()
+    try:
+        ready = _create_job_records(
+            rt,
+            job_id=job_id,
+            tenant_id=tenant_id,
+            manifest=manifest,
+            nodes=dag if dag is not None else plan_job_dag(manifest.generation),
+            upload_key=video.key,
+            filename=video.filename,
+            size=video.size,
+            sha256=video.sha256,
+            probe=video.probe,
+            idempotency_key=idempotency_key,
+            fingerprint=fingerprint,
+            on_created=on_created,
+        )
+    except IntegrityError:
+        existing = _idempotent_job(rt, tenant_id, idempotency_key or "", fingerprint)
+        if existing:  # a concurrent request with the same key won the race
+            return SubmitResult(existing, created=False)
+        raise
+    try:
+        enqueue(ready)
+    except Exception as exc:
+        _discard_job(rt, job_id, None)
+        raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
+    return SubmitResult(job_id, created=True)
+
+
+def _bind_stills(rt, video: StoredUpload, stills: Mapping[str, StoredUpload]) -> None:
+    """Claims the video's stills pairing (first job wins) and puts the stills beside it."""
+    pairing = stills_pairing({name: still.sha256 for name, still in stills.items()})
+    with rt.session() as s:
+        in_force = repo.claim_stills_pairing(s, upload_id=video.id, pairing=pairing)
+    if in_force != pairing:
+        message = (
+            f"upload {video.id} already has jobs with other deployment stills "
+            f"({_describe_pairing(in_force)}; this line: {_describe_pairing(pairing)}); every "
+            "job of one stored video reads the same stills"
+        )
+        raise InvalidInput(message, errors=[{"path": "stills", "message": message}])
+    for name, still in stills.items():
+        key = still_key(video.key, name)
+        if not rt.store.exists(key):  # also repairs a put that failed after an earlier claim
+            rt.store.put_bytes(key, rt.store.get_bytes(still.key))
+
+
+def _describe_pairing(pairing: str) -> str:
+    """A pairing for people: "fixed_still sha256 1a2b3c4d5e6f..., no wrist_still"."""
+    parts = []
+    for item in pairing.split(";"):
+        name, _, sha = item.partition("=")
+        parts.append(f"no {name}" if sha in ("", "-") else f"{name} sha256 {sha[:12]}...")
+    return ", ".join(parts)
+
+
+def _create_job_records(
+    rt,
+    *,
+    job_id: str,
+    tenant_id: str,
+    manifest: WorkspaceManifest,
+    nodes: list[DagNode],
+    upload_key: str,
+    filename: str,
+    size: int,
+    sha256: str,
+    probe: dict[str, Any],
+    idempotency_key: str | None,
+    fingerprint: str,
+    on_created: Callable[[Session, str], None] | None = None,
+) -> list[ShardRef]:
+    """The job's rows, its idempotency key and what on_created adds, in one transaction;
+    returns the shards to enqueue. Raises IntegrityError when the key was taken meanwhile."""
+    with rt.session() as s:
+        _, ready = orchestrator.create_job(
+            s,
+            job_id=job_id,
+            tenant_id=tenant_id,
+            manifest=manifest.model_dump(mode="json"),
+            dag=nodes,
+            upload_key=upload_key,
+            upload_filename=filename,
+            upload_size=size,
+            upload_sha256=sha256,
+            video_probe=probe,
+            human_costs=human_costs_at_submission(manifest, float(probe.get("duration_s", 0.0))),
+        )
+        if idempotency_key:
+            repo.save_idempotency_key(
+                s,
+                tenant_id=tenant_id,
+                key=idempotency_key,
+                request_sha256=fingerprint,
+                job_id=job_id,
+            )
+        if on_created is not None:
+            on_created(s, job_id)
+    return ready
 
 
 def _idempotent_job(rt, tenant_id: str, key: str, fingerprint: str) -> str | None:
@@ -172,10 +338,12 @@ def _discard_upload(rt, key: str) -> None:
         log.error("could not delete orphaned upload %s: %s", key, exc)
 
 
-def _discard_job(rt, job_id: str, upload_key: str) -> None:
+def _discard_job(rt, job_id: str, upload_key: str | None) -> None:
+    """Deletes a job that could not be enqueued, and its upload when the job owns it."""
     try:
         with rt.session() as s:
             s.execute(delete(Job).where(Job.id == job_id))
     except Exception as exc:
         log.error("could not delete job %s after a broker failure: %s", job_id, exc)
-    _discard_upload(rt, upload_key)
+    if upload_key is not None:
+        _discard_upload(rt, upload_key)

@@ -17,6 +17,7 @@ from services.core.dag import DagNode, Queue
 from services.core.manifest import parse_manifest
 from services.store.models import Job, StageRun
 from services.workers.executor import local_tenant_id
+from tests.e2e.cost_checks import assert_costs_add_up
 from tests.e2e.helpers import run_embedded_job
 
 pytestmark = pytest.mark.e2e
@@ -116,6 +117,9 @@ def test_accepted_trials_become_a_published_lerobot_dataset(tmp_path, small_vide
     assert tuple(frame["observation.images.front"].shape) == (3, 72, 96)
     assert tuple(frame["observation.images.wrist"].shape) == (3, 72, 96)
     assert "README.md" in {f["path"] for f in manifest["files"]}
+    # The costs endpoint on this job: fixed + marginal add up to the recorded machine time.
+    costs = assert_costs_add_up(rt, job.id)
+    assert costs["accepted_demos"]["count"] == manifest["episodes"]
 
 
 def _get(store, key: str, tmp_path: Path) -> Path:
