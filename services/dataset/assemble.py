@@ -17,6 +17,7 @@ from typing import Any
 import services
 from services.core.manifest import Generation
 from services.core.scene import SceneDescription
+from services.dataset.writer import canonical_stats_json
 
 COMPLETION_MANIFEST = "_dream_complete.json"
 
@@ -55,6 +56,7 @@ def merge_shard_datasets(
             roots=[Path(r) for r in shard_roots],
             aggr_root=out_root,
         )
+        canonical_stats_json(out_root)
     meta = LeRobotDatasetMetadata(repo_id, root=out_root)
     return DatasetSummary(out_root, repo_id, meta.total_episodes, meta.total_frames, meta.fps)
 

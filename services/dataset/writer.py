@@ -5,6 +5,7 @@ command, or an end-effector pose action), one task string per episode."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -132,12 +133,24 @@ def write_dataset(
             ds.save_episode()
             n_eps += 1
         ds.finalize()
+    canonical_stats_json(root)
     return n_eps, n_frames
+
+
+def canonical_stats_json(root: str | Path) -> Path:
+    """Rewrite root/meta/stats.json with sorted keys (lerobot's indent kept). lerobot builds the
+    feature keys of its aggregated stats from a set, so their order, and the file's bytes,
+    changed with PYTHONHASHSEED from one process to the next; the content is the same."""
+    path = Path(root) / "meta" / "stats.json"
+    stats = json.loads(path.read_text(encoding="utf-8"))
+    path.write_text(json.dumps(stats, indent=4, ensure_ascii=False, sort_keys=True))
+    return path
 
 
 __all__ = [
     "CAMERAS",
     "EpisodeRecord",
+    "canonical_stats_json",
     "dataset_features",
     "state_and_action",
     "write_dataset",

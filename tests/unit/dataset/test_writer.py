@@ -4,6 +4,7 @@ rewrite replaces instead of appending."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -154,3 +155,18 @@ def test_end_effector_actions_are_the_next_tcp_pose():
     np.testing.assert_array_equal(action[:, 7], [0.0, 0.0, 0.0])
     names = dataset_features(W, H, JOINTS, action_space="ee")["action"]["names"]
     assert names == ["x", "y", "z", "qw", "qx", "qy", "qz", "gripper"]
+
+
+def test_stats_json_is_rewritten_with_sorted_keys_whatever_order_lerobot_wrote(tmp_path):
+    from services.dataset.writer import canonical_stats_json
+
+    texts = []
+    for order in (("b", "a"), ("a", "b")):
+        root = tmp_path / "".join(order)
+        (root / "meta").mkdir(parents=True)
+        stats = {k: {"max": [1.0], "min": [0.0]} for k in order}
+        (root / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+        texts.append(canonical_stats_json(root).read_bytes())
+    assert texts[0] == texts[1]
+    same = {"max": [1.0], "min": [0.0]}
+    assert json.loads(texts[0]) == {"a": same, "b": same}
