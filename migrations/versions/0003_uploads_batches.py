@@ -25,7 +25,6 @@ def upgrade() -> None:
         sa.Column("filename", sa.String(length=256), nullable=False),
         sa.Column("key", sa.String(length=1024), nullable=False),
         sa.Column("probe", sa.JSON(), nullable=False),
-        sa.Column("stills_pairing", sa.String(length=200), nullable=True),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
             ["tenant_id"],

@@ -240,8 +240,8 @@ class WebhookDelivery(Base):
 
 class Upload(Base):
     """A tenant's content-addressed upload: a capture video or a deployment-camera still
-    (PNG/JPEG), stored once per (tenant, sha256) under `key`. `stills_pairing` is fixed by the
-    first job made from a video: the stills its jobs read beside it (see submission.py)."""
+    (PNG/JPEG), stored once per (tenant, sha256) under `key` and shared by the jobs made from
+    it; each job keeps its own copy of its stills (see submission.still_key)."""
 
     __tablename__ = "uploads"
     __table_args__ = (UniqueConstraint("tenant_id", "sha256", name="uq_uploads_tenant_sha256"),)
@@ -254,7 +254,6 @@ class Upload(Base):
     filename: Mapped[str] = mapped_column(String(256), default="")
     key: Mapped[str] = mapped_column(String(1024))
     probe: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    stills_pairing: Mapped[str | None] = mapped_column(String(200), default=None)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 

@@ -432,17 +432,6 @@ def create_upload(
     return upload
 
 
-def claim_stills_pairing(session: Session, *, upload_id: str, pairing: str) -> str:
-    """Sets the upload's stills pairing when it has none yet (one conditional UPDATE, so two
-    concurrent claims cannot both win); returns the pairing in force afterwards."""
-    session.execute(
-        update(Upload)
-        .where(Upload.id == upload_id, Upload.stills_pairing.is_(None))
-        .values(stills_pairing=pairing)
-    )
-    return session.scalar(select(Upload.stills_pairing).where(Upload.id == upload_id)) or ""
-
-
 def create_batch(session: Session, *, tenant_id: str, line_count: int) -> Batch:
     batch = Batch(tenant_id=tenant_id, line_count=line_count)
     session.add(batch)

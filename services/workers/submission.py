@@ -1,6 +1,7 @@
 """Turning an upload into a job, shared by the API and the embedded executor: probe the video,
 store it, create the job's rows, enqueue its roots -- all or nothing. Also from a video already
-stored by POST /v1/uploads (a batch line), which is referenced, not copied."""
+stored by POST /v1/uploads (a batch line), which is referenced, not copied; a job's stills are
+always its own (still_key)."""
 
 from __future__ import annotations
 
@@ -83,10 +84,6 @@ class SubmitResult:
     created: bool
 
 
-# The deployment-camera stills a job can have (the multipart parts of POST /v1/jobs).
-STILL_NAMES = ("fixed_still", "wrist_still")
-
-
 def request_fingerprint(
     manifest: WorkspaceManifest, video_sha256: str, stills_sha256: Mapping[str, str] | None = None
 ) -> str:
@@ -98,12 +95,6 @@ def request_fingerprint(
     if stills_sha256:
         text += "\n" + ";".join(f"{n}={stills_sha256[n]}" for n in sorted(stills_sha256))
     return hashlib.sha256(text.encode()).hexdigest()
-
-
-def stills_pairing(stills_sha256: Mapping[str, str]) -> str:
-    """The stills a video's jobs read, as stored on its upload row:
-    "fixed_still=<sha256>;wrist_still=-" ("-": none)."""
-    return ";".join(f"{n}={stills_sha256.get(n) or '-'}" for n in STILL_NAMES)
 
 
 def _safe_filename(name: str) -> str:
@@ -131,8 +122,8 @@ def submit_job(
     stills: Mapping[str, bytes] | None = None,
 ) -> SubmitResult:
     """Creates a job from a validated manifest and a local video file (and optional
-    deployment-camera stills: "fixed_still" / "wrist_still" -> PNG or JPEG bytes, stored
-    next to the video as stills/<name>). Raises NotAVideoError, IdempotencyConflict,
+    deployment-camera stills: "fixed_still" / "wrist_still" -> PNG or JPEG bytes, stored at
+    still_key(job_id, name)). Raises NotAVideoError, IdempotencyConflict,
     StorageError or BrokerUnavailable; on any failure nothing is kept."""
     fingerprint = request_fingerprint(manifest, video.sha256)
     if idempotency_key:
@@ -146,9 +137,9 @@ def submit_job(
     rt.store.put_file(upload_key, video.path)
     try:
         for name, data in (stills or {}).items():
-            rt.store.put_bytes(still_key(upload_key, name), data)
+            rt.store.put_bytes(still_key(job_id, name), data)
     except BaseException:
-        _discard_upload(rt, upload_key)
+        _discard_objects(rt, job_id, upload_key)
         raise
     try:
         ready = _create_job_records(
@@ -166,13 +157,13 @@ def submit_job(
             fingerprint=fingerprint,
         )
     except IntegrityError:
-        _discard_upload(rt, upload_key)
+        _discard_objects(rt, job_id, upload_key)
         existing = _idempotent_job(rt, tenant_id, idempotency_key or "", fingerprint)
         if existing:  # a concurrent request with the same key won the race
             return SubmitResult(existing, created=False)
         raise
     except BaseException:
-        _discard_upload(rt, upload_key)
+        _discard_objects(rt, job_id, upload_key)
         raise
 
     try:
@@ -197,11 +188,11 @@ def submit_job_from_upload(
 ) -> SubmitResult:
     """Creates a job from a video stored by POST /v1/uploads, with deployment stills that are
     uploads too ("fixed_still" / "wrist_still" -> image upload). The video is not copied: the
-    job reads it at the upload's key and its stills beside it (still_key), so the first job of
-    a video fixes the stills of all its jobs and a later job naming other stills is refused
-    (InvalidInput at path "stills"). `on_created(session, job_id)` runs inside the job's own
-    transaction. Raises IdempotencyConflict, InvalidInput, StorageError or BrokerUnavailable;
-    on failure no job row is kept (the upload stays: it is shared)."""
+    job reads it at the upload's key, which many jobs may share; each still is copied to
+    still_key(job_id, name), so jobs of one video can have different stills.
+    `on_created(session, job_id)` runs inside the job's own transaction. Raises
+    IdempotencyConflict, StorageError or BrokerUnavailable; on failure no job row and no copied
+    still is kept (the uploads stay: they are shared)."""
     stills = dict(stills or {})
     shas = {name: still.sha256 for name, still in stills.items()}
     fingerprint = request_fingerprint(manifest, video.sha256, shas)
@@ -209,8 +200,13 @@ def submit_job_from_upload(
         existing = _idempotent_job(rt, tenant_id, idempotency_key, fingerprint)
         if existing:
             return SubmitResult(existing, created=False)
-    _bind_stills(rt, video, stills)
     job_id = new_id()
+    try:
+        for name, still in stills.items():  # a still is at most MAX_STILL_BYTES (20 MiB)
+            rt.store.put_bytes(still_key(job_id, name), rt.store.get_bytes(still.key))
+    except BaseException:
+        _discard_objects(rt, job_id, None)
+        raise
     try:
         ready = _create_job_records(
             rt,
@@ -228,9 +224,13 @@ def submit_job_from_upload(
             on_created=on_created,
         )
     except IntegrityError:
+        _discard_objects(rt, job_id, None)
         existing = _idempotent_job(rt, tenant_id, idempotency_key or "", fingerprint)
         if existing:  # a concurrent request with the same key won the race
             return SubmitResult(existing, created=False)
+        raise
+    except BaseException:
+        _discard_objects(rt, job_id, None)
         raise
     try:
         enqueue(ready)
@@ -238,33 +238,6 @@ def submit_job_from_upload(
         _discard_job(rt, job_id, None)
         raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
     return SubmitResult(job_id, created=True)
-
-
-def _bind_stills(rt, video: StoredUpload, stills: Mapping[str, StoredUpload]) -> None:
-    """Claims the video's stills pairing (first job wins) and puts the stills beside it."""
-    pairing = stills_pairing({name: still.sha256 for name, still in stills.items()})
-    with rt.session() as s:
-        in_force = repo.claim_stills_pairing(s, upload_id=video.id, pairing=pairing)
-    if in_force != pairing:
-        message = (
-            f"upload {video.id} already has jobs with other deployment stills "
-            f"({_describe_pairing(in_force)}; this line: {_describe_pairing(pairing)}); every "
-            "job of one stored video reads the same stills"
-        )
-        raise InvalidInput(message, errors=[{"path": "stills", "message": message}])
-    for name, still in stills.items():
-        key = still_key(video.key, name)
-        if not rt.store.exists(key):  # also repairs a put that failed after an earlier claim
-            rt.store.put_bytes(key, rt.store.get_bytes(still.key))
-
-
-def _describe_pairing(pairing: str) -> str:
-    """A pairing for people: "fixed_still sha256 1a2b3c4d5e6f..., no wrist_still"."""
-    parts = []
-    for item in pairing.split(";"):
-        name, _, sha = item.partition("=")
-        parts.append(f"no {name}" if sha in ("", "-") else f"{name} sha256 {sha[:12]}...")
-    return ", ".join(parts)
 
 
 def _create_job_records(
@@ -325,25 +298,33 @@ def _idempotent_job(rt, tenant_id: str, key: str, fingerprint: str) -> str | Non
         return record.job_id
 
 
-def still_key(upload_key: str, name: str) -> str:
-    """Where a job's deployment-camera still `name` ("fixed_still", "wrist_still") lives."""
-    return f"{upload_key.rsplit('/', 1)[0]}/stills/{name}"
+def still_key(job_id: str, name: str) -> str:
+    """Where job `job_id`'s deployment-camera still `name` ("fixed_still", "wrist_still")
+    lives: with the job's other objects, never shared with another job."""
+    return f"{_stills_prefix(job_id)}{name}"
 
 
-def _discard_upload(rt, key: str) -> None:
+def _stills_prefix(job_id: str) -> str:
+    return f"jobs/{job_id}/stills/"
+
+
+def _discard_objects(rt, job_id: str, upload_key: str | None) -> None:
+    """Deletes what a job that was not kept stored: its stills and, when the job owns it (not
+    a shared upload), its video."""
     try:
-        rt.store.delete(key)
-        rt.store.delete_prefix(f"{key.rsplit('/', 1)[0]}/stills/")
+        if upload_key is not None:
+            rt.store.delete(upload_key)
+        rt.store.delete_prefix(_stills_prefix(job_id))
     except Exception as exc:  # the orphan stays; logged so an operator can remove it
-        log.error("could not delete orphaned upload %s: %s", key, exc)
+        log.error("could not delete orphaned objects of job %s: %s", job_id, exc)
 
 
 def _discard_job(rt, job_id: str, upload_key: str | None) -> None:
-    """Deletes a job that could not be enqueued, and its upload when the job owns it."""
+    """Deletes a job that could not be enqueued, its stills, and its upload when the job owns
+    it."""
     try:
         with rt.session() as s:
             s.execute(delete(Job).where(Job.id == job_id))
     except Exception as exc:
         log.error("could not delete job %s after a broker failure: %s", job_id, exc)
-    if upload_key is not None:
-        _discard_upload(rt, upload_key)
+    _discard_objects(rt, job_id, upload_key)

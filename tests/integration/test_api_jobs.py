@@ -319,7 +319,7 @@ def test_dataset_endpoint_and_pull(api, workers, make_tenant, runtime, small_vid
         assert (out_dir / path).read_bytes() == data
 
 
-def test_deployment_stills_are_stored_beside_the_video(api, make_tenant, runtime, small_video):
+def test_deployment_stills_are_stored_with_the_job(api, make_tenant, runtime, small_video):
     import io
 
     from PIL import Image
@@ -342,10 +342,11 @@ def test_deployment_stills_are_stored_beside_the_video(api, make_tenant, runtime
             timeout=60,
         )
     assert resp.status_code == 202, resp.text
+    job_id = resp.json()["id"]
     with runtime.session() as s:
-        upload_key = s.get(Job, resp.json()["id"]).upload_key
-    assert runtime.store.get_bytes(still_key(upload_key, "fixed_still")) == png.getvalue()
-    assert not runtime.store.exists(still_key(upload_key, "wrist_still"))
+        assert s.get(Job, job_id) is not None
+    assert runtime.store.get_bytes(still_key(job_id, "fixed_still")) == png.getvalue()
+    assert not runtime.store.exists(still_key(job_id, "wrist_still"))
 
     with open(small_video, "rb") as fh:
         bad = httpx.post(

@@ -1,6 +1,7 @@
 """Uploads and batch submissions against the real API, Postgres, Redis and MinIO: content-addressed
 uploads deduplicated per tenant, batches answered line by line (idempotency, bad lines, the line
-limit), tenant isolation, and `dream submit --batch --watch` running its jobs on a worker."""
+limit), each job's own stills beside one shared video, tenant isolation, and
+`dream submit --batch --watch` running its jobs on a worker."""
 
 from __future__ import annotations
 
@@ -130,13 +131,14 @@ def test_a_batch_of_50_lines_with_5_repeated_keys_makes_45_jobs(
 
         jobs = _jobs_of(runtime, tenant)
         assert len(jobs) == 45
-        # Every job reads the one stored video; its stills lie beside it.
+        # Every job reads the one stored video; each has its own copy of its stills.
         assert {j.upload_key for j in jobs} == {
             f"uploads/{tenant.tenant_id}/sha256/{video['sha256']}/video"
         }
         assert {j.upload_sha256 for j in jobs} == {video["sha256"]}
-        assert runtime.store.get_bytes(still_key(jobs[0].upload_key, "fixed_still")) == _png()
-        assert not runtime.store.exists(still_key(jobs[0].upload_key, "wrist_still"))
+        assert runtime.store.get_bytes(still_key(jobs[0].id, "fixed_still")) == _png()
+        assert not runtime.store.exists(still_key(jobs[0].id, "wrist_still"))
+        assert all(runtime.store.exists(still_key(j.id, "fixed_still")) for j in jobs)
         with runtime.session() as s:
             keys = s.scalar(
                 select(func.count())
@@ -177,7 +179,7 @@ def test_bad_lines_get_their_own_answer_and_do_not_stop_the_others(
         {"upload": video, "manifest": bad_manifest, "idempotency_key": "k-4"},  # 4: manifest
         _line(video, "same-key", seed=99, stills={"fixed": still}),  # 5: key reused, other line
         _line(video, "k-6", seed=6, stills={"fixed": video}),  # 6: a video given as a still
-        _line(video, "k-7", seed=7, stills={"fixed": other_still["upload_id"]}),  # 7: other still
+        _line(video, "k-7", seed=7, stills={"fixed": other_still["upload_id"]}),  # 7: 202
         _line(video, None, seed=8, stills={"fixed": still}),  # 8: 202, no key
     ]
     try:
@@ -191,7 +193,7 @@ def test_bad_lines_get_their_own_answer_and_do_not_stop_the_others(
             4: 422,
             5: 422,
             6: 422,
-            7: 422,
+            7: 202,
             8: 202,
         }
         assert results[2]["errors"] == [
@@ -204,21 +206,55 @@ def test_bad_lines_get_their_own_answer_and_do_not_stop_the_others(
         assert results[6]["errors"] == [
             {"path": "stills.fixed", "message": f"upload {video} is video, not image"}
         ]
-        assert results[7]["errors"][0]["path"] == "stills"
+        # The same video with another still than line 1's: a job with its own still.
+        assert results[7]["errors"] == []
+        job_of = {n: results[n]["job"]["id"] for n in (1, 7, 8)}
+        assert runtime.store.get_bytes(still_key(job_of[1], "fixed_still")) == _png()
+        assert runtime.store.get_bytes(still_key(job_of[7], "fixed_still")) == _png((200, 0, 0))
+        assert runtime.store.get_bytes(still_key(job_of[8], "fixed_still")) == _png()
         jobs = _jobs_of(runtime, tenant)
-        assert sorted(j.id for j in jobs) == sorted(results[n]["job"]["id"] for n in (1, 8))
+        assert sorted(j.id for j in jobs) == sorted(job_of.values())
         with runtime.session() as s:  # refused lines left no key behind
             keys = set(
                 s.scalars(
                     select(IdempotencyKey.key).where(IdempotencyKey.tenant_id == tenant.tenant_id)
                 ).all()
             )
-        assert keys == {"same-key"}
+        assert keys == {"same-key", "k-7"}
 
         wrong_type = _post_batch(api, tenant, lines[:1], {"Content-Type": "application/json"})
         assert wrong_type.status_code == 415
         empty = _post_batch(api, tenant, ["", "  "])
         assert empty.status_code == 422 and "no lines" in empty.json()["detail"]
+    finally:
+        _cancel_all(api, tenant, runtime)
+
+
+def test_jobs_of_one_video_keep_their_own_stills_whatever_came_first(
+    api, make_tenant, runtime, small_video
+):
+    """A first job without stills does not fix the video's stills: later lines with the same
+    video may add a fixed still, a wrist still, or other ones, each job reading only its own."""
+    tenant = make_tenant()
+    video = _upload(api, tenant, small_video.read_bytes()).json()["upload_id"]
+    red, blue, green = (
+        _upload(api, tenant, _png(c), filename=f"{i}.png").json()["upload_id"]
+        for i, c in enumerate([(200, 0, 0), (0, 0, 200), (0, 200, 0)])
+    )
+    lines = [
+        _line(video, "k-1", seed=1),
+        _line(video, "k-2", seed=2, stills={"fixed": red}),
+        _line(video, "k-3", seed=3, stills={"fixed": blue, "wrist": green}),
+    ]
+    try:
+        results = _post_batch(api, tenant, lines).json()["results"]
+        assert [r["status"] for r in results] == [202, 202, 202], results
+        first, second, third = (r["job"]["id"] for r in results)
+        assert runtime.store.list(f"jobs/{first}/stills/") == []
+        assert runtime.store.get_bytes(still_key(second, "fixed_still")) == _png((200, 0, 0))
+        assert not runtime.store.exists(still_key(second, "wrist_still"))
+        assert runtime.store.get_bytes(still_key(third, "fixed_still")) == _png((0, 0, 200))
+        assert runtime.store.get_bytes(still_key(third, "wrist_still")) == _png((0, 200, 0))
     finally:
         _cancel_all(api, tenant, runtime)
 
@@ -304,7 +340,7 @@ def test_dream_submit_batch_watch_runs_the_jobs_and_a_rerun_makes_none(
     assert len(_jobs_of(runtime, tenant)) == 2
 
 
-def test_a_line_whose_broker_send_fails_leaves_no_job_no_line_and_keeps_the_upload(
+def test_a_line_whose_broker_send_fails_leaves_no_job_no_line_and_keeps_the_uploads(
     api, make_tenant, runtime, small_video
 ):
     from services.core.manifest import parse_manifest
@@ -318,12 +354,17 @@ def test_a_line_whose_broker_send_fails_leaves_no_job_no_line_and_keeps_the_uplo
 
     tenant = make_tenant()
     upload_id = _upload(api, tenant, small_video.read_bytes()).json()["upload_id"]
+    still_id = _upload(api, tenant, _png(), filename="fixed.png").json()["upload_id"]
     with runtime.session() as s:
         video = StoredUpload.from_record(s.get(Upload, upload_id))
+        still = StoredUpload.from_record(s.get(Upload, still_id))
         batch_id = repo.create_batch(s, tenant_id=tenant.tenant_id, line_count=1).id
 
     def broken_broker(refs):
+        made.extend({ref.job_id for ref in refs})
         raise ConnectionError("redis is down")
+
+    made: list[str] = []
 
     with pytest.raises(BrokerUnavailable):
         submit_job_from_upload(
@@ -331,6 +372,7 @@ def test_a_line_whose_broker_send_fails_leaves_no_job_no_line_and_keeps_the_uplo
             tenant_id=tenant.tenant_id,
             manifest=parse_manifest(make_manifest(until="ingest")),
             video=video,
+            stills={"fixed_still": still},
             idempotency_key="k-broker",
             enqueue=broken_broker,
             on_created=lambda s, job_id: repo.add_batch_line(
@@ -342,3 +384,5 @@ def test_a_line_whose_broker_send_fails_leaves_no_job_no_line_and_keeps_the_uplo
         assert repo.list_batch_lines(s, batch_id=batch_id) == []
         assert repo.get_idempotency_key(s, tenant_id=tenant.tenant_id, key="k-broker") is None
     assert runtime.store.exists(video.key)  # shared by other jobs: never deleted with one
+    assert runtime.store.exists(still.key)
+    assert len(made) == 1 and runtime.store.list(f"jobs/{made[0]}/stills/") == []

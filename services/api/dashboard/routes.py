@@ -280,11 +280,11 @@ def _presign(rt: Runtime, key: str) -> str | None:
         return None
 
 
-def _media(rt: Runtime, report: JobPublic, upload_key: str, keys: list[str]) -> dict[str, Any]:
+def _media(rt: Runtime, report: JobPublic, keys: list[str]) -> dict[str, Any]:
     """Presigned URLs of what the stages stored that a person looks at: the capture-view render
     (decompose) beside the uploaded fixed still, and the rendered episodes' videos (render)."""
     capture_view = next((k for k in keys if k.endswith("/capture_view.png")), None)
-    fixed_still = still_key(upload_key, "fixed_still")
+    fixed_still = still_key(report.id, "fixed_still")
     videos = sorted(k for k in keys if k.endswith(".mp4") and "/render/" in k)
     fronts = [k for k in videos if "front" in k] or videos
     fps = 30
@@ -341,7 +341,6 @@ def _job_page_context(rt: Runtime, viewer: Viewer, job_id: str) -> dict[str, Any
             raise UiNotFound(job_id)
         report = job_public(job, repo.list_costs(s, job_id=job.id))
         costs = job_costs_view.job_costs(s, job)
-        upload_key = job.upload_key
         keys = [a.key for a in repo.list_artifacts(s, job_id=job.id)]
     try:
         dataset = jobs_api.get_dataset(job_id=job_id, tenant=viewer.tenant, rt=rt)
@@ -356,7 +355,7 @@ def _job_page_context(rt: Runtime, viewer: Viewer, job_id: str) -> dict[str, Any
         "funnel": views.acceptance_funnel(report, _augment_reports(rt, report)),
         "costs": costs,
         "cost_plot_svg": job_costs_view.cost_plot_svg(costs),
-        "media": _media(rt, report, upload_key, keys),
+        "media": _media(rt, report, keys),
         "dataset": dataset,
         "terminal": report.status in TERMINAL_JOB_STATES,
         "can_retry": report.status in (JobState.FAILED, JobState.CANCELLED),

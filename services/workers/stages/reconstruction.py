@@ -83,7 +83,7 @@ def _download_stills(
     """The job's deployment-camera stills, {"fixed": path, "wrist": path}, those uploaded."""
     stills = {}
     for kind in kinds:
-        key = still_key(ctx.upload_key, f"{kind}_still")
+        key = still_key(ctx.job_id, f"{kind}_still")
         if ctx.store.exists(key):
             path = into / f"{kind}.png"
             path.parent.mkdir(parents=True, exist_ok=True)

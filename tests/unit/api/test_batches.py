@@ -1,7 +1,7 @@
 """Unit tests of batch submissions without servers: JSON Lines reading and line validation
 (routers/batches.py), raw-body spooling of uploads (routers/uploads.py), the idempotency
-fingerprint and stills pairing (workers/submission.py), the repo functions on migrated SQLite,
-and the CLI's local batch lines (cli/jobs.py)."""
+fingerprint (workers/submission.py), the repo functions on migrated SQLite, and the CLI's local
+batch lines (cli/jobs.py)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from services.store import repo
 from services.store.db import session_scope
 from services.store.migrate import upgrade_database
 from services.store.models import Job, StageRun
-from services.workers.submission import request_fingerprint, stills_pairing
+from services.workers.submission import request_fingerprint
 from tests.factories.manifest import make_manifest
 
 PNG = b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR" + bytes(2000)
@@ -122,8 +122,6 @@ def test_fingerprint_without_stills_equals_the_multipart_one_and_stills_change_i
     with_still = request_fingerprint(manifest, "a" * 64, {"fixed_still": "b" * 64})
     assert with_still != plain
     assert with_still != request_fingerprint(manifest, "a" * 64, {"fixed_still": "c" * 64})
-    assert stills_pairing({}) == "fixed_still=-;wrist_still=-"
-    assert stills_pairing({"wrist_still": "d" * 64}) == f"fixed_still=-;wrist_still={'d' * 64}"
 
 
 @pytest.fixture
@@ -133,7 +131,7 @@ def db_url(tmp_path: Path) -> str:
     return url
 
 
-def test_uploads_are_unique_per_tenant_and_the_first_pairing_wins(db_url: str):
+def test_uploads_are_unique_per_tenant(db_url: str):
     from sqlalchemy.exc import IntegrityError
 
     with session_scope(db_url) as s:
@@ -148,8 +146,6 @@ def test_uploads_are_unique_per_tenant_and_the_first_pairing_wins(db_url: str):
     with session_scope(db_url) as s:
         assert repo.get_upload(s, tenant_id=bob, upload_id=upload) is None
         assert repo.get_upload_by_sha256(s, tenant_id=alice, sha256="e" * 64).id == upload
-        assert repo.claim_stills_pairing(s, upload_id=upload, pairing="first") == "first"
-        assert repo.claim_stills_pairing(s, upload_id=upload, pairing="second") == "first"
 
 
 def test_batch_progress_counts_shards_per_job_in_line_order(db_url: str):
