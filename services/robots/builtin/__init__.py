@@ -4,9 +4,8 @@ robosuite's MJCF once and caches the URDF)."""
 from collections.abc import Callable
 
 from services.core.robot import RobotConfig
-from services.robots.builtin.panda import panda
-from services.robots.builtin.xarm7 import xarm7
+from services.robots.builtin import panda, xarm7
 
-BUILTIN_ROBOTS: dict[str, Callable[[], RobotConfig]] = {"panda": panda, "xarm7": xarm7}
+BUILTIN_ROBOTS: dict[str, Callable[[], RobotConfig]] = {"panda": panda.panda, "xarm7": xarm7.xarm7}
 
 __all__ = ["BUILTIN_ROBOTS"]
