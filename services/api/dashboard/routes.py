@@ -33,7 +33,7 @@ from services.api.dashboard.session import (
 )
 from services.api.deps import RuntimeDep
 from services.api.routers import jobs as jobs_api
-from services.core.dag import TERMINAL_JOB_STATES, JobState, stage_key
+from services.core.dag import TERMINAL_JOB_STATES, JobState, StageState, stage_key
 from services.core.errors import ObjectNotFound, StorageError
 from services.store import repo
 from services.store.models import Tenant, utcnow
@@ -334,6 +334,19 @@ def _augment_reports(rt: Runtime, report: JobPublic) -> list[dict[str, Any]]:
     return out
 
 
+def _dataset(rt: Runtime, viewer: Viewer, report: JobPublic) -> jobs_api.DatasetPublic | None:
+    """The published dataset, looked up (a database read and an object GET that misses) only
+    once the publish stage succeeded or the job ended: a job in flight has none, and its page
+    is the one many viewers load (bench/operator.py)."""
+    published = any(r.stage == "publish" and r.state == StageState.SUCCEEDED for r in report.stages)
+    if not (published or report.status in TERMINAL_JOB_STATES):
+        return None
+    try:
+        return jobs_api.get_dataset(job_id=report.id, tenant=viewer.tenant, rt=rt)
+    except HTTPException:  # 409: nothing published yet
+        return None
+
+
 def _job_page_context(rt: Runtime, viewer: Viewer, job_id: str) -> dict[str, Any]:
     with rt.session() as s:
         job = repo.get_job(s, tenant_id=viewer.tenant.id, job_id=job_id)
@@ -342,10 +355,6 @@ def _job_page_context(rt: Runtime, viewer: Viewer, job_id: str) -> dict[str, Any
         report = job_public(job, repo.list_costs(s, job_id=job.id))
         costs = job_costs_view.job_costs(s, job)
         keys = [a.key for a in repo.list_artifacts(s, job_id=job.id)]
-    try:
-        dataset = jobs_api.get_dataset(job_id=job_id, tenant=viewer.tenant, rt=rt)
-    except HTTPException:  # 409: nothing published yet
-        dataset = None
     return {
         **_live_context(report),
         "viewer": viewer,
@@ -356,7 +365,7 @@ def _job_page_context(rt: Runtime, viewer: Viewer, job_id: str) -> dict[str, Any
         "costs": costs,
         "cost_plot_svg": job_costs_view.cost_plot_svg(costs),
         "media": _media(rt, report, keys),
-        "dataset": dataset,
+        "dataset": _dataset(rt, viewer, report),
         "terminal": report.status in TERMINAL_JOB_STATES,
         "can_retry": report.status in (JobState.FAILED, JobState.CANCELLED),
     }
