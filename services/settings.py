@@ -38,6 +38,15 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(default=2 * 1024**3, gt=0)
     max_manifest_bytes: int = Field(default=1024**2, gt=0)
     upload_tmp_dir: Path | None = None
+    # Hostile uploads: limits read from headers before decoding; the probe runs in a child
+    # process bounded in time and address space; uploads in flight per tenant per API process.
+    max_video_pixels: int = Field(default=4096 * 4096, gt=0)
+    max_video_duration_s: float = Field(default=1800.0, gt=0)
+    max_video_frames: int = Field(default=108_000, gt=0)
+    max_still_pixels: int = Field(default=50_000_000, gt=0)
+    probe_timeout_s: float = Field(default=30.0, gt=0)
+    probe_memory_bytes: int = Field(default=1024**3, ge=256 * 1024**2)
+    max_concurrent_uploads_per_tenant: int = Field(default=4, ge=1)
     presign_expiry_s: int = Field(default=3600, ge=60, le=7 * 24 * 3600)
     # Batches (POST /v1/batches): more lines is a 413 before any job is made; so is a bigger body.
     max_batch_lines: int = Field(default=1000, gt=0)
@@ -52,6 +61,15 @@ class Settings(BaseSettings):
     reconcile_interval_s: float = Field(default=15.0, ge=0, description="0 disables the thread")
     requeue_stale_queued_s: float = Field(default=300.0, gt=0)
     visibility_timeout_s: int = Field(default=7200, gt=0)
+    # Fairness: shards of one tenant in one queue handed to the broker at a time; the rest wait
+    # in Postgres (pending) and are released as these finish.
+    max_inflight_shards: int = Field(default=32, ge=1)
+    # Tenant limits: defaults for every tenant; `dream admin set-limits` overrides them per tenant.
+    tenant_max_demos_per_job: int = Field(default=100_000, ge=1)
+    tenant_max_shards_per_job: int = Field(default=5_000, ge=1)
+    tenant_max_running_jobs: int = Field(default=100, ge=1)
+    tenant_max_queued_shards: int = Field(default=50_000, ge=1)
+    tenant_max_machine_s_per_day: float = Field(default=30 * 86_400.0, gt=0)
     extra_stage_modules: str = Field(
         default="", description="comma-separated modules whose import registers more stages"
     )

@@ -7,7 +7,7 @@ import time
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from services.api.dashboard import mount_dashboard
@@ -44,7 +44,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(InvalidInput)
     async def _invalid(_: Request, exc: InvalidInput) -> JSONResponse:
-        return JSONResponse({"detail": exc.message, "errors": exc.errors}, status_code=422)
+        # A tenant limit (services/core/quotas.py) carries its own 422/429 and Retry-After.
+        retry_after = getattr(exc, "retry_after_s", None)
+        return JSONResponse(
+            {"detail": exc.message, "errors": exc.errors},
+            status_code=getattr(exc, "status_code", 422),
+            headers={"Retry-After": str(retry_after)} if retry_after else None,
+        )
 
     @app.exception_handler(UploadTooLarge)
     async def _too_large(_: Request, exc: UploadTooLarge) -> JSONResponse:
@@ -66,6 +72,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     for exc_type in (OperationalError, PoolTimeout, DBAPIError):
         app.add_exception_handler(exc_type, _database_down)
+
+    # DBAPIError subclasses that a retry will not change: handled before the 503 above (the
+    # handler is looked up along the exception's MRO); bodies never echo the SQL or values.
+    @app.exception_handler(DataError)
+    async def _unstorable(_: Request, exc: DataError) -> JSONResponse:
+        log.warning("database refused a value: %s", type(exc.orig).__name__)
+        return JSONResponse(
+            {"detail": "a value in the request cannot be stored (out of range or malformed)"},
+            status_code=422,
+        )
+
+    @app.exception_handler(IntegrityError)
+    async def _integrity(_: Request, exc: IntegrityError) -> JSONResponse:
+        code = getattr(exc.orig, "sqlstate", None) or getattr(exc.orig, "pgcode", None)
+        if code == "23505":  # unique_violation: a concurrent request created the same thing
+            return JSONResponse(
+                {"detail": "conflict: the request collides with an existing record"},
+                status_code=409,
+            )
+        log.error("integrity error %s: %s", code, type(exc.orig).__name__)
+        return JSONResponse({"detail": "internal error"}, status_code=500)
 
     @app.middleware("http")
     async def _measure(request: Request, call_next):

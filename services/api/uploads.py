@@ -1,19 +1,33 @@
 """Streaming multipart parsing of a job upload: the video part goes to a temporary file while
 it is counted, hashed and sniffed, so an oversized or non-video upload is refused before it is
-buffered in full (memory stays flat whatever the file size)."""
+buffered in full (memory stays flat whatever the file size). Part headers are capped, unknown
+parts refused, every byte counted against one limit, and disk writes run off the event loop;
+stills are refused above a pixel limit read from their header; uploads per tenant are capped."""
 
 from __future__ import annotations
 
 import hashlib
+import io
 import tempfile
-from collections.abc import AsyncIterator
+import threading
+import warnings
+from collections.abc import AsyncIterator, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from PIL import Image
 from python_multipart.multipart import MultipartParser, MultipartState, parse_options_header
+from starlette.concurrency import run_in_threadpool
 
 from services.core.errors import DreamError, InvalidInput, NotAVideoError
-from services.reconstruction.frames import SNIFF_BYTES, describe_bytes, sniff_video_container
+from services.reconstruction.frames import (
+    SNIFF_BYTES,
+    VideoLimits,
+    describe_bytes,
+    sniff_video_container,
+)
+from services.settings import Settings
 
 # Multipart framing and the manifest ride on top of the video; allow this much beyond the limit.
 FRAMING_ALLOWANCE = 1024 * 1024
@@ -21,6 +35,17 @@ FRAMING_ALLOWANCE = 1024 * 1024
 STILL_PARTS = ("fixed_still", "wrist_still")
 MAX_STILL_BYTES = 20 * 1024 * 1024
 _IMAGE_MAGIC = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpeg"}
+# A still is refused above this many pixels, read from its header before any decoding (PIL's
+# own bomb check starts at 89 MP and only warns until 179 MP).
+MAX_STILL_PIXELS = 50_000_000
+# The header section of one part (Content-Disposition, Content-Type, ...); python-multipart
+# also caps each header line (MAX_PART_HEADER_LINE) and the header count.
+MAX_PART_HEADER_BYTES = 16 * 1024
+MAX_PART_HEADER_LINE = 4096
+MAX_PART_HEADERS = 8
+KNOWN_PARTS = ("video", "manifest", *STILL_PARTS)
+# Parsing (which writes and hashes the video) runs in a worker thread on batches this large.
+PARSE_BATCH_BYTES = 64 * 1024
 
 
 def sniff_image(head: bytes) -> str | None:
@@ -33,6 +58,103 @@ def sniff_image(head: bytes) -> str | None:
 
 class UploadTooLarge(DreamError):
     """Maps to HTTP 413."""
+
+
+class TooManyUploads(InvalidInput):
+    """The tenant already has its limit of uploads in flight: HTTP 429 with Retry-After (the
+    app's InvalidInput handler reads status_code and retry_after_s)."""
+
+    status_code = 429
+    retry_after_s = 5
+
+
+def check_still_pixels(data: bytes, *, name: str, max_pixels: int = MAX_STILL_PIXELS) -> None:
+    """Refuse a PNG/JPEG still whose header declares more than max_pixels (InvalidInput naming
+    the limit) or whose header cannot be read; nothing beyond the header is decoded."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as image:  # lazy: reads the header only
+                width, height = image.size
+    except Image.DecompressionBombError:
+        width = height = None
+    except Exception as exc:  # PIL raises many types for a broken header
+        raise InvalidInput(
+            f"{name} has an unreadable image header: {exc}",
+            errors=[{"path": f"body.{name}", "message": "unreadable image header"}],
+        ) from None
+    pixels = None if width is None else width * height
+    if pixels is None or pixels > max_pixels:
+        size = "more than 179M" if pixels is None else f"{width}x{height} = {pixels}"
+        message = (
+            f"{name} is {size} pixels, over the limit of {max_pixels} pixels "
+            "(DREAM_MAX_STILL_PIXELS)"
+        )
+        raise InvalidInput(
+            message,
+            errors=[
+                {
+                    "path": f"body.{name}",
+                    "message": message,
+                    "limit": "DREAM_MAX_STILL_PIXELS",
+                    "value": pixels,
+                }
+            ],
+        )
+
+
+def video_limits(settings: Settings) -> VideoLimits:
+    """The probe limits of these settings (DREAM_MAX_VIDEO_*, DREAM_PROBE_*)."""
+    return VideoLimits(
+        max_pixels=settings.max_video_pixels,
+        max_duration_s=settings.max_video_duration_s,
+        max_frames=settings.max_video_frames,
+        probe_timeout_s=settings.probe_timeout_s,
+        probe_memory_bytes=settings.probe_memory_bytes,
+    )
+
+
+class UploadSlots:
+    """At most `limit` uploads in flight per tenant in this API process; beyond it
+    TooManyUploads. Thread-safe (routes run on the loop and in the thread pool)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._in_flight: dict[str, int] = {}
+
+    @contextmanager
+    def hold(self, tenant_id: str, limit: int) -> Iterator[None]:
+        with self._lock:
+            held = self._in_flight.get(tenant_id, 0)
+            if held >= limit:
+                message = (
+                    f"this tenant already has {held} uploads in flight, the limit "
+                    f"(DREAM_MAX_CONCURRENT_UPLOADS_PER_TENANT) is {limit}; retry shortly"
+                )
+                raise TooManyUploads(
+                    message,
+                    errors=[
+                        {
+                            "path": "body",
+                            "message": message,
+                            "limit": "DREAM_MAX_CONCURRENT_UPLOADS_PER_TENANT",
+                            "value": held + 1,
+                        }
+                    ],
+                )
+            self._in_flight[tenant_id] = held + 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                left = self._in_flight[tenant_id] - 1
+                if left:
+                    self._in_flight[tenant_id] = left
+                else:
+                    del self._in_flight[tenant_id]
+
+
+UPLOAD_SLOTS = UploadSlots()
 
 
 @dataclass
@@ -53,8 +175,12 @@ class _Part:
 
 
 class _State:
-    def __init__(self, tmp_dir: Path | None, max_video: int, max_manifest: int) -> None:
+    def __init__(
+        self, tmp_dir: Path | None, max_video: int, max_manifest: int, max_still_pixels: int
+    ) -> None:
         self.max_video, self.max_manifest = max_video, max_manifest
+        self.max_still_pixels = max_still_pixels
+        self.header_bytes = 0
         self.tmp = tempfile.NamedTemporaryFile(prefix="dream-upload-", dir=tmp_dir, delete=False)
         self.path = Path(self.tmp.name)
         self.part = _Part()
@@ -73,12 +199,23 @@ class _State:
     # --- parser callbacks (errors are stored, then raised after write() returns) -------------
     def on_part_begin(self) -> None:
         self.part = _Part()
+        self.header_bytes = 0
+
+    def _count_header(self, n: int) -> bool:
+        self.header_bytes += n
+        if self.header_bytes > MAX_PART_HEADER_BYTES and self.error is None:
+            self.error = UploadTooLarge(
+                f"a part's headers are larger than the limit of {MAX_PART_HEADER_BYTES} bytes"
+            )
+        return self.error is None
 
     def on_header_field(self, data: bytes, start: int, end: int) -> None:
-        self._hname += data[start:end]
+        if self._count_header(end - start):
+            self._hname += data[start:end]
 
     def on_header_value(self, data: bytes, start: int, end: int) -> None:
-        self._hvalue += data[start:end]
+        if self._count_header(end - start):
+            self._hvalue += data[start:end]
 
     def on_header_end(self) -> None:
         self.part.headers[self._hname.decode("latin-1").lower()] = self._hvalue
@@ -99,6 +236,11 @@ class _State:
             if self.part.name in self.stills:
                 self.error = InvalidInput(f"more than one {self.part.name!r} part")
             self.stills[self.part.name] = bytearray()
+        elif self.error is None:
+            self.error = InvalidInput(
+                f"unknown form part {self.part.name!r}: the parts are {', '.join(KNOWN_PARTS)}",
+                errors=[{"path": f"body.{self.part.name}", "message": "unknown part"}],
+            )
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         if self.error is not None:
@@ -139,6 +281,15 @@ class _State:
                     f"{self.part.name} is not a PNG or JPEG image: found {describe_bytes(head)}",
                     errors=[{"path": f"body.{self.part.name}", "message": "not an image"}],
                 )
+            else:
+                try:
+                    check_still_pixels(
+                        bytes(self.stills[self.part.name]),
+                        name=self.part.name,
+                        max_pixels=self.max_still_pixels,
+                    )
+                except InvalidInput as exc:
+                    self.error = exc
 
     def _sniff(self) -> None:
         self.sniffed = True
@@ -172,18 +323,26 @@ async def parse_job_upload(
     max_video_bytes: int,
     max_manifest_bytes: int,
     tmp_dir: Path | None = None,
+    max_still_pixels: int = MAX_STILL_PIXELS,
 ) -> ParsedUpload:
     """Reads a multipart/form-data body with parts `video` (file) and `manifest` (JSON), and
     optionally `fixed_still` / `wrist_still` (PNG or JPEG of the deployment cameras at the
-    capture joints). Raises UploadTooLarge, NotAVideoError or InvalidInput; the caller
-    deletes video_path."""
+    capture joints, at most max_still_pixels each). Any other part, part headers over
+    MAX_PART_HEADER_BYTES, or a body (every byte of every part, declared or streamed) over
+    the video, manifest and still limits plus FRAMING_ALLOWANCE are refused. Raises
+    UploadTooLarge, NotAVideoError or InvalidInput; the caller deletes video_path."""
+    body_limit = (
+        max_video_bytes
+        + max_manifest_bytes
+        + FRAMING_ALLOWANCE
+        + len(STILL_PARTS) * MAX_STILL_BYTES
+    )
     if content_length is not None:
         try:
             declared = int(content_length)
         except ValueError:
             raise InvalidInput("Content-Length is not a number") from None
-        limit = max_video_bytes + max_manifest_bytes + FRAMING_ALLOWANCE
-        if declared > limit + len(STILL_PARTS) * MAX_STILL_BYTES:
+        if declared > body_limit:
             raise UploadTooLarge(
                 f"request body of {declared} bytes exceeds the upload limit "
                 f"of {max_video_bytes} bytes"
@@ -195,13 +354,40 @@ async def parse_job_upload(
             "expected multipart/form-data with parts 'video' and 'manifest'",
             errors=[{"path": "body", "message": f"content type is {content_type!r}"}],
         )
-    state = _State(tmp_dir, max_video_bytes, max_manifest_bytes)
-    parser = MultipartParser(boundary, state.callbacks())
+    state = _State(tmp_dir, max_video_bytes, max_manifest_bytes, max_still_pixels)
+    parser = MultipartParser(
+        boundary,
+        state.callbacks(),
+        max_header_count=MAX_PART_HEADERS,
+        max_header_size=MAX_PART_HEADER_LINE,
+    )
+    received = 0
+    pending: list[bytes] = []
+    pending_bytes = 0
+
+    def feed(chunks: list[bytes]) -> None:  # in a worker thread: writes and hashes the video
+        for piece in chunks:
+            parser.write(piece)
+            if state.error is not None:
+                return
+
     try:
         async for chunk in body:
-            parser.write(chunk)
+            received += len(chunk)
+            if received > body_limit:
+                raise UploadTooLarge(
+                    f"request body is larger than the upload limit of {body_limit} bytes"
+                )
+            pending.append(chunk)
+            pending_bytes += len(chunk)
+            if pending_bytes >= PARSE_BATCH_BYTES:
+                await run_in_threadpool(feed, pending)
+                pending, pending_bytes = [], 0
             if state.error is not None:
                 raise state.error
+        await run_in_threadpool(feed, pending)
+        if state.error is not None:
+            raise state.error
         parser.finalize()
         if state.error is not None:
             raise state.error
@@ -233,5 +419,10 @@ async def parse_job_upload(
         if isinstance(exc, DreamError):
             raise
         if exc.__class__.__name__.endswith("ParseError"):
+            if str(exc).startswith("Maximum header"):
+                raise UploadTooLarge(
+                    f"a part header is over the limit ({MAX_PART_HEADERS} headers of at "
+                    f"most {MAX_PART_HEADER_LINE} bytes): {exc}"
+                ) from None
             raise InvalidInput(f"malformed multipart body: {exc}") from None
         raise

@@ -5,10 +5,19 @@ parameters). Poses are in the robot base frame, meters, quaternions wxyz."""
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from services.core.errors import ManifestError
 
@@ -43,7 +52,9 @@ class FrameSamplingParams:
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and Infinity are refused everywhere (a 422 with the path), never stored: Postgres
+    # JSON refuses them, and a NaN passes every `abs(x - y) > tol` check.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Pose(_Model):
@@ -56,7 +67,7 @@ class Pose(_Model):
     @classmethod
     def _unit_quaternion(cls, q: tuple[float, float, float, float]):
         norm = math.sqrt(sum(c * c for c in q))
-        if abs(norm - 1.0) > 1e-3:
+        if not abs(norm - 1.0) <= 1e-3:  # written so that a NaN norm fails too
             raise ValueError(f"quaternion must have unit norm (got {norm:.4f})")
         return q
 
@@ -112,6 +123,17 @@ class Robot(_Model):
         return self
 
 
+# Mesh files the asset library reads from disk (services.assets.library.MESH_SUFFIXES) and
+# other common mesh formats: such a name is a path, never a library asset.
+_MESH_FILE_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".dae", ".off")
+
+
+def _looks_like_path(asset: str) -> bool:
+    """Whether an objects[].asset names a file (a separator or a mesh suffix) rather than a
+    library asset."""
+    return "/" in asset or "\\" in asset or asset.lower().endswith(_MESH_FILE_SUFFIXES)
+
+
 class ObjectSpec(_Model):
     name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")]
     asset: Annotated[str, Field(min_length=1, max_length=256)]
@@ -120,6 +142,21 @@ class ObjectSpec(_Model):
     )
     initial_pose: Pose
     movable: bool = True
+
+    @field_validator("asset")
+    @classmethod
+    def _library_asset(cls, asset: str, info: ValidationInfo):
+        # Through the API only library names: a mesh path would be read on the worker.
+        library = (info.context or {}).get("library_assets")
+        if library is None or asset in library:
+            return asset
+        known = ", ".join(sorted(library)) or "none"
+        if _looks_like_path(asset):
+            raise ValueError(
+                f"asset {asset!r} is a file path; only library assets are accepted here "
+                f"(known: {known})"
+            )
+        raise ValueError(f"unknown asset {asset!r}; known: {known}")
 
 
 class Region(_Model):
@@ -165,6 +202,11 @@ StageName = Literal[
 ]
 
 
+# A floor on trials per augment shard, so the elastic stage's shard count stays bounded
+# (at most 4 x target_demos / floor shards for its whole trial budget).
+MIN_AUGMENT_TRIALS_PER_SHARD = 20
+
+
 class Generation(_Model):
     source_demos: Annotated[int, Field(ge=1, le=10_000)] = 50
     target_demos: Annotated[int, Field(ge=1, le=1_000_000)] = 1000
@@ -174,7 +216,8 @@ class Generation(_Model):
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
     augment_trials_per_shard: Annotated[int, Field(ge=1, le=100_000)] = Field(
         default=100,
-        description="augmentation trials per augment shard (trial i always gets the same seed)",
+        description="augmentation trials per augment shard (trial i always gets the same seed); "
+        f"at least {MIN_AUGMENT_TRIALS_PER_SHARD}, or half of target_demos when that is less",
     )
     action_space: Literal["joint", "ee"] = Field(
         default="joint",
@@ -193,6 +236,19 @@ class Generation(_Model):
     until: StageName | None = Field(
         default=None, description="stop after this stage (the job then holds only its ancestors)"
     )
+
+    @field_validator("augment_trials_per_shard")
+    @classmethod
+    def _trials_floor(cls, value: int, info):
+        # Few trials per shard on a big target is a cost bomb: millions of tiny shards.
+        target = info.data.get("target_demos")
+        floor = min(MIN_AUGMENT_TRIALS_PER_SHARD, math.ceil(target / 2)) if target else 1
+        if value < floor:
+            raise ValueError(
+                f"augment_trials_per_shard {value} is below the floor {floor} "
+                f"(min({MIN_AUGMENT_TRIALS_PER_SHARD}, target_demos / 2))"
+            )
+        return value
 
 
 class WorkspaceManifest(_Model):
@@ -222,13 +278,19 @@ class WorkspaceManifest(_Model):
         return self
 
 
-def parse_manifest(data: str | bytes | dict[str, Any]) -> WorkspaceManifest:
+def parse_manifest(
+    data: str | bytes | dict[str, Any], *, library_assets: Collection[str] | None = None
+) -> WorkspaceManifest:
     """Validate a manifest from JSON text or a dict; raises ManifestError with one
-    {path, message} per problem (path like "cameras.fixed.intrinsics.fx")."""
+    {path, message} per problem (path like "cameras.fixed.intrinsics.fx").
+
+    library_assets: when given (the API), every objects[i].asset must be one of these names;
+    file paths are refused. None (the embedded CLI): library names or mesh file paths."""
+    context = None if library_assets is None else {"library_assets": frozenset(library_assets)}
     try:
         if isinstance(data, (str, bytes)):
-            return WorkspaceManifest.model_validate_json(data)
-        return WorkspaceManifest.model_validate(data)
+            return WorkspaceManifest.model_validate_json(data, context=context)
+        return WorkspaceManifest.model_validate(data, context=context)
     except ValidationError as exc:
         errors = [
             {"path": ".".join(str(p) for p in err["loc"]) or "$", "message": err["msg"]}

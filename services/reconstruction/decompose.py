@@ -560,12 +560,15 @@ def save_decomposition(result: DecompositionResult, out_dir: str | Path) -> Path
                 rel = f"objects/{stem}/collision_{k:02d}.obj"
                 mesh.export(out / rel)
                 scaled.append(rel)
+            # No worker paths in the published document: the asset's pieces are named by
+            # their cache folder (<asset>-<hash>/piece.obj), a mesh-file asset by its name.
+            is_file = "/" in col.asset or "\\" in col.asset
             entry.update(
-                asset=col.asset,
+                asset=Path(col.asset).name if is_file else col.asset,
                 size_m=list(col.size_m),
                 collision_scale=list(col.scale),
                 collision_meshes=scaled,
-                asset_collision_meshes=[str(p) for p in col.meshes],
+                asset_collision_meshes=[f"{p.parent.name}/{p.name}" for p in map(Path, col.meshes)],
             )
         objects[name] = entry
     doc = {

@@ -9,8 +9,11 @@ import hashlib
 import json
 import math
 import os
+import resource
 import shutil
 import statistics
+import subprocess
+import sys
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from PIL import Image
 
-from services.core.errors import NotAVideoError, StageError
+from services.core.errors import InvalidInput, NotAVideoError, StageError
 from services.core.manifest import FrameSamplingParams
 
 # Bytes read to recognise a container; MPEG-TS needs two 188-byte packets (M2TS: 192).
@@ -41,6 +44,42 @@ ProgressCallback = Callable[[int, int], None]
 _HEIF_BRANDS = {b"heic", b"heix", b"heim", b"heis", b"hevc", b"hevx", b"mif1", b"msf1"}
 _AVIF_BRANDS = {b"avif", b"avis"}
 _LEGACY_QUICKTIME_ATOMS = {b"moov", b"mdat", b"wide"}
+# A real MP4/MOV has a handful of top-level boxes (a fragmented one two per fragment); a file
+# of millions of 8-byte boxes is refused after this many instead of being walked to the end.
+MAX_TOP_LEVEL_BOXES = 100_000
+
+
+@dataclass(frozen=True)
+class VideoLimits:
+    """What a probe accepts, read from the container headers before any frame is decoded:
+    max_pixels per frame (width x height), max_duration_s in seconds, max_frames; and how an
+    isolated probe (probe_video_isolated) is bounded: probe_timeout_s of wall time and
+    probe_memory_bytes of address space for its process."""
+
+    max_pixels: int = 4096 * 4096
+    max_duration_s: float = 1800.0
+    max_frames: int = 108_000
+    probe_timeout_s: float = 30.0
+    probe_memory_bytes: int = 1024**3
+
+    def __post_init__(self) -> None:
+        for name in ("max_pixels", "max_duration_s", "max_frames", "probe_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.probe_memory_bytes < 256 * 1024**2:
+            raise ValueError("probe_memory_bytes must be at least 256 MiB (the decoder's imports)")
+
+
+class VideoOverLimit(InvalidInput):
+    """The video's headers declare more than a VideoLimits allows; `limit` names the setting
+    (DREAM_MAX_VIDEO_PIXELS, ...) and `value` is what the file declares. Maps to HTTP 422."""
+
+    def __init__(self, message: str, *, limit: str, value: float) -> None:
+        super().__init__(
+            message,
+            errors=[{"path": "body.video", "message": message, "limit": limit, "value": value}],
+        )
+        self.limit, self.value = limit, value
 
 
 # --- recognising what was uploaded -------------------------------------------------------------
@@ -159,10 +198,16 @@ def _as_text(head: bytes) -> str | None:
 def _iso_bmff_damage(path: Path, size: int) -> str | None:
     """Why an MP4/MOV file is incomplete (a top-level box runs past the end of the file, or
     the 'moov' index never got written), or None when its top-level boxes are whole."""
-    offset = 0
+    offset, boxes = 0, 0
     seen: set[bytes] = set()
     with path.open("rb") as f:
         while offset < size:
+            boxes += 1
+            if boxes > MAX_TOP_LEVEL_BOXES:
+                return (
+                    f"it has more than {MAX_TOP_LEVEL_BOXES} top-level boxes "
+                    f"(stopped at byte {offset} of {size})"
+                )
             f.seek(offset)
             header = f.read(16)
             if len(header) < 8:
@@ -225,12 +270,16 @@ class _Timeline:
     fps: Fraction | None
 
 
-def probe_video(path: str | Path) -> VideoProbe:
-    """Recognise the container, open it and decode its first frame.
+def probe_video(path: str | Path, limits: VideoLimits | None = None) -> VideoProbe:
+    """Recognise the container, open it, check the frame size, duration and frame count its
+    headers declare against `limits` (VideoLimits() when None), then decode its first frame.
 
-    Raises NotAVideoError, saying what was found instead, for anything that is not a
-    decodable video: another file type, audio only, no frames, truncated or corrupt.
+    Raises VideoOverLimit naming the limit for a video over it, and NotAVideoError, saying
+    what was found instead, for anything that is not a decodable video: another file type,
+    audio only, no frames, truncated or corrupt. Runs in this process: for an untrusted file
+    in a long-lived process use probe_video_isolated.
     """
+    limits = limits or VideoLimits()
     path = Path(path)
     size = path.stat().st_size
     with path.open("rb") as f:
@@ -247,8 +296,12 @@ def probe_video(path: str | Path) -> VideoProbe:
     try:
         with av.open(str(path)) as container:
             stream = _video_stream(container)
-            first = _first_frame(container, stream)
+            # The stream parameters come from the container headers: no frame is decoded yet.
+            _check_frame_size(stream.codec_context.width, stream.codec_context.height, limits)
             timeline = _read_timeline(container, stream, path)
+            _check_timeline(timeline, limits)
+            first = _first_frame(container, stream)
+            _check_frame_size(first.width, first.height, limits)
             codec = stream.codec_context.name
     except av.FFmpegError as exc:
         raise NotAVideoError(
@@ -271,6 +324,99 @@ def probe_video(path: str | Path) -> VideoProbe:
         frame_count=timeline.frames,
         size_bytes=size,
     )
+
+
+def _check_frame_size(width: int, height: int, limits: VideoLimits) -> None:
+    """Refuse a frame of width x height pixels above limits.max_pixels (0 = not declared)."""
+    pixels = int(width or 0) * int(height or 0)
+    if pixels > limits.max_pixels:
+        raise VideoOverLimit(
+            f"video frames are {width}x{height} = {pixels} pixels, over the limit of "
+            f"{limits.max_pixels} pixels (DREAM_MAX_VIDEO_PIXELS)",
+            limit="DREAM_MAX_VIDEO_PIXELS",
+            value=pixels,
+        )
+
+
+def _check_timeline(timeline: _Timeline, limits: VideoLimits) -> None:
+    """Refuse a declared duration or frame count above the limits."""
+    if timeline.span is not None and timeline.span > limits.max_duration_s:
+        seconds = float(timeline.span)
+        raise VideoOverLimit(
+            f"video lasts {seconds:.1f} s, over the limit of {limits.max_duration_s:g} s "
+            "(DREAM_MAX_VIDEO_DURATION_S)",
+            limit="DREAM_MAX_VIDEO_DURATION_S",
+            value=seconds,
+        )
+    if timeline.frames is not None and timeline.frames > limits.max_frames:
+        raise VideoOverLimit(
+            f"video has {timeline.frames} frames, over the limit of {limits.max_frames} "
+            "(DREAM_MAX_VIDEO_FRAMES)",
+            limit="DREAM_MAX_VIDEO_FRAMES",
+            value=timeline.frames,
+        )
+
+
+_PROBE_CHILD = "from services.reconstruction.frames import _run_probe_child; _run_probe_child()"
+_PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+
+def probe_video_isolated(path: str | Path, limits: VideoLimits | None = None) -> VideoProbe:
+    """probe_video in a child process capped at limits.probe_memory_bytes of address space and
+    limits.probe_timeout_s of wall time, so a hostile file costs one bounded process, never
+    the caller. Raises as probe_video; a probe that runs out of time or memory is a
+    NotAVideoError saying so."""
+    limits = limits or VideoLimits()
+    request = json.dumps({"path": str(Path(path).resolve()), "limits": dataclasses.asdict(limits)})
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_PROJECT_ROOT), env.get("PYTHONPATH")) if p)
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", _PROBE_CHILD],
+            input=request.encode(),
+            capture_output=True,
+            timeout=limits.probe_timeout_s,
+            env=env,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        raise NotAVideoError(
+            f"could not probe the video within {limits.probe_timeout_s:g} s (DREAM_PROBE_TIMEOUT_S)"
+        ) from None
+    try:
+        answer = json.loads(done.stdout.decode().strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        # Killed (the address-space cap makes allocations fail; a crash leaves no answer).
+        raise NotAVideoError(
+            f"could not probe the video within {limits.probe_memory_bytes} bytes of memory "
+            f"(DREAM_PROBE_MEMORY_BYTES; probe exited with status {done.returncode})"
+        ) from None
+    if "probe" in answer:
+        return VideoProbe(**answer["probe"])
+    if answer.get("limit"):
+        raise VideoOverLimit(answer["message"], limit=answer["limit"], value=answer["value"])
+    raise NotAVideoError(answer["message"])
+
+
+def _run_probe_child() -> None:
+    """The child side of probe_video_isolated: a JSON request on stdin, one JSON line out."""
+    request = json.loads(sys.stdin.read())
+    limits = VideoLimits(**request["limits"])
+    cap = limits.probe_memory_bytes
+    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+    try:
+        answer: dict[str, Any] = {"probe": probe_video(request["path"], limits).to_dict()}
+    except VideoOverLimit as exc:
+        answer = {"message": exc.message, "limit": exc.limit, "value": exc.value}
+    except NotAVideoError as exc:
+        answer = {"message": exc.message}
+    except MemoryError:
+        answer = {
+            "message": f"could not probe the video within {cap} bytes of memory "
+            "(DREAM_PROBE_MEMORY_BYTES)"
+        }
+    sys.stdout.write(json.dumps(answer) + "\n")
+    sys.stdout.flush()
 
 
 def _video_stream(container: av.container.InputContainer) -> av.VideoStream:

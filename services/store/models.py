@@ -71,6 +71,23 @@ class Tenant(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class TenantLimit(Base):
+    """A tenant's overrides of the default limits (settings DREAM_TENANT_MAX_...); a NULL
+    column means the default (see services/core/quotas.py TenantLimits)."""
+
+    __tablename__ = "tenant_limits"
+
+    tenant_id: Mapped[str] = mapped_column(
+        ForeignKey("tenants.id", ondelete="CASCADE"), primary_key=True
+    )
+    demos_per_job: Mapped[int | None] = mapped_column(Integer, default=None)
+    shards_per_job: Mapped[int | None] = mapped_column(Integer, default=None)
+    running_jobs: Mapped[int | None] = mapped_column(Integer, default=None)
+    queued_shards: Mapped[int | None] = mapped_column(Integer, default=None)
+    machine_s_per_day: Mapped[float | None] = mapped_column(Float, default=None)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
 class ApiKey(Base):
     """Only the SHA-256 of a key is stored; the key itself is shown once at creation."""
 
@@ -118,6 +135,7 @@ class StageRun(Base):
     __table_args__ = (
         UniqueConstraint("job_id", "stage", "shard", name="uq_stages_job_stage_shard"),
         Index("ix_stages_state_lease", "state", "lease_expires_at"),
+        Index("ix_stages_queue_state", "queue", "state"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
@@ -132,6 +150,9 @@ class StageRun(Base):
     worker_id: Mapped[str | None] = mapped_column(String(256), default=None)
     lease_expires_at: Mapped[datetime | None] = mapped_column(default=None)
     enqueued_at: Mapped[datetime | None] = mapped_column(default=None)
+    # When its inputs were complete; a PENDING row with ready_at set is held back by the
+    # per-tenant fairness cap (max_inflight_shards) and released in ready_at order.
+    ready_at: Mapped[datetime | None] = mapped_column(default=None)
     started_at: Mapped[datetime | None] = mapped_column(default=None)
     finished_at: Mapped[datetime | None] = mapped_column(default=None)
     wall_s: Mapped[float | None] = mapped_column(Float, default=None)

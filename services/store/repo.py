@@ -14,6 +14,7 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, selectinload
 
 from services.core.costs import CostItem
+from services.core.quotas import TenantLimits, TenantUsage
 from services.store.db import is_postgres
 from services.store.models import (
     ApiKey,
@@ -25,6 +26,7 @@ from services.store.models import (
     Job,
     StageRun,
     Tenant,
+    TenantLimit,
     Upload,
     WebhookDelivery,
     WebhookEndpoint,
@@ -48,6 +50,68 @@ def create_tenant(session: Session, *, name: str) -> Tenant:
 
 def get_tenant_by_name(session: Session, *, name: str) -> Tenant | None:
     return session.scalar(select(Tenant).where(Tenant.name == name))
+
+
+def tenant_limits(
+    session: Session, *, tenant_id: str, defaults: TenantLimits, lock: bool = False
+) -> TenantLimits:
+    """The tenant's limits: its overrides (tenant_limits row) over `defaults`. With lock, the
+    tenant's row is locked (Postgres) so concurrent submissions of one tenant check in turn."""
+    if lock and is_postgres(session):
+        session.execute(
+            select(Tenant.id).where(Tenant.id == tenant_id).with_for_update(key_share=True)
+        )
+    row = session.get(TenantLimit, tenant_id)
+    if row is None:
+        return defaults
+    return TenantLimits(
+        **{
+            name: getattr(defaults, name) if getattr(row, name) is None else getattr(row, name)
+            for name in TenantLimits.names()
+        }
+    )
+
+
+def set_tenant_limits(session: Session, *, tenant_id: str, **limits: float | None) -> TenantLimit:
+    """Overrides some of a tenant's limits (names of TenantLimits; None keeps the current)."""
+    unknown = set(limits) - set(TenantLimits.names())
+    if unknown:
+        raise ValueError(f"unknown limits: {', '.join(sorted(unknown))}")
+    row = session.get(TenantLimit, tenant_id)
+    if row is None:
+        row = TenantLimit(tenant_id=tenant_id)
+        session.add(row)
+    for name, value in limits.items():
+        if value is not None:
+            setattr(row, name, value)
+    session.flush()
+    return row
+
+
+def tenant_usage(session: Session, *, tenant_id: str, now: datetime) -> TenantUsage:
+    """What the tenant has in flight now and the machine time it used in the 24 hours before
+    `now` (seconds), in three aggregate queries."""
+    running = session.scalar(
+        select(func.count())
+        .select_from(Job)
+        .where(Job.tenant_id == tenant_id, Job.status.in_(["queued", "running"]))
+    )
+    queued = session.scalar(
+        select(func.count())
+        .select_from(StageRun)
+        .join(Job, Job.id == StageRun.job_id)
+        .where(Job.tenant_id == tenant_id, StageRun.state.in_(["pending", "queued"]))
+    )
+    machine = session.scalar(
+        select(func.coalesce(func.sum(CostEntry.seconds), 0.0))
+        .join(Job, Job.id == CostEntry.job_id)
+        .where(
+            Job.tenant_id == tenant_id,
+            CostEntry.kind == "machine",
+            CostEntry.created_at >= now - timedelta(days=1),
+        )
+    )
+    return TenantUsage(int(running or 0), int(queued or 0), float(machine or 0.0))
 
 
 def create_api_key(session: Session, *, tenant_id: str, label: str = "") -> tuple[ApiKey, str]:

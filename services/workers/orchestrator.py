@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Literal
 
-from sqlalchemy import func, select, update
+from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
 from services.core.costs import CostItem
@@ -28,6 +28,7 @@ from services.core.dag import (
     augment_trials_per_shard,
 )
 from services.core.manifest import Generation
+from services.settings import get_settings
 from services.store import repo
 from services.store.db import is_postgres
 from services.store.models import Job, StageRun, utcnow
@@ -84,9 +85,11 @@ def create_job(
     upload_sha256: str,
     video_probe: dict,
     human_costs: list[CostItem],
+    max_inflight: int | None = None,
 ) -> tuple[Job, list[ShardRef]]:
-    """Inserts the job, one PENDING row per stage shard and the human costs known now; then
-    advances the DAG (roots become QUEUED). Returns the job and the shards to enqueue."""
+    """Inserts the job, one PENDING row per stage shard (in one bulk INSERT) and the human
+    costs known now; then advances the DAG (roots become QUEUED, up to the tenant's
+    `max_inflight` per queue). Returns the job and the shards to enqueue."""
     job = Job(
         id=job_id,
         tenant_id=tenant_id,
@@ -102,20 +105,92 @@ def create_job(
     )
     session.add(job)
     session.flush()  # the job row first: costs reference it without an ORM relationship
-    for node in dag:
-        for shard in range(node.shards):
-            session.add(
-                StageRun(
-                    job_id=job_id,
-                    stage=node.stage,
-                    shard=shard,
-                    queue=str(node.queue),
-                    state=StageState.PENDING,
-                )
-            )
+    _insert_pending_shards(session, job_id=job_id, node=None, dag=dag, ready_at=None)
     repo.add_costs(session, job_id=job_id, items=human_costs)
     session.flush()
-    return job, advance_job(session, job_id=job_id, available=None)
+    return job, advance_job(session, job_id=job_id, available=None, max_inflight=max_inflight)
+
+
+def _insert_pending_shards(
+    session: Session,
+    *,
+    job_id: str,
+    node: DagNode | None,
+    dag: list[DagNode],
+    ready_at: datetime | None,
+    first_shard: int = 0,
+) -> None:
+    """One executemany INSERT of PENDING rows: every shard of `dag` (node None), or shards
+    first_shard .. node.shards - 1 of one node (an elastic extension)."""
+    shards = (
+        [(n, range(n.shards)) for n in dag]
+        if node is None
+        else [(node, range(first_shard, node.shards))]
+    )
+    rows = [
+        {
+            "job_id": job_id,
+            "stage": n.stage,
+            "shard": shard,
+            "queue": str(n.queue),
+            "state": StageState.PENDING,
+            "ready_at": ready_at,
+            "attempts": 0,
+            "deliveries": 0,
+            "transient_retries": 0,
+            "metrics": {},
+        }
+        for n, numbers in shards
+        for shard in numbers
+    ]
+    if rows:
+        session.execute(insert(StageRun), rows)
+
+
+def _inflight_cap(max_inflight: int | None) -> int:
+    return get_settings().max_inflight_shards if max_inflight is None else max_inflight
+
+
+def release_held_shards(
+    session: Session, *, tenant_id: str, queue: str, max_inflight: int | None = None
+) -> list[ShardRef]:
+    """Fairness: moves the tenant's oldest ready-but-held shards of `queue` (PENDING with
+    ready_at) to QUEUED while it has fewer than `max_inflight` queued or running there, so one
+    tenant's backlog waits in Postgres instead of in front of other tenants in the broker."""
+    cap = _inflight_cap(max_inflight)
+    in_flight = session.scalar(
+        select(func.count())
+        .select_from(StageRun)
+        .join(Job, Job.id == StageRun.job_id)
+        .where(
+            Job.tenant_id == tenant_id,
+            StageRun.queue == queue,
+            StageRun.state.in_([StageState.QUEUED, StageState.RUNNING]),
+        )
+    )
+    room = cap - int(in_flight or 0)
+    if room <= 0:
+        return []
+    query = (
+        select(StageRun)
+        .join(Job, Job.id == StageRun.job_id)
+        .where(
+            Job.tenant_id == tenant_id,
+            Job.status.in_([JobState.QUEUED, JobState.RUNNING]),
+            StageRun.queue == queue,
+            StageRun.state == StageState.PENDING,
+            StageRun.ready_at.is_not(None),
+        )
+        .order_by(StageRun.ready_at, StageRun.id)
+        .limit(room)
+    )
+    if is_postgres(session):
+        query = query.with_for_update(skip_locked=True, of=StageRun)
+    now = utcnow()
+    rows = session.scalars(query).all()
+    for row in rows:
+        row.state, row.enqueued_at = StageState.QUEUED, now
+    return [_ref(r) for r in rows]
 
 
 def _lock_job(session: Session, job_id: str) -> Job | None:
@@ -142,9 +217,16 @@ def _fail_job(session: Session, job: Job, reason: str, now: datetime) -> None:
 
 
 def advance_job(
-    session: Session, *, job_id: str, available: set[str] | frozenset[str] | None
+    session: Session,
+    *,
+    job_id: str,
+    available: set[str] | frozenset[str] | None,
+    max_inflight: int | None = None,
 ) -> list[ShardRef]:
-    """Moves a job forward: PENDING shards whose inputs are complete become QUEUED; a failed
+    """Moves a job forward: PENDING shards whose inputs are complete become ready (ready_at)
+    and QUEUED as far as the tenant's `max_inflight` per queue allows (the rest are held and
+    released as shards finish, see release_held_shards; the refs returned may be shards of
+    the tenant's other jobs, released in ready order); a failed
     shard or an unavailable stage fails the job once no shard is in flight; a complete DAG
     succeeds it. Fan-in counts
     distinct succeeded shard ids in the database, under a lock on the job row, so a shard
@@ -185,7 +267,6 @@ def advance_job(
         ).all()
     )
     done = {n.stage for n in nodes if done_counts.get(n.stage, 0) >= n.shards}
-    extended: list[ShardRef] = []
     for node in nodes:
         if node.stage in ELASTIC_STAGES and node.stage in done:
             verdict = _extend_elastic(session, job, node, now)
@@ -194,10 +275,7 @@ def advance_job(
                     _fail_job(session, job, verdict, now)
                 return []
             if verdict:
-                done.discard(node.stage)
-                extended += verdict
-    if extended:
-        return extended
+                done.discard(node.stage)  # its new PENDING shards are released below
     if len(done) == len(nodes):
         job.status = JobState.SUCCEEDED
         job.finished_at = now
@@ -205,7 +283,8 @@ def advance_job(
         emit_job_finished(session, job=job)  # the outbox row commits with the terminal state
         return []
 
-    ready: list[ShardRef] = []
+    made_ready = 0
+    queues: list[str] = []
     unavailable: StageRun | None = None
     for node in nodes:
         if node.stage in done or not all(dep in done for dep in node.after):
@@ -231,19 +310,27 @@ def advance_job(
             unavailable = unavailable or pending[0]
             continue  # stages that are available and ready still run (e.g. taskspec)
         for row in pending:
-            row.state, row.enqueued_at = StageState.QUEUED, now
-            ready.append(_ref(row))
-    if unavailable is not None and not ready and not in_flight:
+            row.ready_at = row.ready_at or now
+        made_ready += len(pending)
+        if str(node.queue) not in queues:
+            queues.append(str(node.queue))
+    if unavailable is not None and not made_ready and not in_flight:
         _fail_job(session, job, _failure_reason(unavailable), now)
+        return []
+    session.flush()
+    ready: list[ShardRef] = []
+    for queue in queues:
+        ready += release_held_shards(
+            session, tenant_id=job.tenant_id, queue=queue, max_inflight=max_inflight
+        )
     return ready
 
 
-def _extend_elastic(
-    session: Session, job: Job, node: DagNode, now: datetime
-) -> list[ShardRef] | str:
-    """For an elastic stage whose shards all succeeded: add and queue more shards when its
-    accepted total is short of the target (returns them), [] when it is met, or the reason
-    the job fails (trial budget spent). The job's DAG records the new shard count."""
+def _extend_elastic(session: Session, job: Job, node: DagNode, now: datetime) -> int | str:
+    """For an elastic stage whose shards all succeeded: add more PENDING (ready) shards when
+    its accepted total is short of the target (returns how many: never more than the stage's
+    initial shard count at once), 0 when it is met, or the reason the job fails (trial budget
+    spent). The job's DAG records the new shard count and the initial one."""
     rows = session.scalars(
         select(StageRun).where(
             StageRun.job_id == job.id,
@@ -263,22 +350,17 @@ def _extend_elastic(
         trials_per_shard=augment_trials_per_shard(Generation.model_validate(generation)),
     )
     if isinstance(verdict, str) or verdict == 0:
-        return verdict if isinstance(verdict, str) else []
-    refs = []
-    for shard in range(node.shards, node.shards + verdict):
-        row = StageRun(
-            job_id=job.id,
-            stage=node.stage,
-            shard=shard,
-            queue=str(node.queue),
-            state=StageState.QUEUED,
-            enqueued_at=now,
-        )
-        session.add(row)
-        session.flush()
-        refs.append(_ref(row))
+        return verdict
+    entry = next(d for d in job.dag if d["stage"] == node.stage)
+    initial = int(entry.get("initial_shards", entry["shards"]))
+    verdict = min(verdict, initial)  # the acceptance rate of few trials must not add millions
+    grown = DagNode(node.stage, node.queue, node.after, node.shards + verdict)
+    _insert_pending_shards(
+        session, job_id=job.id, node=grown, dag=[], ready_at=now, first_shard=node.shards
+    )
     job.dag = [
-        {**d, "shards": node.shards + verdict} if d["stage"] == node.stage else d for d in job.dag
+        {**d, "shards": grown.shards, "initial_shards": initial} if d["stage"] == node.stage else d
+        for d in job.dag
     ]
     log.info(
         "job %s: %s accepted %d of %d trials (target %d); adding %d shard(s)",
@@ -289,7 +371,7 @@ def _extend_elastic(
         target,
         verdict,
     )
-    return refs
+    return verdict
 
 
 def _failure_reason(row: StageRun) -> str:
@@ -422,6 +504,7 @@ def complete_shard(
     wall_s: float,
     cpu_s: float,
     available: set[str] | frozenset[str],
+    max_inflight: int | None = None,
 ) -> list[ShardRef]:
     """Records a finished shard (outputs already in the store) and advances the job."""
     row = _row_with_attempt_costs(session, stage_run_id, attempt, costs)
@@ -436,7 +519,26 @@ def complete_shard(
     row.lease_expires_at, row.error = None, None
     if row.stage == "publish":
         emit_dataset_published(session, row=row)
-    return advance_job(session, job_id=row.job_id, available=available)
+    return _advance_and_release(session, row, available, max_inflight)
+
+
+def _advance_and_release(
+    session: Session,
+    row: StageRun,
+    available: set[str] | frozenset[str],
+    max_inflight: int | None,
+) -> list[ShardRef]:
+    """After a shard left its queue: advance its job, then hand its slot in the queue to the
+    tenant's oldest held shard (of any of its jobs)."""
+    refs = advance_job(session, job_id=row.job_id, available=available, max_inflight=max_inflight)
+    job = session.get(Job, row.job_id)
+    if job is None:
+        return refs
+    more = release_held_shards(
+        session, tenant_id=job.tenant_id, queue=row.queue, max_inflight=max_inflight
+    )
+    seen = {r.stage_run_id for r in refs}
+    return refs + [r for r in more if r.stage_run_id not in seen]
 
 
 def fail_shard(
@@ -449,13 +551,14 @@ def fail_shard(
     wall_s: float,
     cpu_s: float,
     available: set[str] | frozenset[str],
+    max_inflight: int | None = None,
 ) -> list[ShardRef]:
     row = _row_with_attempt_costs(session, stage_run_id, attempt, costs)
     if row.state != StageState.RUNNING or row.attempts != attempt:
         return []  # another worker holds a newer attempt; its outcome decides
     row.state, row.finished_at, row.error = StageState.FAILED, utcnow(), reason
     row.wall_s, row.cpu_s, row.lease_expires_at = wall_s, cpu_s, None
-    return advance_job(session, job_id=row.job_id, available=available)
+    return _advance_and_release(session, row, available, max_inflight)
 
 
 def release_for_retry(
@@ -476,7 +579,7 @@ def release_for_retry(
     if row.transient_retries >= max_transient_retries:
         row.state, row.finished_at = StageState.FAILED, utcnow()
         row.error = f"gave up after {row.transient_retries} retries: {reason}"
-        return False, 0, advance_job(session, job_id=row.job_id, available=available)
+        return False, 0, _advance_and_release(session, row, available, None)
     row.transient_retries += 1
     row.state, row.error, row.lease_expires_at = StageState.QUEUED, reason, None
     row.enqueued_at = utcnow()
@@ -519,6 +622,7 @@ def retry_job(
             worker_id=None,
             lease_expires_at=None,
             finished_at=None,
+            ready_at=None,
         )
     )
     job.status, job.error, job.finished_at = JobState.RUNNING, None, None
@@ -526,9 +630,33 @@ def retry_job(
     return advance_job(session, job_id=job.id, available=available)
 
 
-def find_stalled_shards(session: Session, *, requeue_stale_queued_s: float) -> list[ShardRef]:
+def release_all_held_shards(
+    session: Session, *, max_inflight: int | None = None, limit: int = 100
+) -> list[ShardRef]:
+    """The reconciler's pass over held shards: for each (tenant, queue) with held shards (at
+    most `limit` pairs), releases what the cap allows; capacity freed by a cancelled job is
+    reused here. Never more than max_inflight per tenant per queue."""
+    pairs = session.execute(
+        select(Job.tenant_id, StageRun.queue)
+        .join(Job, Job.id == StageRun.job_id)
+        .where(StageRun.state == StageState.PENDING, StageRun.ready_at.is_not(None))
+        .group_by(Job.tenant_id, StageRun.queue)
+        .limit(limit)
+    ).all()
+    refs: list[ShardRef] = []
+    for tenant_id, queue in pairs:
+        refs += release_held_shards(
+            session, tenant_id=tenant_id, queue=queue, max_inflight=max_inflight
+        )
+    return refs
+
+
+def find_stalled_shards(
+    session: Session, *, requeue_stale_queued_s: float, max_inflight: int | None = None
+) -> list[ShardRef]:
     """Shards whose message may be lost: RUNNING with an expired lease (not re-sent since it
-    expired) or QUEUED for longer than `requeue_stale_queued_s`. Marks them re-sent now."""
+    expired) or QUEUED for longer than `requeue_stale_queued_s`, marked re-sent now; and held
+    shards that the fairness cap now has room for (release_all_held_shards)."""
     now = utcnow()
     stale_queued = now - timedelta(seconds=requeue_stale_queued_s)
     query = (
@@ -552,4 +680,4 @@ def find_stalled_shards(session: Session, *, requeue_stale_queued_s: float) -> l
     rows = session.scalars(query).all()
     for row in rows:
         row.enqueued_at = now
-    return [_ref(r) for r in rows]
+    return [_ref(r) for r in rows] + release_all_held_shards(session, max_inflight=max_inflight)

@@ -160,7 +160,12 @@ def execute_shard(
         )
         if claim.outcome == "failed":
             row = s.get(StageRun, stage_run_id)
-            ready = orchestrator.advance_job(s, job_id=row.job_id, available=rt.available)
+            ready = orchestrator.advance_job(
+                s,
+                job_id=row.job_id,
+                available=rt.available,
+                max_inflight=rt.settings.max_inflight_shards,
+            )
             return ShardResult("failed", ready, message=claim.reason)
         if claim.outcome == "skip":
             return ShardResult("skipped", message=claim.reason)
@@ -245,6 +250,7 @@ def _record(
                 wall_s=wall_s,
                 cpu_s=cpu_s,
                 available=rt.available,
+                max_inflight=settings.max_inflight_shards,
             )
             return ShardResult("succeeded", ready)
         if isinstance(error, TransientError | SQLAlchemyError):
@@ -278,5 +284,6 @@ def _record(
             wall_s=wall_s,
             cpu_s=cpu_s,
             available=rt.available,
+            max_inflight=settings.max_inflight_shards,
         )
         return ShardResult("failed", ready, message=reason)

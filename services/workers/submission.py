@@ -22,9 +22,10 @@ from services.core.costs import human_costs_at_submission
 from services.core.dag import DagNode, plan_job_dag
 from services.core.errors import InvalidInput, TransientError
 from services.core.manifest import WorkspaceManifest
-from services.reconstruction.frames import probe_video
+from services.core.quotas import TenantLimits, check_job_size, check_tenant_usage
+from services.reconstruction.frames import VideoLimits, probe_video, probe_video_isolated
 from services.store import repo
-from services.store.models import Job, Upload, new_id
+from services.store.models import Job, Upload, new_id, utcnow
 from services.workers import orchestrator
 from services.workers.orchestrator import ShardRef
 
@@ -102,6 +103,13 @@ def _safe_filename(name: str) -> str:
     return (cleaned or "video")[:100]
 
 
+def _stored_filename(name: str) -> str:
+    """The client's file name as the job row keeps it: control characters (Postgres text
+    refuses NUL) replaced, cut to the column's length."""
+    limit = Job.__table__.c.upload_filename.type.length
+    return re.sub(r"[\x00-\x1f\x7f]", "_", name)[:limit]
+
+
 def sha256_of_file(path: Path) -> str:
     digest = hashlib.sha256()
     with Path(path).open("rb") as fh:
@@ -120,18 +128,29 @@ def submit_job(
     enqueue: Callable[[list[ShardRef]], None],
     dag: list[DagNode] | None = None,
     stills: Mapping[str, bytes] | None = None,
+    video_limits: VideoLimits | None = None,
 ) -> SubmitResult:
     """Creates a job from a validated manifest and a local video file (and optional
     deployment-camera stills: "fixed_still" / "wrist_still" -> PNG or JPEG bytes, stored at
-    still_key(job_id, name)). Raises NotAVideoError, IdempotencyConflict,
-    StorageError or BrokerUnavailable; on any failure nothing is kept."""
+    still_key(job_id, name)). With `video_limits` (the API's), the video is probed in a bounded
+    child process against them; without (embedded runs of local files), in this process with
+    the default limits. Raises LimitExceeded (checked before the probe: nothing stored),
+    NotAVideoError, IdempotencyConflict, StorageError or BrokerUnavailable; on any failure
+    nothing is kept."""
     fingerprint = request_fingerprint(manifest, video.sha256)
     if idempotency_key:
         existing = _idempotent_job(rt, tenant_id, idempotency_key, fingerprint)
         if existing:
             return SubmitResult(existing, created=False)
 
-    probe = probe_video(video.path)
+    nodes = dag if dag is not None else plan_job_dag(manifest.generation)
+    with rt.session() as s:  # before the probe and any stored byte or row
+        check_limits(s, rt.settings, tenant_id=tenant_id, manifest=manifest, nodes=nodes)
+    probe = (
+        probe_video(video.path)
+        if video_limits is None
+        else probe_video_isolated(video.path, video_limits)
+    )
     job_id = new_id()
     upload_key = f"uploads/{tenant_id}/{job_id}/{_safe_filename(video.filename)}"
     rt.store.put_file(upload_key, video.path)
@@ -147,7 +166,7 @@ def submit_job(
             job_id=job_id,
             tenant_id=tenant_id,
             manifest=manifest,
-            nodes=dag if dag is not None else plan_job_dag(manifest.generation),
+            nodes=nodes,
             upload_key=upload_key,
             filename=video.filename,
             size=video.size,
@@ -190,9 +209,9 @@ def submit_job_from_upload(
     uploads too ("fixed_still" / "wrist_still" -> image upload). The video is not copied: the
     job reads it at the upload's key, which many jobs may share; each still is copied to
     still_key(job_id, name), so jobs of one video can have different stills.
-    `on_created(session, job_id)` runs inside the job's own transaction. Raises
-    IdempotencyConflict, StorageError or BrokerUnavailable; on failure no job row and no copied
-    still is kept (the uploads stay: they are shared)."""
+    `on_created(session, job_id)` runs inside the job's own transaction. Raises LimitExceeded
+    (before anything is copied), IdempotencyConflict, StorageError or BrokerUnavailable; on
+    failure no job row and no copied still is kept (the uploads stay: they are shared)."""
     stills = dict(stills or {})
     shas = {name: still.sha256 for name, still in stills.items()}
     fingerprint = request_fingerprint(manifest, video.sha256, shas)
@@ -200,6 +219,9 @@ def submit_job_from_upload(
         existing = _idempotent_job(rt, tenant_id, idempotency_key, fingerprint)
         if existing:
             return SubmitResult(existing, created=False)
+    nodes = dag if dag is not None else plan_job_dag(manifest.generation)
+    with rt.session() as s:  # before any still is copied or row written
+        check_limits(s, rt.settings, tenant_id=tenant_id, manifest=manifest, nodes=nodes)
     job_id = new_id()
     try:
         for name, still in stills.items():  # a still is at most MAX_STILL_BYTES (20 MiB)
@@ -213,7 +235,7 @@ def submit_job_from_upload(
             job_id=job_id,
             tenant_id=tenant_id,
             manifest=manifest,
-            nodes=dag if dag is not None else plan_job_dag(manifest.generation),
+            nodes=nodes,
             upload_key=video.key,
             filename=video.filename,
             size=video.size,
@@ -259,6 +281,8 @@ def _create_job_records(
     """The job's rows, its idempotency key and what on_created adds, in one transaction;
     returns the shards to enqueue. Raises IntegrityError when the key was taken meanwhile."""
     with rt.session() as s:
+        # Again under a lock on the tenant: concurrent submissions cannot both take the last room.
+        check_limits(s, rt.settings, tenant_id=tenant_id, manifest=manifest, nodes=nodes, lock=True)
         _, ready = orchestrator.create_job(
             s,
             job_id=job_id,
@@ -266,11 +290,12 @@ def _create_job_records(
             manifest=manifest.model_dump(mode="json"),
             dag=nodes,
             upload_key=upload_key,
-            upload_filename=filename,
+            upload_filename=_stored_filename(filename),
             upload_size=size,
             upload_sha256=sha256,
             video_probe=probe,
             human_costs=human_costs_at_submission(manifest, float(probe.get("duration_s", 0.0))),
+            max_inflight=rt.settings.max_inflight_shards,
         )
         if idempotency_key:
             repo.save_idempotency_key(
@@ -283,6 +308,26 @@ def _create_job_records(
         if on_created is not None:
             on_created(s, job_id)
     return ready
+
+
+def check_limits(
+    session: Session,
+    settings,
+    *,
+    tenant_id: str,
+    manifest: WorkspaceManifest,
+    nodes: list[DagNode],
+    lock: bool = False,
+) -> None:
+    """Raises LimitExceeded (422 per-job, 429 rate/concurrency) when the tenant may not have
+    this job now; a few aggregate queries, whatever the job's size."""
+    limits = repo.tenant_limits(
+        session, tenant_id=tenant_id, defaults=TenantLimits.defaults_from(settings), lock=lock
+    )
+    shards = sum(n.shards for n in nodes)
+    check_job_size(limits, demos=manifest.generation.target_demos, shards=shards)
+    usage = repo.tenant_usage(session, tenant_id=tenant_id, now=utcnow())
+    check_tenant_usage(limits, usage, new_shards=shards)
 
 
 def _idempotent_job(rt, tenant_id: str, key: str, fingerprint: str) -> str | None:

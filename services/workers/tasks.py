@@ -52,7 +52,11 @@ def run_shard(stage_run_id: int) -> str:
 def reconcile_once() -> int:
     rt = worker_runtime()
     with rt.session() as s:
-        refs = find_stalled_shards(s, requeue_stale_queued_s=rt.settings.requeue_stale_queued_s)
+        refs = find_stalled_shards(
+            s,
+            requeue_stale_queued_s=rt.settings.requeue_stale_queued_s,
+            max_inflight=rt.settings.max_inflight_shards,
+        )
     enqueue_all(refs)
     if refs:
         log.info("reconciler re-sent %d shards", len(refs))

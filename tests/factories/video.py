@@ -1,9 +1,12 @@
 """Synthetic media for tests: a seeded workspace-like video with a smoothly moving camera,
-audio-only files, a video stream without frames, and truncated copies of any file."""
+audio-only files, a video stream without frames, truncated copies of any file, and hostile
+files that are small on disk but declare huge work (box bomb, resolution bomb, PNG bomb)."""
 
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from collections.abc import Iterable
 from fractions import Fraction
 from pathlib import Path
@@ -131,3 +134,54 @@ def truncate_file(src: str | Path, dst: str | Path, fraction: float) -> Path:
     dst = Path(dst)
     dst.write_bytes(data[: int(len(data) * fraction)])
     return dst
+
+
+def make_box_bomb(path: str | Path, *, boxes: int = 100_001) -> Path:
+    """Write an MP4 of an 'ftyp' box followed by `boxes` empty 8-byte 'free' boxes (800 KB for
+    the default): a top-level box walk without a cap loops once per box."""
+    path = Path(path)
+    ftyp = struct.pack(">I4s4sI4s4s", 24, b"ftyp", b"isom", 512, b"isom", b"mp41")
+    path.write_bytes(ftyp + struct.pack(">I4s", 8, b"free") * boxes)
+    return path
+
+
+def make_resolution_bomb(path: str | Path, *, size: tuple[int, int] = (16000, 16000)) -> Path:
+    """Write a 6 KB AVI of two 16x16 raw frames whose headers (avih and the stream's
+    BITMAPINFOHEADER) declare `size` (width, height) in pixels: what a decoder would
+    allocate per frame if it believed them."""
+    path = Path(path)
+    with av.open(str(path), "w", format="avi") as out:
+        stream = out.add_stream("rawvideo", rate=30)
+        stream.width, stream.height, stream.pix_fmt = 16, 16, "yuv420p"
+        for shade in (90, 160):
+            rgb = np.full((16, 16, 3), shade, dtype=np.uint8)
+            frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format="yuv420p")
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    data = bytearray(path.read_bytes())
+    avih = data.index(b"avih") + 8 + 32  # dwWidth, dwHeight after eight other DWORDs
+    strf = data.index(b"strf") + 8 + 4  # biWidth, biHeight after biSize
+    data[avih : avih + 8] = struct.pack("<II", *size)
+    data[strf : strf + 8] = struct.pack("<ii", *size)
+    path.write_bytes(bytes(data))
+    return path
+
+
+def png_bomb_bytes(size: tuple[int, int] = (100_000, 100_000)) -> bytes:
+    """A valid-looking PNG (signature, IHDR with a correct CRC, a tiny IDAT, IEND) whose
+    header declares `size` (width, height) in pixels: 10 gigapixels by default, in 60 bytes."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+        )
+
+    ihdr = struct.pack(">IIBBBBB", size[0], size[1], 8, 2, 0, 0, 0)  # 8-bit RGB
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+        + chunk(b"IEND", b"")
+    )

@@ -16,6 +16,7 @@ from starlette.concurrency import run_in_threadpool
 from services.api.deps import RuntimeDep, TenantDep
 from services.api.metrics import JOBS_SUBMITTED
 from services.api.uploads import UploadTooLarge
+from services.assets import list_assets
 from services.core.dag import TERMINAL_JOB_STATES
 from services.core.errors import InvalidInput, TransientError
 from services.core.manifest import WorkspaceManifest, parse_manifest
@@ -149,7 +150,7 @@ def parse_batch_line(raw: RawLine) -> ParsedLine:
         ]
         raise InvalidInput(f"{where} is invalid", errors=errors) from None
     try:
-        manifest = parse_manifest(line.manifest)
+        manifest = parse_manifest(line.manifest, library_assets=list_assets())
     except InvalidInput as exc:
         errors = [{**e, "path": f"manifest.{e['path']}"} for e in exc.errors]
         raise InvalidInput(f"{where}: {exc.message}", errors=errors) from None
@@ -281,7 +282,8 @@ def _submit_line(rt, tenant_id: str, batch_id: str, raw: RawLine) -> None:
                 "(manifest, upload or stills)",
             }
         ]
-    except InvalidInput as exc:
+    except InvalidInput as exc:  # a tenant limit is 422 or 429 (LimitExceeded.status_code)
+        status_code = getattr(exc, "status_code", 422)
         errors = exc.errors or [{"path": "$", "message": exc.message}]
     except (BrokerUnavailable, TransientError) as exc:
         status_code, errors = 503, [{"path": "$", "message": f"service unavailable: {exc}"}]

@@ -19,7 +19,8 @@ from services.api.schemas import (
     DatasetPublic,
     JobListPublic,
 )
-from services.api.uploads import parse_job_upload
+from services.api.uploads import UPLOAD_SLOTS, parse_job_upload, video_limits
+from services.assets import list_assets
 from services.core.dag import JobState
 from services.core.errors import ObjectNotFound
 from services.core.manifest import parse_manifest
@@ -107,28 +108,31 @@ async def create_job(
     except Exception as exc:
         raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
     settings = rt.settings
-    upload = await parse_job_upload(
-        request.headers.get("content-type", ""),
-        request.headers.get("content-length"),
-        request.stream(),
-        max_video_bytes=settings.max_upload_bytes,
-        max_manifest_bytes=settings.max_manifest_bytes,
-        tmp_dir=settings.upload_tmp_dir,
-    )
-    try:
-        manifest = parse_manifest(upload.manifest)
-        result = await run_in_threadpool(
-            submit_job,
-            rt,
-            tenant_id=tenant.id,
-            manifest=manifest,
-            video=UploadedVideo(upload.video_path, upload.filename, upload.size, upload.sha256),
-            idempotency_key=idempotency_key,
-            enqueue=_enqueue_strict,
-            stills=upload.stills,
+    with UPLOAD_SLOTS.hold(tenant.id, settings.max_concurrent_uploads_per_tenant):
+        upload = await parse_job_upload(
+            request.headers.get("content-type", ""),
+            request.headers.get("content-length"),
+            request.stream(),
+            max_video_bytes=settings.max_upload_bytes,
+            max_manifest_bytes=settings.max_manifest_bytes,
+            tmp_dir=settings.upload_tmp_dir,
+            max_still_pixels=settings.max_still_pixels,
         )
-    finally:
-        upload.video_path.unlink(missing_ok=True)
+        try:
+            manifest = parse_manifest(upload.manifest, library_assets=list_assets())
+            result = await run_in_threadpool(
+                submit_job,
+                rt,
+                tenant_id=tenant.id,
+                manifest=manifest,
+                video=UploadedVideo(upload.video_path, upload.filename, upload.size, upload.sha256),
+                idempotency_key=idempotency_key,
+                enqueue=_enqueue_strict,
+                stills=upload.stills,
+                video_limits=video_limits(settings),
+            )
+        finally:
+            upload.video_path.unlink(missing_ok=True)
     if result.created:
         JOBS_SUBMITTED.inc()
         UPLOAD_BYTES.inc(upload.size)

@@ -19,12 +19,19 @@ from starlette.concurrency import run_in_threadpool
 
 from services.api.deps import RuntimeDep, TenantDep
 from services.api.metrics import UPLOAD_BYTES
-from services.api.uploads import MAX_STILL_BYTES, UploadTooLarge, sniff_image
+from services.api.uploads import (
+    MAX_STILL_BYTES,
+    UPLOAD_SLOTS,
+    UploadTooLarge,
+    check_still_pixels,
+    sniff_image,
+    video_limits,
+)
 from services.core.errors import InvalidInput, NotAVideoError
 from services.reconstruction.frames import (
     SNIFF_BYTES,
     describe_bytes,
-    probe_video,
+    probe_video_isolated,
     sniff_video_container,
 )
 from services.store import repo
@@ -118,8 +125,7 @@ async def spool_upload(
                         limit = min(limit, MAX_STILL_BYTES)
             if size > limit:
                 raise UploadTooLarge(f"upload is larger than the limit of {limit} bytes")
-            digest.update(chunk)
-            tmp.write(chunk)
+            await run_in_threadpool(_write_and_hash, tmp, digest, chunk)
         if size == 0:
             raise NotAVideoError("not a video: found empty file")
         if sniffed is None:
@@ -132,6 +138,12 @@ async def spool_upload(
         raise
 
 
+def _write_and_hash(tmp, digest, chunk: bytes) -> None:
+    """Blocking disk write and hashing: run in a worker thread, off the event loop."""
+    digest.update(chunk)
+    tmp.write(chunk)
+
+
 def _store_upload(rt, tenant_id: str, spooled: SpooledUpload, filename: str) -> tuple[Upload, bool]:
     """The tenant's upload with these bytes: the existing one (False) or a new one (True),
     probed and put into the store first."""
@@ -139,9 +151,12 @@ def _store_upload(rt, tenant_id: str, spooled: SpooledUpload, filename: str) -> 
         existing = repo.get_upload_by_sha256(s, tenant_id=tenant_id, sha256=spooled.sha256)
     if existing is not None:
         return existing, False
-    if spooled.kind == "video":
-        probe = probe_video(spooled.path).to_dict()
+    if spooled.kind == "video":  # in a bounded child process: a hostile file never costs the API
+        probe = probe_video_isolated(spooled.path, video_limits(rt.settings)).to_dict()
     else:
+        check_still_pixels(
+            spooled.path.read_bytes(), name="upload", max_pixels=rt.settings.max_still_pixels
+        )
         probe = {"format": spooled.format, "size_bytes": spooled.size}
     # Content-addressed: the same bytes always land on the same key, so a concurrent duplicate
     # overwrites the object with identical bytes and then loses the unique constraint below.
@@ -177,7 +192,8 @@ def _store_upload(rt, tenant_id: str, spooled: SpooledUpload, filename: str) -> 
         200: {"description": "the tenant already had these bytes: the same upload"},
         413: {"description": "upload too large"},
         415: {"description": "multipart body (send the file itself)"},
-        422: {"description": "not a video or a PNG/JPEG still"},
+        422: {"description": "not a video or a PNG/JPEG still, or over a video/still limit"},
+        429: {"description": "too many uploads in flight for this tenant (Retry-After)"},
         503: {"description": "database or store unavailable"},
     },
 )
@@ -204,15 +220,18 @@ async def create_upload(
             "send the file itself as the body (curl -T FILE or --data-binary @FILE), "
             "not a multipart form",
         )
-    spooled = await spool_upload(
-        request.stream(), max_video_bytes=settings.max_upload_bytes, tmp_dir=settings.upload_tmp_dir
-    )
-    try:
-        record, created = await run_in_threadpool(
-            _store_upload, rt, tenant.id, spooled, filename or spooled.kind
+    with UPLOAD_SLOTS.hold(tenant.id, settings.max_concurrent_uploads_per_tenant):
+        spooled = await spool_upload(
+            request.stream(),
+            max_video_bytes=settings.max_upload_bytes,
+            tmp_dir=settings.upload_tmp_dir,
         )
-    finally:
-        spooled.path.unlink(missing_ok=True)
+        try:
+            record, created = await run_in_threadpool(
+                _store_upload, rt, tenant.id, spooled, filename or spooled.kind
+            )
+        finally:
+            spooled.path.unlink(missing_ok=True)
     if created:
         UPLOAD_BYTES.inc(spooled.size)
     else:

@@ -13,13 +13,19 @@ import pytest
 
 from services.api.uploads import (
     FRAMING_ALLOWANCE,
+    MAX_PART_HEADER_BYTES,
     MAX_STILL_BYTES,
+    MAX_STILL_PIXELS,
     STILL_PARTS,
+    TooManyUploads,
+    UploadSlots,
     UploadTooLarge,
+    check_still_pixels,
     parse_job_upload,
 )
 from services.core.errors import InvalidInput, NotAVideoError
 from tests.factories.manifest import make_manifest
+from tests.factories.video import png_bomb_bytes
 
 BOUNDARY = "dreamtestboundary7MA4YWxkTrZu0gW"
 CONTENT_TYPE = f"multipart/form-data; boundary={BOUNDARY}"
@@ -210,3 +216,79 @@ def test_body_cut_off_before_the_closing_boundary_is_refused(video_bytes, tmp_di
     with pytest.raises(InvalidInput):
         parse(Body(data[: len(data) // 2]), tmp_dir)
     assert list(tmp_dir.iterdir()) == []
+
+
+# --- hostile bodies: unknown parts, header bombs, one total limit, still pixel bombs, slots ---
+
+
+def test_unknown_part_is_refused_naming_it(video_bytes, tmp_dir):
+    body = make_body(file_part("video", video_bytes, "capture.mp4", "video/mp4"),
+                     field_part("manifest", json.dumps(make_manifest()).encode()),
+                     field_part("junk", b"x" * 1000))
+    with pytest.raises(InvalidInput, match="unknown form part 'junk'"):
+        parse(Body(body), tmp_dir)
+    assert list(tmp_dir.iterdir()) == []
+
+
+def test_junk_part_is_refused_before_it_is_read(video_bytes, tmp_dir):
+    junk = field_part("junk", b"x" * 8 * MB)
+    body = Body(make_body(junk, file_part("video", video_bytes, "capture.mp4", "video/mp4")))
+    with pytest.raises(InvalidInput, match="unknown form part 'junk'"):
+        parse(body, tmp_dir)
+    assert body.read < MB
+
+
+def test_every_byte_counts_against_one_limit(video_bytes, tmp_dir):
+    # A chunked body (no Content-Length) whose bytes exceed the total: refused while streaming.
+    max_video, max_manifest = len(video_bytes), MB
+    total = max_video + max_manifest + FRAMING_ALLOWANCE + len(STILL_PARTS) * MAX_STILL_BYTES
+    body = Body(make_job_body(video_bytes) + b"\r\n" * (total // 2 + 1))
+    with pytest.raises(UploadTooLarge, match=f"upload limit of {total} bytes"):
+        parse(body, tmp_dir, max_video=max_video, max_manifest=max_manifest)
+    assert body.read <= total + 64 * 1024
+
+
+def test_long_part_header_line_is_refused(tmp_dir):
+    data = (f"--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"video\"; filename=\""
+            ).encode() + b"a" * 8 * MB
+    body = Body(data)
+    with pytest.raises(UploadTooLarge, match="part header is over the limit"):
+        parse(body, tmp_dir)
+    assert body.read < MB
+
+
+def test_many_header_lines_are_capped_in_total(tmp_dir):
+    lines = b"".join(f"X-Pad-{i}: {'v' * 3000}\r\n".encode() for i in range(7))
+    data = (f"--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"video\"\r\n").encode() + lines
+    with pytest.raises(UploadTooLarge, match=f"limit of {MAX_PART_HEADER_BYTES} bytes"):
+        parse(Body(data + b"\r\n" + PNG), tmp_dir)
+
+
+def test_still_pixel_bomb_is_refused_from_its_header(video_bytes, tmp_dir):
+    body = make_body(file_part("video", video_bytes, "capture.mp4", "video/mp4"),
+                     field_part("manifest", json.dumps(make_manifest()).encode()),
+                     file_part("fixed_still", png_bomb_bytes((12_000, 12_000)), "f.png",
+                               "image/png"))
+    with pytest.raises(InvalidInput, match="fixed_still is 12000x12000 = 144000000 pixels"):
+        parse(Body(body), tmp_dir)
+
+
+@pytest.mark.parametrize("size", [(8000, 8000), (100_000, 100_000)])
+def test_check_still_pixels_names_the_limit(size):
+    with pytest.raises(InvalidInput, match="DREAM_MAX_STILL_PIXELS") as caught:
+        check_still_pixels(png_bomb_bytes(size), name="fixed_still")
+    assert caught.value.errors[0]["limit"] == "DREAM_MAX_STILL_PIXELS"
+    check_still_pixels(png_bomb_bytes((4000, 3000)), name="fixed_still")  # 12 MP: fine
+    assert MAX_STILL_PIXELS < 179_000_000
+
+
+def test_upload_slots_cap_a_tenant_and_free_on_exit():
+    slots = UploadSlots()
+    with slots.hold("a", 2), slots.hold("a", 2):
+        with pytest.raises(TooManyUploads, match=r"limit .* is 2") as caught, slots.hold("a", 2):
+            pass
+        assert caught.value.status_code == 429 and caught.value.retry_after_s > 0
+        with slots.hold("b", 2):  # another tenant is not affected
+            pass
+    with slots.hold("a", 2):  # freed again
+        pass

@@ -146,3 +146,115 @@ def test_json_schema_describes_the_top_level():
     assert set(schema["required"]) == {"robot", "cameras", "instruction"}
     assert {"Pose", "Robot", "Region", "Generation"} <= set(schema["$defs"])
     json.dumps(schema)  # serialisable as published
+
+
+# --- hostile numbers and asset paths (issue 18, items 5 and 6) ---------------------------------
+
+NAN, INF = float("nan"), float("inf")
+
+NON_FINITE = [
+    "robot.capture_joint_positions.3",
+    "robot.base_pose.position.0",
+    "cameras.fixed.intrinsics.fx",
+    "cameras.fixed.intrinsics.cx",
+    "cameras.fixed.extrinsics.position.2",
+    "cameras.fixed.extrinsics.orientation_wxyz.1",
+    "cameras.wrist.hand_eye.orientation_wxyz.0",
+    "objects.0.size_m.1",
+    "objects.0.initial_pose.position.0",
+    "randomisation.region.x.1",
+    "randomisation.region.yaw.0",
+    "human_time.calibration_s",
+    "human_time.capture_s",
+    "human_time.task_specification_s",
+    "generation.ingest.blur_ratio",
+]
+
+
+def _with(path: str, value) -> dict:
+    data = make_manifest()
+    data.setdefault("robot", {}).setdefault("base_pose", {"position": [0.0, 0.0, 0.0]})
+    _set(path, value)(data)
+    return data
+
+
+@pytest.mark.parametrize("value", [NAN, INF, -INF], ids=["NaN", "Infinity", "-Infinity"])
+@pytest.mark.parametrize("path", NON_FINITE)
+def test_non_finite_numbers_are_refused_with_their_path(path, value):
+    data = _with(path, value)
+    for form in (data, json.dumps(data)):  # the API parses text: NaN / Infinity tokens
+        with pytest.raises(ManifestError) as info:
+            parse_manifest(form)
+        assert path in {e["path"] for e in info.value.errors}, info.value.errors
+
+
+def test_non_finite_float_fields_name_the_exact_path():
+    text = json.dumps(_with("human_time.calibration_s", INF))
+    assert '"calibration_s": Infinity' in text
+    with pytest.raises(ManifestError) as info:
+        parse_manifest(text)
+    assert info.value.errors == [
+        {"path": "human_time.calibration_s", "message": "Input should be a finite number"}
+    ]
+
+
+def test_an_overflowing_literal_is_infinite_and_refused():
+    text = json.dumps(make_manifest()).replace('"calibration_s": 120', '"calibration_s": 1e400')
+    with pytest.raises(ManifestError) as info:
+        parse_manifest(text)
+    assert [e["path"] for e in info.value.errors] == ["human_time.calibration_s"]
+
+
+def test_a_nan_quaternion_fails_the_unit_norm_check_too():
+    from services.core.manifest import Pose
+
+    # Bypass the finite-number check: the norm check alone must refuse a NaN norm.
+    with pytest.raises(ValueError, match="unit norm"):
+        Pose._unit_quaternion((NAN, 0.0, 0.0, 0.0))
+    with pytest.raises(ManifestError) as info:
+        parse_manifest(_with("objects.0.initial_pose.orientation_wxyz", [NAN, 0.0, 0.0, 0.0]))
+    assert [e["path"] for e in info.value.errors] == ["objects.0.initial_pose.orientation_wxyz.0"]
+
+
+@pytest.mark.parametrize("value", [NAN, INF, "NaN"], ids=["NaN", "Infinity", "string"])
+@pytest.mark.parametrize("field", ["target_demos", "source_demos", "seed", "fps",
+                                   "augment_trials_per_shard"])  # fmt: skip
+def test_non_finite_generation_numbers_are_refused(field, value):
+    with pytest.raises(ManifestError) as info:
+        parse_manifest(json.dumps(make_manifest(**{field: value})))
+    assert f"generation.{field}" in {e["path"] for e in info.value.errors}
+
+
+LIBRARY = ["block", "red_bowl", "mug"]
+
+
+@pytest.mark.parametrize("asset", [
+    "/etc/passwd", "../../secrets/key.obj", "meshes/cup.stl", "C:\\meshes\\cup.ply",
+    "cup.obj", "CUP.STL", "scan.glb", "scan.gltf", "scan.dae", "scan.off", "cloud.ply",
+])  # fmt: skip
+def test_api_manifests_refuse_asset_paths(asset):
+    data = make_manifest()
+    data["objects"][1]["asset"] = asset
+    with pytest.raises(ManifestError) as info:
+        parse_manifest(json.dumps(data), library_assets=LIBRARY)
+    [err] = info.value.errors
+    assert err["path"] == "objects.1.asset"
+    assert "file path" in err["message"] and "block, mug, red_bowl" in err["message"]
+
+
+def test_api_manifests_refuse_unknown_assets_and_name_the_library():
+    data = make_manifest()
+    data["objects"][0]["asset"] = "dragon"
+    with pytest.raises(ManifestError) as info:
+        parse_manifest(data, library_assets=LIBRARY)
+    assert info.value.errors == [
+        {"path": "objects.0.asset",
+         "message": "Value error, unknown asset 'dragon'; known: block, mug, red_bowl"}
+    ]  # fmt: skip
+
+
+def test_library_assets_pass_and_the_cli_keeps_mesh_paths():
+    assert parse_manifest(make_manifest(), library_assets=LIBRARY).objects[0].asset == "block"
+    data = make_manifest()
+    data["objects"][0]["asset"] = "meshes/my_part.obj"
+    assert parse_manifest(data).objects[0].asset == "meshes/my_part.obj"  # embedded CLI

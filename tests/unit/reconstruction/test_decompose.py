@@ -290,6 +290,19 @@ def test_save_and_load_round_trip(tmp_path):
                   for p in entry["collision_meshes"]]  # fmt: skip
         extent = trimesh.util.concatenate(pieces).extents
         np.testing.assert_allclose(extent, result.object_collision[name].size_m, rtol=0.05)
+    _assert_no_worker_paths(doc)
+
+
+def _assert_no_worker_paths(doc) -> None:
+    """decomposition.json is published as an artifact: every path in it is relative."""
+    if isinstance(doc, dict):
+        for value in doc.values():
+            _assert_no_worker_paths(value)
+    elif isinstance(doc, list):
+        for value in doc:
+            _assert_no_worker_paths(value)
+    elif isinstance(doc, str):
+        assert not doc.startswith(("/", "~", "\\")) and ":\\" not in doc and ".." not in doc, doc
 
 
 def test_links_seen_too_little_come_from_the_mesh_fallback():

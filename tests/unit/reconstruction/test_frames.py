@@ -17,18 +17,24 @@ from PIL import Image
 from services.core.errors import NotAVideoError, StageError
 from services.core.manifest import FrameSamplingParams
 from services.reconstruction.frames import (
+    MAX_TOP_LEVEL_BOXES,
     SNIFF_BYTES,
+    VideoLimits,
+    VideoOverLimit,
     describe_bytes,
     ingest_video,
     laplacian_variance,
     probe_video,
+    probe_video_isolated,
     sample_frames,
     sniff_video_container,
 )
 from tests.factories.video import (
     default_video_codec,
     make_audio,
+    make_box_bomb,
     make_frameless_video,
+    make_resolution_bomb,
     make_video,
     truncate_file,
 )
@@ -332,3 +338,62 @@ def test_ingest_writes_probe_and_report(blurred_clip: Path, tmp_path: Path) -> N
         "blur_ratio": 0.3,
         "max_side": 1600,
     }
+
+
+# --- hostile files: limits from the headers, a capped box walk, a bounded child process -------
+
+
+def test_box_bomb_is_refused_after_the_box_cap(tmp_path: Path) -> None:
+    bomb = make_box_bomb(tmp_path / "boxes.mp4", boxes=MAX_TOP_LEVEL_BOXES + 1)
+    with pytest.raises(NotAVideoError, match=f"more than {MAX_TOP_LEVEL_BOXES} top-level boxes"):
+        probe_video(bomb)
+
+
+def test_resolution_bomb_is_refused_from_its_headers(tmp_path: Path) -> None:
+    bomb = make_resolution_bomb(tmp_path / "huge.avi", size=(16000, 16000))
+    with pytest.raises(VideoOverLimit, match="16000x16000 = 256000000 pixels") as caught:
+        probe_video(bomb)
+    assert caught.value.limit == "DREAM_MAX_VIDEO_PIXELS"
+    assert caught.value.value == 256_000_000
+
+
+@pytest.mark.parametrize(
+    ("limits", "setting"),
+    [
+        (VideoLimits(max_pixels=320 * 240 - 1), "DREAM_MAX_VIDEO_PIXELS"),
+        (VideoLimits(max_duration_s=1.0), "DREAM_MAX_VIDEO_DURATION_S"),
+        (VideoLimits(max_frames=59), "DREAM_MAX_VIDEO_FRAMES"),
+    ],
+)
+def test_each_header_limit_is_enforced(clip: Path, limits: VideoLimits, setting: str) -> None:
+    with pytest.raises(VideoOverLimit, match=setting) as caught:
+        probe_video(clip, limits)
+    assert caught.value.limit == setting
+
+
+def test_limits_at_the_clip_pass(clip: Path) -> None:
+    limits = VideoLimits(max_pixels=320 * 240, max_duration_s=2.0, max_frames=60)
+    assert probe_video(clip, limits).frame_count == 60
+
+
+def test_isolated_probe_matches_the_in_process_probe(clip: Path) -> None:
+    assert probe_video_isolated(clip) == probe_video(clip)
+
+
+def test_isolated_probe_carries_the_limit_across(tmp_path: Path) -> None:
+    bomb = make_resolution_bomb(tmp_path / "huge.avi")
+    with pytest.raises(VideoOverLimit, match="DREAM_MAX_VIDEO_PIXELS") as caught:
+        probe_video_isolated(bomb)
+    assert caught.value.value == 256_000_000
+
+
+def test_isolated_probe_is_bounded_in_time(clip: Path) -> None:
+    with pytest.raises(NotAVideoError, match=r"could not probe the video within 0.01 s"):
+        probe_video_isolated(clip, VideoLimits(probe_timeout_s=0.01))
+
+
+def test_video_limits_are_validated() -> None:
+    with pytest.raises(ValueError, match="max_pixels"):
+        VideoLimits(max_pixels=0)
+    with pytest.raises(ValueError, match="probe_memory_bytes"):
+        VideoLimits(probe_memory_bytes=1024)

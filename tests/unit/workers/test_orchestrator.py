@@ -568,11 +568,14 @@ def test_augment_fails_the_job_when_the_trial_budget_is_spent(rt, submit):
     dag = [node("augment"), node("b", after=("augment",))]
     # 50 demos: 63 trials per shard (1.25 x target), a budget of 4 x 50 = 200 trials.
     job_id, ready = submit(rt, dag, target_demos=50)
+    # Room for 137 more trials (three shards of 63), but an extension adds at most the
+    # stage's initial shard count (1) at a time: one shard after each.
     added = finish_with(rt, ready[0].stage_run_id, {"trials": 63, "accepted": 3})
-    assert len(added) == 3  # room for 137 more trials: three shards of 63
-    for ref in added[:-1]:
-        assert finish_with(rt, ref.stage_run_id, {"trials": 63, "accepted": 3}) == []
-    assert finish_with(rt, added[-1].stage_run_id, {"trials": 63, "accepted": 3}) == []
+    for _ in range(2):
+        assert [(r.stage, r.shard) for r in added] == [("augment", added[0].shard)]
+        added = finish_with(rt, added[0].stage_run_id, {"trials": 63, "accepted": 3})
+    assert len(added) == 1
+    assert finish_with(rt, added[0].stage_run_id, {"trials": 63, "accepted": 3}) == []
     job, rows = snapshot(rt, job_id)
     assert job.status == "failed"
     assert job.error == (
