@@ -160,37 +160,22 @@ def submit_job(
     except BaseException:
         _discard_objects(rt, job_id, upload_key)
         raise
-    try:
-        ready = _create_job_records(
-            rt,
-            job_id=job_id,
-            tenant_id=tenant_id,
-            manifest=manifest,
-            nodes=nodes,
-            upload_key=upload_key,
-            filename=video.filename,
-            size=video.size,
-            sha256=video.sha256,
-            probe=probe.to_dict(),
-            idempotency_key=idempotency_key,
-            fingerprint=fingerprint,
-        )
-    except IntegrityError:
-        _discard_objects(rt, job_id, upload_key)
-        existing = _idempotent_job(rt, tenant_id, idempotency_key or "", fingerprint)
-        if existing:  # a concurrent request with the same key won the race
-            return SubmitResult(existing, created=False)
-        raise
-    except BaseException:
-        _discard_objects(rt, job_id, upload_key)
-        raise
-
-    try:
-        enqueue(ready)
-    except Exception as exc:
-        _discard_job(rt, job_id, upload_key)
-        raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
-    return SubmitResult(job_id, created=True)
+    return _record_and_enqueue(
+        rt,
+        enqueue,
+        owned_upload_key=upload_key,
+        job_id=job_id,
+        tenant_id=tenant_id,
+        manifest=manifest,
+        nodes=nodes,
+        upload_key=upload_key,
+        filename=video.filename,
+        size=video.size,
+        sha256=video.sha256,
+        probe=probe.to_dict(),
+        idempotency_key=idempotency_key,
+        fingerprint=fingerprint,
+    )
 
 
 def submit_job_from_upload(
@@ -229,35 +214,52 @@ def submit_job_from_upload(
     except BaseException:
         _discard_objects(rt, job_id, None)
         raise
+    return _record_and_enqueue(
+        rt,
+        enqueue,
+        owned_upload_key=None,  # the upload is shared by its jobs: it stays
+        job_id=job_id,
+        tenant_id=tenant_id,
+        manifest=manifest,
+        nodes=nodes,
+        upload_key=video.key,
+        filename=video.filename,
+        size=video.size,
+        sha256=video.sha256,
+        probe=video.probe,
+        idempotency_key=idempotency_key,
+        fingerprint=fingerprint,
+        on_created=on_created,
+    )
+
+
+def _record_and_enqueue(
+    rt,
+    enqueue: Callable[[list[ShardRef]], None],
+    *,
+    owned_upload_key: str | None,
+    **records,
+) -> SubmitResult:
+    """The job's rows (see _create_job_records), then its ready shards to the broker. On any
+    failure the job's objects (its stills, and the video when this job owns it) and rows go;
+    a concurrent request with the same idempotency key that won the race is returned."""
+    job_id = records["job_id"]
     try:
-        ready = _create_job_records(
-            rt,
-            job_id=job_id,
-            tenant_id=tenant_id,
-            manifest=manifest,
-            nodes=nodes,
-            upload_key=video.key,
-            filename=video.filename,
-            size=video.size,
-            sha256=video.sha256,
-            probe=video.probe,
-            idempotency_key=idempotency_key,
-            fingerprint=fingerprint,
-            on_created=on_created,
-        )
+        ready = _create_job_records(rt, **records)
     except IntegrityError:
-        _discard_objects(rt, job_id, None)
-        existing = _idempotent_job(rt, tenant_id, idempotency_key or "", fingerprint)
+        _discard_objects(rt, job_id, owned_upload_key)
+        key = records.get("idempotency_key") or ""
+        existing = _idempotent_job(rt, records["tenant_id"], key, records["fingerprint"])
         if existing:  # a concurrent request with the same key won the race
             return SubmitResult(existing, created=False)
         raise
     except BaseException:
-        _discard_objects(rt, job_id, None)
+        _discard_objects(rt, job_id, owned_upload_key)
         raise
     try:
         enqueue(ready)
     except Exception as exc:
-        _discard_job(rt, job_id, None)
+        _discard_job(rt, job_id, owned_upload_key)
         raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
     return SubmitResult(job_id, created=True)
 
