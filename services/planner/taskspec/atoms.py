@@ -9,7 +9,12 @@ from dataclasses import dataclass
 
 from services.core.errors import InvalidInput
 from services.core.scene import SceneDescription
-from services.planner.taskspec.vocabulary import VOCABULARY, object_types
+from services.planner.taskspec.vocabulary import (
+    VOCABULARY,
+    describe_kinds,
+    has_arg_type,
+    object_types,
+)
 
 
 class TaskSpecError(InvalidInput):
@@ -24,6 +29,8 @@ class TaskSpecError(InvalidInput):
 
 IDENTIFIER = r"[A-Za-z_][A-Za-z0-9_-]*"
 _IDENTIFIER = re.compile(rf"{IDENTIFIER}\Z")
+# What a derived type accepts, said where a goal is refused for it.
+ARG_TYPE_HINTS = {"support": " (a surface, a container or a movable object)"}
 _ATOM = re.compile(rf"\s*({IDENTIFIER})\s*\((.*)\)\s*\Z", re.DOTALL)
 
 
@@ -89,11 +96,12 @@ def check_atom(atom: Atom, scene: SceneDescription, *, path: str = "atom") -> No
         if arg not in types:
             known = ", ".join(types)
             raise TaskSpecError.at(f"{path}.args[{i}]", f"unknown object {arg!r}; known: {known}")
-        if wanted not in types[arg]:
-            have = ", ".join(sorted(types[arg] - {"any"})) or "no type"
+        if not has_arg_type(types[arg], wanted):
+            have = describe_kinds(types[arg])
             raise TaskSpecError.at(
                 f"{path}.args[{i}]",
-                f"{atom}: argument {i} of {pred.signature()} must be {wanted}; {arg!r} is {have}",
+                f"{atom}: argument {i} of {pred.signature()} must be {wanted}"
+                f"{ARG_TYPE_HINTS.get(wanted, '')}; {arg!r} is {have}",
             )
     if len(set(atom.args)) != len(atom.args):
         raise TaskSpecError.at(path, f"{atom}: arguments must be distinct objects")

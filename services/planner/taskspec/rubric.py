@@ -18,6 +18,8 @@ from services.planner.taskspec.vocabulary import (
     VOCABULARY,
     Tolerances,
     WorldView,
+    describe_kinds,
+    has_arg_type,
     object_types,
 )
 from services.robots import get_robot
@@ -26,6 +28,7 @@ ParamKind = Literal[
     "movable",
     "surface",
     "container",
+    "support",
     "any",
     "length_m",
     "angle_deg",
@@ -33,7 +36,7 @@ ParamKind = Literal[
     "speed_mps",
     "region",
 ]
-OBJECT_KINDS = ("movable", "surface", "container", "any")
+OBJECT_KINDS = ("movable", "surface", "container", "support", "any")
 Region = tuple[tuple[float, float], tuple[float, float]]  # ((x_lo, x_hi), (y_lo, y_hi)), m
 
 
@@ -207,7 +210,7 @@ _CHECKERS = [
     ),
     Checker(
         "on",
-        (_p("obj", "movable"), _p("surface", "any")),
+        (_p("obj", "movable"), _p("surface", "support")),
         "On(obj, surface) holds (vocabulary predicate)",
         _on,
     ),
@@ -427,8 +430,8 @@ def _parse_arg(value: Any, param: Param, types, path: str, errors: _Errors) -> A
         if types is not None:
             if value not in types:
                 errors.add(path, f"unknown object {value!r}; known: {', '.join(types)}")
-            elif kind not in types[value]:
-                have = ", ".join(sorted(types[value] - {"any"})) or "no type"
+            elif not has_arg_type(types[value], kind):
+                have = describe_kinds(types[value])
                 errors.add(path, f"{param.name} must be {kind}; {value!r} is {have}")
         return value
     if kind == "region":

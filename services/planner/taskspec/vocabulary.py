@@ -17,8 +17,11 @@ from scipy.spatial.transform import Rotation
 from services.core.scene import SceneDescription
 
 Array = npt.NDArray[np.float64]
-ArgType = Literal["movable", "surface", "container", "any"]
-ARG_TYPES: tuple[ArgType, ...] = ("movable", "surface", "container", "any")
+ArgType = Literal["movable", "surface", "container", "support", "any"]
+ARG_TYPES: tuple[ArgType, ...] = ("movable", "surface", "container", "support", "any")
+# "support" is derived, never listed by object_types: a body something can be put on (a
+# surface, a container, or a movable object to stack onto), so not a fixed lamp or wall.
+SUPPORT_KINDS: frozenset[ArgType] = frozenset({"surface", "container", "movable"})
 
 # Words (in an object's category, asset or name) that make it a surface or a container.
 # Plates and trays are dishes: things rest on them, a little below their rim.
@@ -168,6 +171,19 @@ def object_types(scene: SceneDescription) -> dict[str, frozenset[ArgType]]:
     return types
 
 
+def has_arg_type(kinds: frozenset[ArgType] | set[ArgType], wanted: ArgType) -> bool:
+    """Whether a body of object_types() `kinds` may stand for an argument of type `wanted`."""
+    if wanted == "support":
+        return bool(set(kinds) & SUPPORT_KINDS)
+    return wanted in kinds
+
+
+def describe_kinds(kinds: frozenset[ArgType] | set[ArgType]) -> str:
+    """The types of a body for a message: "movable, surface", or "fixed, no type"."""
+    named = sorted(set(kinds) - {"any"})
+    return ", ".join(named) if named else "fixed, no type"
+
+
 # --- geometry -------------------------------------------------------------------------------
 
 
@@ -291,9 +307,10 @@ class Predicate:
 _PREDICATES = [
     Predicate(
         "On",
-        ("movable", "any"),
+        ("movable", "support"),
         "x rests on y: x's centre over y's top footprint and x's bottom at y's top height "
-        "(within z tolerance; down to y's bottom for dish-like surfaces), nothing between",
+        "(within z tolerance; down to y's bottom for dish-like surfaces), nothing between; "
+        "y is a surface, a container or a movable object (support)",
         _on,
     ),
     Predicate(
@@ -330,6 +347,7 @@ def evaluate_atom(atom, view: WorldView, tolerances: Tolerances | None = None) -
 
 __all__ = [
     "ARG_TYPES",
+    "SUPPORT_KINDS",
     "VOCABULARY",
     "ArgType",
     "BodyState",
@@ -338,7 +356,9 @@ __all__ = [
     "WorldView",
     "body",
     "box_gap",
+    "describe_kinds",
     "evaluate_atom",
+    "has_arg_type",
     "object_types",
     "resting_height",
     "support_body",

@@ -57,7 +57,8 @@ stages, each {"name": str, "checker": str, "args": [...], "fail_if": [{"checker"
 fail_if conditions abort the episode while the stage is pending (negated: when the checker \
 does NOT hold).
 Argument types: movable (an object the robot can pick up), surface (things can be placed on \
-it), container (things can be placed inside it), any (any object or the support). Lengths in \
+it), container (things can be placed inside it), support (a surface, a container or a \
+movable object: what On's second argument must be), any (any object or the support). Lengths in \
 meters, angles as named, speeds in m/s, regions as {"x": [lo, hi], "y": [lo, hi]} meters in \
 the robot base frame. Put an object into a container with In, onto anything else with On. \
 Movable, Surface, Container and HandEmpty describe the scene and are never goals. A rubric \

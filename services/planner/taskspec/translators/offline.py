@@ -2,8 +2,12 @@
 ("put the fruits on the plate", "stack the blocks", "place the small blue block in the big
 red bowl") whose noun phrases are resolved against the scene's objects. No network, no model.
 
-Grammar, per clause (clauses are split on '.', ';', 'then', and on 'and'/',' before a verb):
+Grammar, per clause (clauses are split on '.', ';', 'then', 'after that', on 'and'/',' before
+a verb, and before 'OBJECTS too/also/as well'):
     [politeness] VERB OBJECTS [PREP TARGET] [politeness]
+A later clause may elide its VERB ("..., then the peach in the mug") and then its target too
+("..., then the peach": the last clause's destination; "the yellow one" as a target borrows
+the last target's noun).
 VERB: put/place/move/... (place), stack/pile (a tower, biggest object at the bottom), pack
 (into the only container when no target is named), pick up/grab/take (alone: Holding(x);
 with 'out of'/'from'/'off': back onto the table; either gives way to a later clause that
@@ -11,7 +15,9 @@ places 'it'). OBJECTS: noun phrases joined by 'and'/',' with articles, quantifie
 every, both, two...), colours, sizes (big/small by volume, tall/short by height, ranked among
 the matching objects) and a head noun matched against each object's name tokens, asset,
 category and a few synonyms. The predicate follows the target's vocabulary type: In for a
-container, else On; 'next to'/'near'/'beside' give Near. Anything the parser cannot read with
+container, else On (onto a surface or a movable object; 'in'/'into' only for a dish-like
+surface); 'next to'/'near'/'beside' give Near. An exact object name wins only where its words
+do not also describe other objects. Anything the parser cannot read with
 certainty (an unknown word, an ambiguous or missing referent, a negation, a spatial relation
 such as 'left of') fails closed with a TaskSpecError naming the phrase.
 """
@@ -27,7 +33,7 @@ from services.assets.colors import COLOR_RGBA
 from services.core.scene import SceneDescription
 from services.planner.taskspec.atoms import Atom, TaskSpecError
 from services.planner.taskspec.translators.base import TaskSpecDraft
-from services.planner.taskspec.vocabulary import object_types
+from services.planner.taskspec.vocabulary import describe_kinds, has_arg_type, object_types
 
 # --- the lexicon ---------------------------------------------------------------------------
 
@@ -74,6 +80,11 @@ PLACE_PREPS = (
     ("in",),
     ("on",),
     ("to",),
+)
+# Prepositions that put the object inside its target: a container, or a dish-like surface
+# ("in the plate"); never a block or a fruit.
+INSIDE_PREPS = frozenset(
+    {("inside", "of"), ("in", "to"), ("into",), ("inside",), ("within",), ("in",)}
 )
 REMOVE_PREPS = (("out", "of"), ("off", "of"), ("away", "from"), ("from",), ("off",))
 NEAR_PREPS = (("close", "to"), ("next", "to"), ("near",), ("beside",), ("by",))
@@ -128,6 +139,7 @@ LEADING_FILLER = (
     ("just",),
     ("carefully",),
     ("gently",),
+    ("also",),
     (",",),
 )
 TRAILING_FILLER = (
@@ -145,6 +157,18 @@ TRAILING_FILLER = (
     ("gently",),
     (",",),
 )
+# Words between two clauses that mean "and after that" (the second may omit its verb).
+SEQUENCE_MARKERS = (
+    ("after", "that"),
+    ("after", "this"),
+    ("afterwards",),
+    ("afterward",),
+    ("then",),
+    (".",),
+    (";",),
+)
+# A clause ending in these repeats the clause before with other objects ("and the peach too").
+ELLIPSIS_MARKERS = (("as", "well"), ("too",), ("also",))
 # Particles of phrasal verbs ("pick the block up", "put it back"), dropped from object phrases.
 PARTICLES = frozenset({"up", "down", "back", "away"})
 # Targets that mean "build a tower of the objects themselves".
@@ -317,13 +341,17 @@ def _strip_filler(tokens: list[str]) -> list[str]:
 def _clauses(tokens: list[str]) -> list[list[str]]:
     """Splits on sentence breaks and 'then', then on 'and'/',' followed by a verb."""
     sentences: list[list[str]] = [[]]
-    for token in tokens:
-        if token in {".", ";", "then"}:
+    i = 0
+    while i < len(tokens):
+        marker = next((m for m in SEQUENCE_MARKERS if _starts_with(tokens, i, m)), None)
+        if marker is not None:
             sentences.append([])
-        else:
-            sentences[-1].append(token)
+            i += len(marker)
+            continue
+        sentences[-1].append(tokens[i])
+        i += 1
     clauses: list[list[str]] = []
-    for sentence in sentences:
+    for sentence in (part for s in sentences for part in _split_elliptical_tail(s)):
         current: list[str] = []
         for i, token in enumerate(sentence):
             nxt = sentence[i + 1] if i + 1 < len(sentence) else ""
@@ -334,6 +362,24 @@ def _clauses(tokens: list[str]) -> list[list[str]]:
             current.append(token)
         clauses.append(current)
     return [c for c in (_strip_filler(c) for c in clauses) if c]
+
+
+def _split_elliptical_tail(sentence: list[str]) -> list[list[str]]:
+    """'put A on B and C too' -> 'put A on B', 'C' (C goes where A went); 'too', 'also' or
+    'as well' after an 'and'/',' that follows the destination and starts no destination of
+    its own. Otherwise the sentence, less a final 'too'."""
+    body = _strip_filler(list(sentence))
+    for marker in ELLIPSIS_MARKERS:
+        if len(body) > len(marker) and tuple(body[-len(marker) :]) == marker:
+            body = body[: -len(marker)]
+            prep = _find_prep(body)
+            if prep is not None:
+                for j in range(prep[0] + prep[1], len(body)):
+                    tail = _strip_filler(body[j + 1 :])
+                    if body[j] in {"and", ","} and tail and _find_prep(tail) is None:
+                        return [body[:j], tail]
+            return [body]
+    return [sentence]
 
 
 def _has_verb_start(tokens: list[str]) -> bool:
@@ -396,6 +442,10 @@ class _Parser:
         self.vocabulary_words = frozenset().union(*(r.words for r in self.referents))
         self.context: list[str] = []  # what 'it' / 'them' refer to
         self.last_target: str | None = None  # what 'the same bowl' / 'there' refer to
+        self.last_target_noun: str | None = None  # what 'the yellow one' (a target) means
+        self.last_verb: str | None = None  # the verb of an elided clause ("then the peach")
+        # (kind, target, inside) of the last placement, for "... and the peach too".
+        self.destination: tuple[str, str, bool] | None = None
         self.goals = _Goals()
 
     # -- clauses ---------------------------------------------------------------------------
@@ -426,8 +476,18 @@ class _Parser:
         """Adds the goals of one clause; returns clauses split off its tail (same verb)."""
         phrase = _text(tokens)
         verb, rest = tokens[0], tokens[1:]
-        if verb not in VERBS:
+        elided = verb not in VERBS and self.last_verb is not None and self.names_object(verb)
+        if elided:
+            # "put the banana on the plate, then the peach": the verb of the clause before.
+            verb, rest = self.last_verb, tokens
+            if verb in STACK_VERBS:
+                raise _fail(
+                    f"{phrase!r} has no verb of its own, and what to stack it on is not "
+                    "clear: say 'stack ... on ...'"
+                )
+        elif verb not in VERBS:
             raise _fail(f"{phrase!r} does not start with a known action (put, place, stack, ...)")
+        self.last_verb = verb
         prep = _find_prep(rest)
         tail: list[list[str]] = []
         if prep is not None:
@@ -442,10 +502,31 @@ class _Parser:
         if verb in STACK_VERBS:
             self.stack(rest, phrase)
         else:
-            self.place(verb, rest, prep, phrase)
+            self.place(verb, rest, prep, phrase, elided=elided)
         return tail
 
-    def place(self, verb: str, rest: list[str], prep, phrase: str) -> None:
+    def names_object(self, word: str) -> bool:
+        """Whether a clause starting with `word` can be a noun phrase (an elided verb)."""
+        return (
+            word in DETERMINERS
+            or word in ALL_WORDS
+            or word in NUMBERS
+            or word in {"both", "it", "them"}
+            or word in COLOR_RGBA
+            or word in SIZE_WORDS
+            or word in self.vocabulary_words
+            or word in {n.lower() for n in self.by_name}
+        )
+
+    def place(self, verb: str, rest: list[str], prep, phrase: str, *, elided: bool) -> None:
+        there = prep is None and rest[-1:] == ["there"]
+        if prep is None and (there or elided) and verb not in PICK_VERBS:
+            # "..., then the peach" / "put the peach there": the last clause's destination.
+            if self.destination is None:
+                raise _fail(f"{phrase!r} names no destination, and none was named before")
+            objects = rest[:-1] if there else rest
+            self.destine(self.movers(objects, exclude=(self.destination[1],)), phrase)
+            return
         if prep is None:
             movers = self.movers(rest, exclude=())
             self.context = movers
@@ -482,13 +563,20 @@ class _Parser:
                     self.goals.add(atom, phrase=phrase, tentative=verb in PICK_VERBS)
                 return
         target = self.target(target_tokens, phrase)
-        movers = self.movers(object_tokens, exclude=(target,))
+        inside = tuple(rest[index : index + length]) in INSIDE_PREPS
+        self.destination = (kind, target, inside)
+        self.destine(self.movers(object_tokens, exclude=(target,)), phrase)
+
+    def destine(self, movers: list[str], phrase: str) -> None:
+        """Sends `movers` to the current destination (kind, target, inside)."""
+        assert self.destination is not None
+        kind, target, inside = self.destination
         self.context = movers
         for mover in movers:
             atom = (
                 Atom("Near", (mover, target))
                 if kind == "near"
-                else self.atom(mover, target, phrase)
+                else self.atom(mover, target, phrase, inside=inside)
             )
             self.goals.add(atom, phrase=phrase)
 
@@ -536,11 +624,25 @@ class _Parser:
             self.goals.add(self.atom(mover, base, phrase), phrase=phrase)
             base = mover
 
-    def atom(self, mover: str, target: str, phrase: str) -> Atom:
+    def atom(self, mover: str, target: str, phrase: str, *, inside: bool = False) -> Atom:
+        """In(mover, target) for a container, else On; the target must have the type the
+        predicate (and, with `inside`, the preposition 'in'/'into') asks for."""
         if mover == target:
             raise _fail(f"{phrase!r} puts {mover} onto itself")
-        predicate = "In" if "container" in self.types.get(target, frozenset()) else "On"
-        return Atom(predicate, (mover, target))
+        kinds = self.types.get(target, frozenset())
+        if "container" in kinds:
+            return Atom("In", (mover, target))
+        if inside and "surface" not in kinds:
+            raise _fail(
+                f"{phrase!r}: {target} is not a container ({describe_kinds(kinds)}), so "
+                "nothing can be put in it"
+            )
+        if not has_arg_type(kinds, "support"):
+            raise _fail(
+                f"{phrase!r}: nothing can be put on {target}: it is {describe_kinds(kinds)}, "
+                "neither a surface, a container nor a movable object"
+            )
+        return Atom("On", (mover, target))
 
     def only_container(self, movers: list[str], phrase: str) -> str:
         containers = [
@@ -605,9 +707,14 @@ class _Parser:
             return self.last_target
         if _find_prep(tokens) is not None or len(_split_list(tokens)) > 1:
             raise _fail(f"{_text(tokens)!r} is not a single destination")
+        if len(tokens) > 1 and tokens[-1] == "one" and self.last_target_noun is not None:
+            tokens = [*tokens[:-1], self.last_target_noun]  # "the yellow one": yellow bowl
         names = self.resolve(tokens, mover=False, exclude=())
         if len(names) != 1:
             raise _fail(f"{_text(tokens)!r} names several destinations: {', '.join(names)}")
+        noun = _fold_relative_clause(list(tokens))[-1]
+        if noun in self.vocabulary_words and noun not in WILDCARD_NOUNS:
+            self.last_target_noun = noun
         self.last_target = names[0]
         return names[0]
 
@@ -650,8 +757,48 @@ class _Parser:
         ]
         joined = "_".join(words)
         exact = [r for r in pool if r.name.lower() in (joined, "-".join(words))]
-        if exact:
-            return self.check_movable(self.without(exact, exclude, phrase), phrase, mover)
+        if not exact:
+            return self.describe(words, phrase, count, universal, pool, mover, exclude)
+        named = self.check_movable(self.without(exact, exclude, phrase), phrase, mover)
+        if not self.describable(words):
+            return named  # a literal name ("red_block_2"), no description
+        # Words that are both a name and a description ("the bowl" beside bowl and
+        # red_bowl) must pick the same objects either way; otherwise they are ambiguous.
+        described = self.describe(words, phrase, count, universal, pool, mover, exclude)
+        if set(described) != set(named):
+            raise _fail(
+                f"{phrase!r} is ambiguous: it is the name of {', '.join(named)} but "
+                f"describes {', '.join(described)}"
+            )
+        return named
+
+    def describable(self, words: list[str]) -> bool:
+        """Whether every word is a colour, size, wildcard or a word of the scene's objects
+        (so the phrase reads as a description, not only as a literal name)."""
+
+        def known(word: str) -> bool:
+            return (
+                word in COLOR_RGBA
+                or word in _GREY
+                or word in SIZE_WORDS
+                or word in WILDCARD_NOUNS
+                or word == "everything"
+                or word in self.vocabulary_words
+            )
+
+        return all(known(w) or known(_singular(w) or w) for w in words)
+
+    def describe(
+        self,
+        words: list[str],
+        phrase: str,
+        count: int | None,
+        universal: bool,
+        pool: list[_Referent],
+        mover: bool,
+        exclude: tuple[str, ...],
+    ) -> list[str]:
+        """The objects of `pool` a description (colours, sizes, a head noun) names."""
         sizes = [SIZE_WORDS[w] for w in words if w in SIZE_WORDS]
         descriptors = [w for w in words if w not in SIZE_WORDS]
         if not descriptors:

@@ -182,7 +182,7 @@ def test_atoms_that_do_not_fit_the_scene_fail_closed_with_a_path(text, path, mes
 
 def test_vocabulary_declares_names_arities_and_types():
     expected = {
-        "On": ("movable", "any"),
+        "On": ("movable", "support"),
         "In": ("movable", "container"),
         "Holding": ("movable",),
         "HandEmpty": (),

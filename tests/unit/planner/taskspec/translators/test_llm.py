@@ -147,7 +147,7 @@ def test_request_carries_model_json_format_key_and_a_complete_prompt(serve):
     prompt = system["content"]
     for predicate in VOCABULARY.values():
         assert predicate.signature() in prompt
-    assert "On(movable, any)" in prompt and "In(movable, container)" in prompt
+    assert "On(movable, support)" in prompt and "In(movable, container)" in prompt
     assert len(CHECKERS) == 13
     for checker in CHECKERS.values():
         assert checker.signature() in prompt
