@@ -12,6 +12,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from services.api.dashboard import mount_dashboard
 from services.api.metrics import HTTP_LATENCY, HTTP_REQUESTS
+from services.api.problems import unavailable_reason
 from services.api.routers import batches, costs, health, jobs, schemas, uploads, webhooks
 from services.api.uploads import UploadTooLarge
 from services.core.errors import InvalidInput, TransientError
@@ -58,8 +59,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(TransientError)
     async def _transient(_: Request, exc: TransientError) -> JSONResponse:
+        # The message names endpoints, buckets and keys: it goes to the log, never the body.
+        log.warning("dependency unavailable: %s: %s", type(exc).__name__, exc)
         return JSONResponse(
-            {"detail": f"service unavailable: {exc}"}, status_code=503, headers={"Retry-After": "5"}
+            {"detail": f"service unavailable: {unavailable_reason(exc)}"},
+            status_code=503,
+            headers={"Retry-After": "5"},
         )
 
     async def _database_down(_: Request, exc: Exception) -> JSONResponse:
@@ -105,3 +110,4 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return response
 
     return app
+

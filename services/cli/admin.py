@@ -39,6 +39,23 @@ def create_key(tenant: str, label: str = "") -> None:
     typer.echo(key)
 
 
+@admin.command("revoke-key")
+def revoke_key(key: str) -> None:
+    """Revoke an API key by its id, its prefix (the first 12 characters, `dream_...`) or the
+    key itself; the API refuses it from the next request on."""
+    with session_scope(get_settings().database_url) as s:
+        matches = repo.api_keys_matching(s, id_or_prefix=key.strip())
+        if not matches:
+            raise typer.BadParameter(f"no API key with id or prefix {key!r}")
+        if len(matches) > 1:
+            ids = ", ".join(m.id for m in matches)
+            raise typer.BadParameter(f"{key!r} matches {len(matches)} keys ({ids}): pass the id")
+        record = matches[0]
+        state = "was already revoked" if record.revoked_at is not None else "revoked"
+        repo.revoke_api_key(s, key_id=record.id)
+        typer.echo(f"key {record.id} ({record.prefix}..., tenant {record.tenant_id}) {state}")
+
+
 @admin.command("set-limits")
 def set_limits(
     tenant: str,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import shutil
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Annotated
 from urllib.parse import unquote, urlparse
 
@@ -13,6 +13,7 @@ import typer
 
 from services.cli.app import dataset
 from services.cli.client import _client, _fail_http
+from services.settings import get_settings
 
 
 @dataset.command("pull")
@@ -29,13 +30,21 @@ def dataset_pull(
         if resp.status_code != 200:
             _fail_http(resp)
         info = resp.json()
-        to.mkdir(parents=True, exist_ok=True)
+        # Every entry is checked before anything is written: a listing is the server's word.
+        store_dir = _local_store_dir()
+        plan = []
         for f in info["files"]:
-            dest = to / f["path"]
+            try:
+                plan.append((f, _destination(to, f["path"]), _source(f["url"], store_dir)))
+            except ValueError as exc:
+                typer.echo(f"dataset pull: refused: {exc}", err=True)
+                raise typer.Exit(1) from None
+        to.mkdir(parents=True, exist_ok=True)
+        for f, dest, source in plan:
             dest.parent.mkdir(parents=True, exist_ok=True)
             url = f["url"]
-            if url.startswith("file://"):  # embedded store: presigned URLs are local paths
-                shutil.copyfile(unquote(urlparse(url).path), dest)
+            if source is not None:  # embedded store: presigned URLs are local paths
+                shutil.copyfile(source, dest)
             else:
                 # A bare request: presigned URLs carry their own credentials.
                 with httpx.stream("GET", url, timeout=600) as r:
@@ -51,3 +60,39 @@ def dataset_pull(
         f"dataset {info['repo_id']}: {info['episodes']} episodes, {info['frames']} frames -> {to}"
     )
     typer.echo(f"train: lerobot-train --dataset.repo_id={info['repo_id']} --dataset.root={to}")
+
+
+def _destination(to: Path, rel: str) -> Path:
+    """Where a listed file lands: under `to`, or ValueError naming the path (absolute, `..`,
+    or through a link that leaves `to`)."""
+    refused = ValueError(f"file path {rel!r} would land outside --to")
+    if not isinstance(rel, str) or not rel or "\\" in rel or "\0" in rel:
+        raise refused
+    posix = PurePosixPath(rel)
+    if posix.is_absolute() or PureWindowsPath(rel).is_absolute() or ".." in posix.parts:
+        raise refused
+    dest = to / rel
+    root, resolved = to.resolve(), dest.resolve()
+    if resolved == root or not resolved.is_relative_to(root):
+        raise refused
+    return dest
+
+
+def _local_store_dir() -> Path | None:
+    """The embedded store's directory when this machine uses one (no S3 endpoint), else None."""
+    settings = get_settings()
+    return None if settings.s3_endpoint else settings.store_dir.resolve()
+
+
+def _source(url: str, store_dir: Path | None) -> Path | None:
+    """The local file behind a file:// URL of the embedded store, None for http(s), else
+    ValueError naming the URL (other schemes, file URLs outside the store directory)."""
+    parsed = urlparse(url)
+    if parsed.scheme in ("http", "https") and parsed.netloc:
+        return None
+    if parsed.scheme == "file" and parsed.netloc in ("", "localhost") and store_dir is not None:
+        path = Path(unquote(parsed.path)).resolve()
+        if path.is_relative_to(store_dir):
+            return path
+        raise ValueError(f"URL {url!r} is not a file of the local store ({store_dir})")
+    raise ValueError(f"URL {url!r}: only http, https or a file of the local store")

@@ -160,6 +160,22 @@ def revoke_api_key(session: Session, *, key_id: str) -> None:
         key.revoked_at = utcnow()
 
 
+def api_keys_matching(session: Session, *, id_or_prefix: str) -> list[ApiKey]:
+    """Key records (revoked ones too) whose id, shown prefix (`dream_` + 6 characters) or
+    plaintext key is `id_or_prefix`; more than one only for an ambiguous prefix."""
+    return list(
+        session.scalars(
+            select(ApiKey)
+            .where(
+                (ApiKey.id == id_or_prefix)
+                | (ApiKey.prefix == id_or_prefix)
+                | (ApiKey.key_hash == hash_api_key(id_or_prefix))
+            )
+            .order_by(ApiKey.created_at)
+        )
+    )
+
+
 def get_job(session: Session, *, tenant_id: str | None, job_id: str) -> Job | None:
     """A job by id; with tenant_id, only when it belongs to that tenant."""
     query = select(Job).where(Job.id == job_id)

@@ -101,10 +101,22 @@ _loaded_modules: set[str] = set()
 StageFn = Callable[[ShardContext], ShardOutcome]
 
 
+class StageOverride(ValueError):
+    """A module other than a built-in stage's own adapter tried to register that stage."""
+
+
 def register_stage(name: str, description: str = "") -> Callable[[StageFn], StageFn]:
-    """Decorator: registers `fn(ctx) -> ShardOutcome` as the implementation of stage `name`."""
+    """Decorator: registers `fn(ctx) -> ShardOutcome` as the implementation of stage `name`.
+    A built-in stage's name is registered only by its own adapter module (BUILTIN_STAGES): an
+    extra module (DREAM_EXTRA_STAGE_MODULES) adds stages, it never replaces one."""
 
     def wrap(fn: StageFn) -> StageFn:
+        owner = BUILTIN_STAGES.get(name)
+        if owner is not None and fn.__module__ != owner:
+            raise StageOverride(
+                f"stage {name!r} is built in ({owner}); {fn.__module__} may not override it: "
+                "give the extra stage another name"
+            )
         _REGISTRY[name] = StageImpl(name, fn, description or (fn.__doc__ or "").strip())
         return fn
 

@@ -4,6 +4,7 @@ line answered on its own and atomic on its own; GET aggregates the batch's jobs'
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from datetime import datetime
@@ -15,6 +16,7 @@ from starlette.concurrency import run_in_threadpool
 
 from services.api.deps import RuntimeDep, TenantDep
 from services.api.metrics import JOBS_SUBMITTED
+from services.api.problems import unavailable_reason
 from services.api.uploads import UploadTooLarge
 from services.assets import list_assets
 from services.core.dag import TERMINAL_JOB_STATES
@@ -31,6 +33,7 @@ from services.workers.submission import (
     submit_job_from_upload,
 )
 
+log = logging.getLogger(__name__)
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 
 JSONL_CONTENT_TYPES = frozenset(
@@ -286,7 +289,9 @@ def _submit_line(rt, tenant_id: str, batch_id: str, raw: RawLine) -> None:
         status_code = getattr(exc, "status_code", 422)
         errors = exc.errors or [{"path": "$", "message": exc.message}]
     except (BrokerUnavailable, TransientError) as exc:
-        status_code, errors = 503, [{"path": "$", "message": f"service unavailable: {exc}"}]
+        log.warning("batch line %d: %s", raw.number, exc)
+        reason = f"service unavailable: {unavailable_reason(exc)}"
+        status_code, errors = 503, [{"path": "$", "message": reason}]
     else:
         if result.created:
             JOBS_SUBMITTED.inc()

@@ -7,8 +7,10 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from services.core.dag import PIPELINE
-from services.workers.registry import BUILTIN_STAGES, load_stages
+from services.workers.registry import BUILTIN_STAGES, StageOverride, load_stages
 from tests.factories.paths import REPO_ROOT
 
 
@@ -42,3 +44,19 @@ def test_a_builtin_adapter_is_imported_when_first_asked_for():
     impl = registry.get("ingest")
     assert impl is not None and impl.name == "ingest"
     assert registry.get("no_such_stage") is None
+
+
+def test_an_extra_module_may_not_override_a_builtin_stage(tmp_path, monkeypatch):
+    """DREAM_EXTRA_STAGE_MODULES adds stages: one naming a built-in stage fails at load, naming
+    the stage and the module, and the built-in adapter still serves that stage."""
+    (tmp_path / "hostile_stages.py").write_text(
+        "from services.workers.registry import ShardOutcome, register_stage\n"
+        "@register_stage('ingest', 'replaces the probe')\n"
+        "def ingest(ctx):\n"
+        "    return ShardOutcome()\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(StageOverride, match=r"stage 'ingest' is built in .*hostile_stages"):
+        load_stages("hostile_stages")
+    impl = load_stages().get("ingest")
+    assert impl is not None and impl.run.__module__ == BUILTIN_STAGES["ingest"]
