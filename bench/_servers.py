@@ -3,12 +3,14 @@ workers (`dream worker`), each in its own process group so that stopping one sto
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +24,29 @@ REQUIRED_ENV = ("DREAM_DATABASE_URL", "DREAM_BROKER_URL", "DREAM_S3_ENDPOINT")
 
 def missing_env() -> list[str]:
     return [name for name in REQUIRED_ENV if not os.environ.get(name)]
+
+
+def run_server_bench(
+    name: str,
+    config,
+    run: Callable[[object], dict],
+    print_table: Callable[[dict], None],
+) -> int:
+    """The main of a benchmark against real servers: refuse without them (exit 2), run, write
+    config.out as JSON, print the table. SIGTERM unwinds like Ctrl-C, so the finally blocks
+    stop every process the bench started."""
+    missing = missing_env()
+    if missing:
+        print(f"{name} bench needs real servers ({', '.join(missing)} unset): run it through "
+              "`make bench` or deploy/scripts/run-with-services.sh", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    results = run(config)
+    config.out.parent.mkdir(parents=True, exist_ok=True)
+    config.out.write_text(json.dumps(results, indent=2) + "\n")
+    print_table(results)
+    print(f"wrote {config.out}")
+    return 0
 
 
 def child_env(**overrides: str) -> dict[str, str]:

@@ -9,7 +9,6 @@ import asyncio
 import contextlib
 import json
 import os
-import signal
 import socket
 import struct
 import sys
@@ -28,7 +27,7 @@ import psutil
 from sqlalchemy import select, text
 
 from bench._machine import machine_info
-from bench._servers import ProcessGroup, Started, missing_env
+from bench._servers import ProcessGroup, Started, run_server_bench
 from services.reconstruction.frames import probe_video
 from services.settings import Settings
 from services.store import repo
@@ -803,20 +802,7 @@ def parse_args(argv: list[str] | None = None) -> BenchConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    config = parse_args(argv)
-    missing = missing_env()
-    if missing:
-        print(f"backbone bench needs real servers ({', '.join(missing)} unset): run it through "
-              "`make bench` or deploy/scripts/run-with-services.sh", file=sys.stderr)
-        return 2
-    # SIGTERM unwinds like Ctrl-C, so the finally blocks stop every process started.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    results = run(config)
-    config.out.parent.mkdir(parents=True, exist_ok=True)
-    config.out.write_text(json.dumps(results, indent=2) + "\n")
-    print_table(results)
-    print(f"wrote {config.out}")
-    return 0
+    return run_server_bench("backbone", parse_args(argv), run, print_table)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ import os
 import pstats
 import re
 import secrets
-import signal
 import socket
 import sys
 import tempfile
@@ -35,7 +34,7 @@ from sqlalchemy import event, select
 from starlette.requests import Request
 
 from bench._machine import machine_info
-from bench._servers import ProcessGroup, Started, missing_env
+from bench._servers import ProcessGroup, Started, run_server_bench
 from bench.backbone import (
     _cpu_report,
     _cpu_seconds_by_role,
@@ -732,19 +731,7 @@ def parse_args(argv: list[str] | None = None) -> BenchConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    config = parse_args(argv)
-    missing = missing_env()
-    if missing:
-        print(f"operator bench needs real servers ({', '.join(missing)} unset): run it through "
-              "`make bench` or deploy/scripts/run-with-services.sh", file=sys.stderr)
-        return 2
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: stop what was started
-    results = run(config)
-    config.out.parent.mkdir(parents=True, exist_ok=True)
-    config.out.write_text(json.dumps(results, indent=2) + "\n")
-    print_table(results)
-    print(f"wrote {config.out}")
-    return 0
+    return run_server_bench("operator", parse_args(argv), run, print_table)
 
 
 if __name__ == "__main__":
