@@ -31,7 +31,6 @@ import numpy as np
 import psutil
 from fastapi import HTTPException
 from sqlalchemy import event, select
-from starlette.requests import Request
 
 from bench._machine import machine_info
 from bench._servers import ProcessGroup, Started, run_server_bench
@@ -420,8 +419,10 @@ def stream_polling_cpu(api: Started, url: str, job_id: str, cookies: list[str], 
     time.sleep(seconds)
     cpu = _cpu_report(cpu0, _cpu_seconds_by_role(roles), sys0, psutil.cpu_times(),
                       time.perf_counter() - t0)
-    polls = len(cookies) * seconds / routes.EVENTS_POLL_S
-    cpu["api_cpu_ms_per_poll"] = round(cpu["cpu_s_by_role"].get("api", 0.0) / polls * 1000, 2)
+    # One database poll per job every EVENTS_POLL_S serves all its streams (JobWatch).
+    api_s = cpu["cpu_s_by_role"].get("api", 0.0)
+    cpu["api_cpu_ms_per_poll"] = round(api_s / (seconds / routes.EVENTS_POLL_S) * 1000, 2)
+    cpu["api_cpu_ms_per_stream_s"] = round(api_s / len(cookies) / seconds * 1000, 3)
     return cpu, viewers
 
 
@@ -443,7 +444,7 @@ def _timed(fn: Callable[[], Any], reps: int) -> dict:
 # The parts of a page request worth naming, by function name, in the files they live in
 # (file name fragment, function name): their cumulative time in the cProfile of the page.
 PAGE_PARTS = (
-    ("dashboard/routes.py", "_session_of"),
+    ("dashboard/routes.py", "_active_tenant"),
     ("dashboard/routes.py", "_job_page_context"),
     ("workers/job_report.py", "job_public"),
     ("store/repo.py", "list_costs"),
@@ -501,39 +502,31 @@ class SqlCounter:
 
 
 def profile_page(rt: Runtime, cookie: str, job_id: str, reps: int) -> dict:
-    """The job page and one stream poll called in this process one at a time against the same
-    servers (no HTTP, no concurrency): what each request pays for. The page's parts come from
-    a cProfile of `reps` whole pages (its overhead inflates pure-Python parts)."""
-    request = Request({"type": "http", "headers": [
-        (b"cookie", f"{SESSION_COOKIE}={cookie}".encode())]})
-    viewer = routes._session_of(request, rt)
-    if viewer is None:
+    """The job page's uncached work and one stream poll called in this process one at a time
+    against the same servers (no HTTP, no concurrency, no dashboard cache): what one rendering
+    costs, which the API does once per PAGE_TTL_S per job however many view it. The page's
+    parts come from a cProfile of `reps` whole pages (its overhead inflates pure-Python
+    parts)."""
+    session = routes.session_signer(rt.settings).read(cookie)
+    tenant = routes._active_tenant(rt, session) if session is not None else None
+    if tenant is None:
         raise RuntimeError("the profile's session cookie does not verify")
-    job_template = routes.templates.get_template("job.html")
-    live_template = routes.templates.get_template("_live.html")
 
     def whole_page() -> str:
-        context = routes._job_page_context(rt, routes._session_of(request, rt), job_id)
-        return job_template.render({**context, "request": request, "notice": None})
+        routes._active_tenant(rt, session)
+        return routes._render_job_page(rt, tenant, job_id, None)
 
     def one_poll() -> None:
-        report = routes._live_snapshot(rt, viewer, job_id)
-        routes._live_digest(report)
-
-    def poll_and_render() -> None:
-        report = routes._live_snapshot(rt, viewer, job_id)
-        routes._live_digest(report)
-        live_template.render(routes._live_context(report))
+        routes._live_snapshot(rt, tenant.id, job_id)
 
     def dataset_lookup() -> None:
         with contextlib.suppress(HTTPException):  # 409: nothing published
-            jobs_api.get_dataset(job_id=job_id, tenant=viewer.tenant, rt=rt)
+            jobs_api.get_dataset(job_id=job_id, tenant=tenant, rt=rt)
 
     out: dict = {"whole_page": _timed(whole_page, reps),
                  # What the page paid on top before it skipped the lookup for a job in flight.
                  "dataset_lookup (skipped while the job runs)": _timed(dataset_lookup, reps),
-                 "stream_poll (snapshot + digest)": _timed(one_poll, reps),
-                 "stream_poll_with_update (+ render _live.html)": _timed(poll_and_render, reps)}
+                 "stream_poll (snapshot + digest + render _live.html)": _timed(one_poll, reps)}
     with SqlCounter(get_engine(rt.settings.database_url)) as sql:
         whole_page()
     out["sql_per_page"] = {"statements": sql.statements, "connection_checkouts": sql.checkouts}
@@ -689,7 +682,7 @@ def print_table(r: dict) -> None:
     poll = lat["streams_polling_only_cpu"]
     rows.append(("streams polling, nothing changes",
                  f"API {poll['cpu_cores_by_role'].get('api', 0)} cores, "
-                 f"{poll['api_cpu_ms_per_poll']} ms CPU per poll"))
+                 f"{poll['api_cpu_ms_per_poll']} ms CPU per shared poll"))
     d = ev["commit_to_update"]
     rows.append((f"commit -> update ({ev['viewers']} streams, {ev['changes']} changes)",
                  f"p50 {d.get('p50_s')}  p95 {d.get('p95_s')}  max {d.get('max_s')} s; "

@@ -8,6 +8,7 @@ import asyncio
 import hashlib
 import json
 import logging
+import secrets
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 
 from services.api import costs as job_costs_view
 from services.api.dashboard import views
+from services.api.dashboard.cache import DashboardCaches, JobWatch, Snapshot, TtlCache
 from services.api.dashboard.session import (
     LOGIN_CSRF_COOKIE,
     SESSION_COOKIE,
@@ -51,6 +53,17 @@ router = APIRouter(prefix="/ui", include_in_schema=False)
 EVENTS_POLL_S = 0.5
 # A comment line this often keeps proxies from closing a quiet stream (seconds).
 EVENTS_KEEPALIVE_S = 15.0
+# How long a rendered job page is served to the tenant's other viewers (seconds): many viewers
+# of one job share one rendering; the page's event stream brings anything newer at once.
+PAGE_TTL_S = 0.5
+# How long a session's API key is taken as still active without asking the database (seconds):
+# revoking the key ends its sessions within this time.
+KEY_TTL_S = 1.0
+# An open event stream re-checks its session's key this often even when nothing changes.
+EVENTS_KEY_CHECK_S = 2.0
+# Stands for the viewer's CSRF token in a cached page; random per process, so no job's text
+# can contain it.
+_CSRF_PLACEHOLDER = "csrf-" + secrets.token_hex(16)
 JOBS_PER_PAGE = 25
 
 
@@ -78,14 +91,30 @@ class Viewer:
         return self.signer.csrf_token(self.session)
 
 
+def _caches(request: Request) -> DashboardCaches:
+    return request.app.state.dashboard_caches
+
+
+def _active_tenant(rt: Runtime, session: UiSession) -> Tenant | None:
+    with rt.session() as s:
+        key = repo.active_api_key_by_id(s, key_id=session.key_id, tenant_id=session.tenant_id)
+        return s.get(Tenant, session.tenant_id) if key is not None else None
+
+
+def _tenant_of(request: Request, rt: Runtime, session: UiSession) -> Tenant | None:
+    """The session's tenant while its key is active (asked of the database once per KEY_TTL_S
+    per key)."""
+    return _caches(request).keys.get_or_compute(
+        (session.tenant_id, session.key_id), lambda: _active_tenant(rt, session)
+    )
+
+
 def _session_of(request: Request, rt: Runtime) -> Viewer | None:
     signer = session_signer(rt.settings)
     session = signer.read(request.cookies.get(SESSION_COOKIE)) if signer else None
     if signer is None or session is None:
         return None
-    with rt.session() as s:
-        key = repo.active_api_key_by_id(s, key_id=session.key_id, tenant_id=session.tenant_id)
-        tenant = s.get(Tenant, session.tenant_id) if key is not None else None
+    tenant = _tenant_of(request, rt, session)
     return Viewer(session, tenant, signer) if tenant is not None else None
 
 
@@ -347,7 +376,16 @@ def _dataset(rt: Runtime, viewer: Viewer, report: JobPublic) -> jobs_api.Dataset
         return None
 
 
-def _job_page_context(rt: Runtime, viewer: Viewer, job_id: str) -> dict[str, Any]:
+@dataclass(frozen=True)
+class _PageViewer:
+    """The viewer a shared job page is rendered for: the tenant, and a placeholder that each
+    request replaces with its own session's CSRF token."""
+
+    tenant: Tenant
+    csrf_token: str = _CSRF_PLACEHOLDER
+
+
+def _job_page_context(rt: Runtime, viewer: Viewer | _PageViewer, job_id: str) -> dict[str, Any]:
     with rt.session() as s:
         job = repo.get_job(s, tenant_id=viewer.tenant.id, job_id=job_id)
         if job is None:
@@ -371,6 +409,11 @@ def _job_page_context(rt: Runtime, viewer: Viewer, job_id: str) -> dict[str, Any
     }
 
 
+def _render_job_page(rt: Runtime, tenant: Tenant, job_id: str, notice: str | None) -> str:
+    context = _job_page_context(rt, _PageViewer(tenant), job_id)
+    return templates.get_template("job.html").render({**context, "notice": notice})
+
+
 @router.get("/jobs/{job_id}", response_class=HTMLResponse)
 def job_page(
     request: Request,
@@ -379,16 +422,24 @@ def job_page(
     rt: RuntimeDep,
     notice: Annotated[str | None, Query(max_length=300)] = None,
 ):
-    context = _job_page_context(rt, viewer, job_id)
-    return templates.TemplateResponse(request, "job.html", {**context, "notice": notice})
+    """The job page. Its viewers (of one tenant) share one rendering for PAGE_TTL_S; a page
+    with a notice (after cancel or retry) is rendered afresh."""
+    key = (viewer.tenant.id, job_id)
+    pages = _caches(request).pages
+    if notice:
+        pages.invalidate(key)
+        html = _render_job_page(rt, viewer.tenant, job_id, notice)
+    else:
+        html = pages.get_or_compute(key, lambda: _render_job_page(rt, viewer.tenant, job_id, None))
+    return HTMLResponse(html.replace(_CSRF_PLACEHOLDER, viewer.csrf_token))
 
 
 @router.get("/jobs/{job_id}/events")
 async def job_events(request: Request, job_id: str, viewer: ViewerDep, rt: RuntimeDep):
     """Server-Sent Events: `update` (the live sections' HTML, the job status and a digest)
     whenever a shard's state or progress changes, `done` once the job is finished, `gone` when
-    the session's key was revoked meanwhile. The server polls the database every
-    EVENTS_POLL_S; the browser only listens."""
+    the session's key was revoked meanwhile. One poll of the database every EVENTS_POLL_S per
+    watched job serves all its streams (JobWatch); the browser only listens."""
     await run_in_threadpool(_report, rt, viewer.tenant.id, job_id)  # 404 before streaming
     return StreamingResponse(
         _event_stream(request, rt, viewer, job_id, request.query_params.get("since")),
@@ -397,13 +448,18 @@ async def job_events(request: Request, job_id: str, viewer: ViewerDep, rt: Runti
     )
 
 
-def _live_snapshot(rt: Runtime, viewer: Viewer, job_id: str) -> JobPublic | None:
+def _live_snapshot(rt: Runtime, tenant_id: str, job_id: str) -> Snapshot | None:
     with rt.session() as s:
-        key = repo.active_api_key_by_id(s, key_id=viewer.session.key_id, tenant_id=viewer.tenant.id)
-        if key is None:
-            return None
-        job = repo.get_job(s, tenant_id=viewer.tenant.id, job_id=job_id)
-        return job_public(job, []) if job is not None else None
+        job = repo.get_job(s, tenant_id=tenant_id, job_id=job_id)
+        report = job_public(job, []) if job is not None else None
+    if report is None:
+        return None
+    return Snapshot(
+        status=report.status,
+        digest=_live_digest(report),
+        html=templates.get_template("_live.html").render(_live_context(report)),
+        terminal=report.status in TERMINAL_JOB_STATES,
+    )
 
 
 def _sse(event: str, data: dict[str, Any]) -> str:
@@ -413,27 +469,37 @@ def _sse(event: str, data: dict[str, Any]) -> str:
 async def _event_stream(
     request: Request, rt: Runtime, viewer: Viewer, job_id: str, since: str | None
 ) -> AsyncIterator[str]:
-    last = since
-    quiet_s = 0.0
-    yield "retry: 2000\n\n"
-    while not await request.is_disconnected():
-        report = await run_in_threadpool(_live_snapshot, rt, viewer, job_id)
-        if report is None:
-            yield _sse("gone", {"reason": "signed out"})
-            return
-        digest = _live_digest(report)
-        if digest != last:
-            html = templates.get_template("_live.html").render(_live_context(report))
-            yield _sse("update", {"status": report.status, "digest": digest, "html": html})
-            last, quiet_s = digest, 0.0
-        if report.status in TERMINAL_JOB_STATES:
-            yield _sse("done", {"status": report.status})
-            return
-        await asyncio.sleep(EVENTS_POLL_S)
-        quiet_s += EVENTS_POLL_S
-        if quiet_s >= EVENTS_KEEPALIVE_S:
-            yield ": keepalive\n\n"
-            quiet_s = 0.0
+    caches = _caches(request)
+    key = (viewer.tenant.id, job_id)
+    watch = caches.watch.subscribe(key, lambda: _live_snapshot(rt, viewer.tenant.id, job_id))
+    last, seen, quiet_s = since, 0, 0.0
+    try:
+        yield "retry: 2000\n\n"
+        while not await request.is_disconnected():
+            if await run_in_threadpool(_tenant_of, request, rt, viewer.session) is None:
+                yield _sse("gone", {"reason": "signed out"})
+                return
+            snapshot = watch.snapshot
+            if seen and snapshot is None:
+                yield _sse("gone", {"reason": "job not found"})
+                return
+            if snapshot is not None and snapshot.digest != last:
+                yield _sse(
+                    "update",
+                    {"status": snapshot.status, "digest": snapshot.digest, "html": snapshot.html},
+                )
+                last, quiet_s = snapshot.digest, 0.0
+            if snapshot is not None and snapshot.terminal:
+                yield _sse("done", {"status": snapshot.status})
+                return
+            started = asyncio.get_running_loop().time()
+            seen = await caches.watch.next(watch, seen, EVENTS_KEY_CHECK_S)
+            quiet_s += asyncio.get_running_loop().time() - started
+            if quiet_s >= EVENTS_KEEPALIVE_S:
+                yield ": keepalive\n\n"
+                quiet_s = 0.0
+    finally:
+        caches.watch.unsubscribe(key, watch)
 
 
 # ----------------------------------------------------------------------------- actions
@@ -486,6 +552,9 @@ def mount_dashboard(app: FastAPI) -> None:
     """Adds /ui, its static files and the handlers that turn a missing session into the
     sign-in form and an unknown job into the 404 page."""
     app.include_router(router)
+    app.state.dashboard_caches = DashboardCaches(
+        keys=TtlCache(KEY_TTL_S), pages=TtlCache(PAGE_TTL_S), watch=JobWatch(EVENTS_POLL_S)
+    )
     app.mount("/ui/static", StaticFiles(directory=HERE / "static"), name="ui-static")
 
     @app.exception_handler(SignInRequired)

@@ -9,6 +9,7 @@ import time
 
 from sqlalchemy import update
 
+from services.api.dashboard import routes
 from services.api.dashboard.session import SESSION_COOKIE, SessionSigner
 from services.store import repo
 from services.store.models import Job, StageRun, utcnow
@@ -72,12 +73,15 @@ def test_no_tampered_or_expired_session_reaches_a_page(client, make_tenant, make
 
 
 def test_revoking_the_key_ends_the_session(rt, client, make_tenant, make_job):
+    """Within KEY_TTL_S: the API process asks the database about a session's key at most that
+    often."""
     acme = make_tenant("acme")
     job_id = make_job(acme.tenant_id)
     sign_in(client, acme.key)
     assert client.get(f"/ui/jobs/{job_id}").status_code == 200
     with rt.session() as s:
         repo.revoke_api_key(s, key_id=acme.key_id)
+    time.sleep(routes.KEY_TTL_S)
     response = client.get(f"/ui/jobs/{job_id}", follow_redirects=False)
     assert response.status_code == 303 and response.headers["location"] == "/ui"
     assert 'name="api_key"' in client.get("/ui").text
