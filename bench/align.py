@@ -20,6 +20,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import numpy as np
+from PIL import Image, ImageFilter
 
 from bench._machine import machine_info
 from services.core.geometry import Sim3, sim3_error
@@ -87,9 +88,14 @@ def align_summary(sfm, manifest, capture: Path, truth: Sim3, points: np.ndarray)
     }
 
 
-def fixed_only_summary(sfm, manifest, capture: Path, truth: Sim3, points: np.ndarray) -> dict:
+def fixed_only_summary(
+    sfm, manifest, capture: Path, truth: Sim3, points: np.ndarray, wrist: Path | None = None
+) -> dict:
+    """The fixed still alone (or with a `wrist` still that does not register): its pose fixes
+    all but the scale, which the robot's points and then its GrabCut outline fix."""
     t0 = time.perf_counter()
-    result = align_scene_to_robot(sfm, manifest, {"fixed": capture / "fixed_camera.png"})
+    stills = {"fixed": capture / "fixed_camera.png"} | ({"wrist": wrist} if wrist else {})
+    result = align_scene_to_robot(sfm, manifest, stills)
     return {
         "status": result.status,
         "reason": result.reason,
@@ -97,12 +103,14 @@ def fixed_only_summary(sfm, manifest, capture: Path, truth: Sim3, points: np.nda
         "seconds": time.perf_counter() - t0,
         "error": error_of(result.robot_base_from_sfm, truth, points),
         "spread": result.robot.spread,
+        "mask_agreement_iou": result.robot.mask_agreement_iou,
     }
 
 
 def no_stills_summary(sfm, manifest, truth: Sim3, points: np.ndarray) -> dict:
     """The robot-appearance method without any stills, two ways: with no masks (the pose
-    search over the support plane, what a job does), and with masks from an oracle
+    search over the support plane, then GrabCut masks of the frames: what a job does), and
+    with masks from an oracle
     segmentation (the posed model at the true pose: what a segmentation backend would give),
     FPFH + RANSAC, scaled ICP, then the silhouette term; and the same without the term."""
 
@@ -205,6 +213,13 @@ def main() -> None:
                 "alignment": align_summary(sfm_est, manifest, capture, truth_est, surface_points),
             }
         fixed_only = fixed_only_summary(sfm, manifest, capture, truth, surface_points)
+        # A featureless wrist still (the wrist camera's view blurred away): it must not
+        # register, and the fixed still + the robot must stand in, or refuse, naming it.
+        blurred = work / "wrist_blurred.png"
+        Image.open(capture / "wrist_camera.png").filter(ImageFilter.GaussianBlur(12)).save(blurred)
+        weak_wrist = fixed_only_summary(
+            sfm, manifest, capture, truth, surface_points, wrist=blurred
+        )
         no_stills = None
         if not args.skip_no_stills:
             no_stills = no_stills_summary(sfm, manifest, truth, surface_points)
@@ -220,6 +235,7 @@ def main() -> None:
         "alignment": alignment,
         "estimated_intrinsics": estimated,
         "fixed_still_only": fixed_only,
+        "fixed_still_featureless_wrist": weak_wrist,
         "robot_appearance_without_stills": no_stills,
         "total_seconds": time.perf_counter() - started,
         "notes": [
@@ -246,6 +262,7 @@ def main() -> None:
     if estimated:
         rows.append(("final, estimated intr.", estimated["alignment"]["final_error"]))
     rows.append(("fixed still only", fixed_only["error"]))
+    rows.append(("fixed + featureless wrist", weak_wrist["error"]))
     if no_stills:
         rows.append(("robot, no stills (search)", no_stills["pose_search"]["error"]))
         rows.append(("robot, oracle masks", no_stills["oracle_masks"]["error"]))

@@ -14,7 +14,7 @@ import typer
 from services.cli.app import app
 from services.core.errors import DreamError
 from services.core.manifest import WorkspaceManifest, parse_manifest
-from services.reconstruction.evaluation import alignment_errors, truth_from_camera_poses
+from services.reconstruction.evaluation import ground_truth_report
 from services.reconstruction.frames import IngestResult, run_ingest
 
 # services.reconstruction.run (torch, open3d, pycolmap) and services.scene.compose (pybullet)
@@ -116,7 +116,7 @@ def _run_stages(
 
 
 def _errors(sfm, alignment, truth: dict, source_index: dict[str, int]) -> dict[str, Any]:
-    return alignment_errors(alignment, truth_from_camera_poses(sfm, truth, source_index))
+    return ground_truth_report(sfm, alignment, truth, source_index)
 
 
 def _finish(out: Path, report: dict[str, Any], why: str) -> int:

@@ -14,6 +14,7 @@ from services.core.errors import InvalidInput
 
 if TYPE_CHECKING:
     from services.synthetic.capture import CaptureResult
+    from services.synthetic.photometric import Photometric
 
 # The simulator and the capture generator (pybullet, trimesh) are imported inside the commands:
 # they are a worker extra, and every `dream` command loads this module.
@@ -31,6 +32,7 @@ def capture_main(
     low_light: bool = False,
     motion_blur: bool = False,
     robot_in_video: bool = True,
+    photometric: Photometric | None = None,
 ) -> CaptureResult:
     """`dream capture synth`: synthesise a capture from a scene.json or manifest.json path
     into `out` and print a JSON summary on stdout; returns the CaptureResult."""
@@ -47,6 +49,7 @@ def capture_main(
         low_light=low_light,
         motion_blur=motion_blur,
         robot_in_video=robot_in_video,
+        photometric=photometric,
     )
     json.dump(result.summary(), sys.stdout, indent=2)
     sys.stdout.write("\n")
@@ -91,9 +94,55 @@ def capture_synth(
     robot_out_of_view: Annotated[
         bool, typer.Option(help="film the video without the robot (the stills still show it)")
     ] = False,
+    shadows: Annotated[bool, typer.Option(help="the light casts shadow maps")] = False,
+    specular: Annotated[
+        float | None, typer.Option(help="specular coefficient (default 0.04; 0.8: glossy)")
+    ] = None,
+    exposure_drift: Annotated[
+        float, typer.Option(help="auto-exposure drift scale (0: fixed, 1: about +-12 %)")
+    ] = 1.0,
+    white_balance_drift: Annotated[
+        float, typer.Option(help="per-channel white-balance drift (0.05: +-5 %)")
+    ] = 0.0,
+    sensor_noise: Annotated[float, typer.Option(help="read noise, 8-bit levels")] = 0.0,
+    video_bitrate_kbps: Annotated[
+        int | None, typer.Option(help="H.264 average bitrate (phone: 1500-4000 at 640x480)")
+    ] = None,
+    video_crf: Annotated[int, typer.Option(help="H.264 constant quality otherwise")] = 17,
+    still_jpeg_quality: Annotated[
+        int | None, typer.Option(help="JPEG round trip of the deployment stills")
+    ] = None,
+    rolling_shutter_ms: Annotated[float, typer.Option(help="top-to-bottom readout time")] = 0.0,
+    table_material: Annotated[str, typer.Option(help="wood | tiles | plain")] = "wood",
+    wall_material: Annotated[str, typer.Option(help="painted | brick | tiles")] = "painted",
+    photometric_seed: Annotated[
+        int | None, typer.Option(help="seed of white balance and noise (default: --seed)")
+    ] = None,
 ) -> None:
     """Render a hand-held capture of the workspace (video, deployment-camera stills,
-    manifest.json, ground_truth.json), deterministic per seed."""
+    manifest.json, ground_truth.json), deterministic per seed. The photometric options add
+    shadows, highlights, drift, noise, phone bitrates, rolling shutter and repetitive
+    materials (brick, tiles); by default none of them changes a byte."""
+    from services.synthetic.photometric import Photometric
+
+    try:
+        photometric = Photometric(
+            shadows=shadows,
+            specular=specular,
+            exposure_drift=exposure_drift,
+            white_balance_drift=white_balance_drift,
+            sensor_noise=sensor_noise,
+            video_bitrate_kbps=video_bitrate_kbps,
+            video_crf=video_crf,
+            still_jpeg_quality=still_jpeg_quality,
+            rolling_shutter_ms=rolling_shutter_ms,
+            table_material=table_material,  # type: ignore[arg-type]
+            wall_material=wall_material,  # type: ignore[arg-type]
+            seed=photometric_seed,
+        )
+    except ValueError as exc:
+        typer.echo(f"capture synth: {exc}", err=True)
+        raise typer.Exit(2) from None
     try:
         capture_main(
             scene_path,
@@ -106,6 +155,7 @@ def capture_synth(
             low_light=low_light,
             motion_blur=motion_blur,
             robot_in_video=not robot_out_of_view,
+            photometric=photometric,
         )
     except InvalidInput as exc:
         _echo_invalid(exc)

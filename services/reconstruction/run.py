@@ -32,7 +32,7 @@ from services.reconstruction.decompose import (
     render_capture_view,
     save_decomposition,
 )
-from services.reconstruction.sfm import SfmResult, run_sfm
+from services.reconstruction.sfm import SfmReport, SfmResult, run_sfm
 from services.reconstruction.splat import SplatTrainParams, SplatTrainResult, save_splats
 from services.reconstruction.splat.trainer import train_from_colmap
 from services.renderer import read_ply, write_ply
@@ -120,11 +120,19 @@ def run_reconstruct(
     sfm = run_sfm(inputs.frames_dir, inputs.out_dir / "sfm", intrinsics=intrinsics)
     if not sfm.success:
         return ReconstructResult(False, f"reconstruction failed: {sfm.reason}", sfm)
-    gates = tuple(check_reconstruction_gates(params.gates, sfm=sfm.report))
+    # Mis-registration first: frames dropped for it also lower the registered fraction, and
+    # the user should hear the cause.
+    gates = (
+        misregistration_gate(params.gates, sfm.report),
+        *check_reconstruction_gates(params.gates, sfm=sfm.report),
+    )
     if any(not g.passed for g in gates):
         why = f"reconstruction quality gate failed: {failure_message(list(gates))}"
         return ReconstructResult(False, why, sfm, gates)
-    progress(0.25, f"SfM: {sfm.report.registered}/{sfm.report.frames} registered")
+    dropped = (
+        f", {sfm.report.misregistered} mis-registered dropped" if sfm.report.misregistered else ""
+    )
+    progress(0.25, f"SfM: {sfm.report.registered}/{sfm.report.frames} registered{dropped}")
     # run_align re-runs the same deterministic alignment and writes its artifacts.
     preflight = align_scene_to_robot(sfm, inputs.manifest, dict(inputs.stills), gates=params.gates)
     if not preflight.success:
@@ -141,6 +149,28 @@ def run_reconstruct(
         return ReconstructResult(False, why, sfm, gates, preflight, splat)
     save_splats(splat, inputs.out_dir / "splat")
     return ReconstructResult(True, "reconstructed", sfm, gates, preflight, splat)
+
+
+def misregistration_gate(gates: QualityGates, report: SfmReport) -> GateResult:
+    """Frames SfM registered off the camera's path (dropped from the model) over the frames
+    it registered, at most gates.max_misregistered_fraction."""
+    value = report.misregistered_fraction
+    total = report.registered + report.misregistered
+    passed = value <= gates.max_misregistered_fraction
+    op = "<=" if passed else ">"
+    message = (
+        f"mis-registered frames {report.misregistered} of {total} ({100 * value:.1f} %) {op} "
+        f"{100 * gates.max_misregistered_fraction:.1f} %"
+    )
+    if not passed:
+        message += (
+            ": SfM put these frames far off the camera's path, as when a repetitive texture "
+            "(brick, tiles) is matched to the wrong place; film with distinctive things in "
+            "view of every frame, more slowly"
+        )
+    return GateResult(
+        "misregistered_fraction", value, gates.max_misregistered_fraction, "max", passed, message
+    )
 
 
 def _train_splat(
@@ -284,6 +314,7 @@ __all__ = [
     "ReconstructInputs",
     "ReconstructParams",
     "ReconstructResult",
+    "misregistration_gate",
     "run_align",
     "run_decompose",
     "run_reconstruct",

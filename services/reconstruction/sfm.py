@@ -57,6 +57,14 @@ class SfmParams:
         and poses within about 1e-4 model units (0.03 mm here). Extraction is reproducible
         on any thread count; matching and mapping are about a third of the time.
     seed: the mapper's random seed.
+    max_trajectory_jump: a registered frame whose camera centre or view direction is more
+        than this many typical deviations off the trajectory through its neighbours is
+        mis-registered and dropped from the model (0: keep every frame). A hand-held video
+        moves smoothly; SfM that matched a repetitive texture (brick, tiles) to the wrong
+        place puts a frame metres away while its reprojection error stays low. The typical
+        deviation is the median over the frames (at least 2 % of the median step between
+        frames and 0.05 degrees), so the test is scale-free.
+    trajectory_neighbours: registered frames on each side the trajectory is fitted through.
     """
 
     mapper: Literal["incremental", "global"] = "incremental"
@@ -70,6 +78,8 @@ class SfmParams:
     num_threads: int = 2
     deterministic: bool = True
     seed: int = 0
+    max_trajectory_jump: float = 10.0
+    trajectory_neighbours: int = 3
 
     def __post_init__(self) -> None:
         if self.mapper not in ("incremental", "global"):
@@ -86,6 +96,10 @@ class SfmParams:
             raise ValueError("num_threads must be positive")
         if not 0 <= self.seed < 2**31:
             raise ValueError("seed must be in [0, 2**31)")
+        if self.max_trajectory_jump < 0:
+            raise ValueError("max_trajectory_jump must be >= 0 (0: no check)")
+        if not 2 <= self.trajectory_neighbours <= 20:
+            raise ValueError("trajectory_neighbours must be between 2 and 20")
 
 
 @dataclass(frozen=True)
@@ -93,7 +107,9 @@ class SfmReport:
     """What the reconstruction achieved. Fractions in [0, 1]; reprojection error in pixels;
     track length in observations per 3-D point; timings in seconds; `camera` holds the
     capture camera's pinhole intrinsics in the OpenCV convention (pixel centres at integer
-    coordinates) as used (given) or estimated, or None without a model."""
+    coordinates) as used (given) or estimated, or None without a model. `registered`
+    counts the frames kept; `misregistered_frames` the ones SfM registered off the
+    trajectory, dropped from the model (`misregistered` of them)."""
 
     frames: int
     registered: int
@@ -106,6 +122,14 @@ class SfmReport:
     camera: dict[str, Any] | None
     timings_s: dict[str, float]
     params: dict[str, Any]
+    misregistered: int = 0
+    misregistered_frames: list[str] = field(default_factory=list)
+
+    @property
+    def misregistered_fraction(self) -> float:
+        """Dropped frames over the frames SfM registered (kept + dropped)."""
+        total = self.registered + self.misregistered
+        return self.misregistered / total if total else 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -273,8 +297,12 @@ def run_sfm(
             "(featureless, blurry, or too little overlap between neighbouring frames)",
         )
     model_path, best = _largest_model(models, sparse)
+    dropped = drop_misregistered_frames(best, names, params)
+    if dropped:
+        log.info("SfM: dropped %d mis-registered frame(s): %s", len(dropped), ", ".join(dropped))
+        best.write(str(model_path))
     registered = best.num_reg_images()
-    stats = _model_stats(best, len(models))
+    stats = _model_stats(best, len(models)) | {"misregistered_frames": dropped}
     if registered < params.min_registered_images:
         return fail(
             "too_few_registered",
@@ -283,10 +311,11 @@ def run_sfm(
             **stats,
         )
     timings["total_s"] = time.perf_counter() - started
+    off = f" ({len(dropped)} more dropped as mis-registered)" if dropped else ""
     result = SfmResult(
         success=True,
         status="ok",
-        reason=f"{registered} of {len(names)} frames registered",
+        reason=f"{registered} of {len(names)} frames registered{off}",
         report=_report(names, params, timings, **stats),
         out_dir=out_dir,
         database_path=database,
@@ -418,6 +447,133 @@ def _map(pycolmap, database: Path, images: Path, sparse: Path, params: SfmParams
     return pycolmap.incremental_mapping(database, images, sparse, options=options)
 
 
+# The first and last frames are extrapolated to from one side: their deviations run larger.
+EDGE_TOLERANCE = 4.0
+
+
+@dataclass(frozen=True)
+class TrajectoryCheck:
+    """trajectory_jumps' verdict per frame: position and view-direction deviation from the
+    trajectory through its neighbours (model units, degrees), each over its typical value
+    (`jump`: the larger), and whether the frame is mis-registered."""
+
+    position_deviation: np.ndarray
+    angle_deviation_deg: np.ndarray
+    jump: np.ndarray
+    misregistered: np.ndarray
+
+
+def trajectory_jumps(
+    times: np.ndarray,
+    centres: np.ndarray,
+    view_dirs: np.ndarray,
+    *,
+    neighbours: int = 3,
+    max_jump: float = 10.0,
+) -> TrajectoryCheck:
+    """Which frames of a smooth camera path were registered off it. times (N,): when each
+    frame was taken (any unit, increasing: a frame's index in the video); centres (N, 3):
+    camera centres (any frame and scale); view_dirs (N, 3): optical axes (unit).
+
+    Each frame's centre and axis are predicted by least-squares polynomials in time through
+    up to `neighbours` kept frames on each side, without the frame itself (see _deviations);
+    a frame with neighbours on one side only (the first and last) is extrapolated to and
+    allowed EDGE_TOLERANCE times the deviation. The worst frame whose deviation exceeds
+    `max_jump` typical deviations is marked and left out of every later fit, until none is
+    left, so two adjacent bad frames do not hide each other. Fewer than 5 frames: nothing is
+    marked."""
+    times = np.asarray(times, dtype=np.float64)
+    centres = np.asarray(centres, dtype=np.float64)
+    dirs = np.asarray(view_dirs, dtype=np.float64)
+    dirs = dirs / np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
+    n = len(times)
+    bad = np.zeros(n, dtype=bool)
+    if n < 5 or max_jump <= 0:
+        zeros = np.zeros(n)
+        return TrajectoryCheck(zeros, zeros, zeros, bad)
+    while True:
+        keep = np.flatnonzero(~bad)
+        pos_dev, ang_dev, one_sided = _deviations(times, centres, dirs, keep, neighbours)
+        steps = np.linalg.norm(np.diff(centres[keep], axis=0), axis=1)
+        inner = keep[~one_sided[keep]]
+        inner = inner if len(inner) else keep
+        pos_scale = max(float(np.median(pos_dev[inner])), 0.02 * float(np.median(steps)), 1e-12)
+        ang_scale = max(float(np.median(ang_dev[inner])), 0.05)
+        jump = np.maximum(pos_dev / pos_scale, ang_dev / ang_scale)
+        jump = np.where(one_sided, jump / EDGE_TOLERANCE, jump)
+        candidates = np.where(bad, -np.inf, jump)
+        worst = int(np.argmax(candidates))
+        if candidates[worst] <= max_jump or len(keep) <= 5:
+            return TrajectoryCheck(pos_dev, ang_dev, jump, bad)
+        bad[worst] = True
+
+
+def _deviations(
+    times: np.ndarray, centres: np.ndarray, dirs: np.ndarray, keep: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every frame's distance and angle (degrees) from the prediction of its kept neighbours,
+    and whether those neighbours lie on one side of it only.
+
+    The prediction that fits best among three counts: a quadratic through both sides, a line
+    through the earlier side, a line through the later side. A good frame beside a bad one
+    is then judged by its clean side, while a bad frame stays far from all three."""
+    n = len(times)
+    pos_dev, ang_dev = np.full(n, np.inf), np.full(n, np.inf)
+    one_sided = np.zeros(n, dtype=bool)
+    for i in range(n):
+        before = keep[keep < i][-k:]
+        after = keep[keep > i][:k]
+        one_sided[i] = not (len(before) and len(after))
+        fits = [(before, 1), (after, 1)]
+        if not one_sided[i] and len(before) + len(after) >= 4:
+            fits.append((np.concatenate([before, after]), 2))
+        for near, degree in fits:
+            if len(near) < 2:
+                continue
+            basis = np.vander(times[near] - times[i], degree + 1)
+            # The prediction at the frame's own time is the constant term of the fit.
+            centre = np.linalg.lstsq(basis, centres[near], rcond=None)[0][-1]
+            axis = np.linalg.lstsq(basis, dirs[near], rcond=None)[0][-1]
+            axis = axis / max(float(np.linalg.norm(axis)), 1e-12)
+            cos = float(np.clip(dirs[i] @ axis, -1.0, 1.0))
+            pos_dev[i] = min(pos_dev[i], float(np.linalg.norm(centres[i] - centre)))
+            ang_dev[i] = min(ang_dev[i], float(np.degrees(np.arccos(cos))))
+    pos_dev[~np.isfinite(pos_dev)] = 0.0
+    ang_dev[~np.isfinite(ang_dev)] = 0.0
+    return pos_dev, ang_dev, one_sided
+
+
+def drop_misregistered_frames(model, names: list[str], params: SfmParams) -> list[str]:
+    """Deregister from `model` (a pycolmap.Reconstruction) the frames trajectory_jumps marks,
+    the time of a frame being its place in `names` (time order); their names, in time order."""
+    order = {name: k for k, name in enumerate(names)}
+    images = sorted(
+        (img for img in model.images.values() if img.has_pose and img.name in order),
+        key=lambda img: order[img.name],
+    )
+    if params.max_trajectory_jump <= 0 or len(images) < 5:
+        return []
+    centres, dirs = [], []
+    for img in images:
+        cam_from_world = img.cam_from_world().matrix()
+        rotation, translation = cam_from_world[:, :3], cam_from_world[:, 3]
+        centres.append(-rotation.T @ translation)
+        dirs.append(rotation[2])  # the camera's +z axis in the model frame
+    check = trajectory_jumps(
+        np.array([order[img.name] for img in images], dtype=np.float64),
+        np.array(centres),
+        np.array(dirs),
+        neighbours=params.trajectory_neighbours,
+        max_jump=params.max_trajectory_jump,
+    )
+    dropped = []
+    for img, bad in zip(images, check.misregistered, strict=True):
+        if bad:
+            model.deregister_frame(img.frame_id)
+            dropped.append(img.name)
+    return dropped
+
+
 def _model_stats(model, n_models: int) -> dict[str, Any]:
     camera = next(iter(model.cameras.values()), None)
     n_points = int(model.num_points3D())
@@ -450,6 +606,8 @@ def _report(
         camera=stats.get("camera"),
         timings_s={k: round(v, 3) for k, v in timings.items()},
         params=dataclasses.asdict(params),
+        misregistered=len(stats.get("misregistered_frames", [])),
+        misregistered_frames=list(stats.get("misregistered_frames", [])),
     )
 
 

@@ -6,12 +6,13 @@ truth a test needs (per-frame intrinsics and camera poses in the robot base fram
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import platform
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,13 @@ from services.core.robot import RobotConfig
 from services.core.scene import SceneDescription, Support
 from services.robots import get_robot
 from services.synthetic.orbit import HandHeldOrbit, phone_intrinsics
+from services.synthetic.photometric import (
+    ROLLING_SHUTTER_BANDS,
+    Photometric,
+    add_sensor_noise,
+    jpeg_round_trip,
+    white_balance_gains,
+)
 
 FPS = 30
 # Table top height above the floor (meters); the world frame has the floor at z = 0.
@@ -287,8 +295,11 @@ def _orbit(
 # --- image formation --------------------------------------------------------------------
 
 
-def _exposure_gains(rng: np.random.Generator, n: int, low_light: bool) -> npt.NDArray[np.float64]:
-    """Per-frame gain: a slow auto-exposure drift (about +-12 %) with a few small steps."""
+def _exposure_gains(
+    rng: np.random.Generator, n: int, low_light: bool, scale: float = 1.0
+) -> npt.NDArray[np.float64]:
+    """Per-frame gain: a slow auto-exposure drift (about +-12 % times `scale`) with a few
+    small steps."""
     t = np.arange(n) / FPS
     drift = np.zeros(n)
     for _ in range(3):
@@ -299,19 +310,31 @@ def _exposure_gains(rng: np.random.Generator, n: int, low_light: bool) -> npt.ND
     for _ in range(2):
         at = int(rng.integers(0, n))
         steps[at:] += rng.uniform(-0.04, 0.04)
-    gains = np.exp(drift + steps)
+    gains = np.exp(drift + steps) if scale == 1.0 else np.exp(scale * (drift + steps))
     return gains * (LOW_LIGHT_GAIN if low_light else 1.0)
 
 
 def _develop(
-    linear: npt.NDArray[np.float64], gain: float, rng: np.random.Generator, low_light: bool
+    linear: npt.NDArray[np.float64],
+    gain: float,
+    rng: np.random.Generator,
+    low_light: bool,
+    *,
+    white_balance: npt.NDArray[np.float64] | None = None,
+    sensor_noise: float = 0.0,
+    noise_rng: np.random.Generator | None = None,
 ) -> npt.NDArray[np.uint8]:
-    """Apply exposure gain and, in low light, shot and read noise; quantise to 8 bits."""
+    """Apply exposure gain, white balance (RGB gains) and, in low light, shot and read noise,
+    then `sensor_noise` (levels, from `noise_rng`); quantise to 8 bits."""
     img = linear * gain
+    if white_balance is not None:
+        img = img * white_balance
     if low_light:
         shot = rng.standard_normal(img.shape) * np.sqrt(np.maximum(img, 0.0) * 0.6)
         read = rng.standard_normal(img.shape) * 2.0
         img = img + shot + read
+    if sensor_noise > 0 and noise_rng is not None:
+        img = add_sensor_noise(img, sensor_noise, noise_rng)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
@@ -326,21 +349,28 @@ def _x264_cpu_flags() -> str:
     return "0"
 
 
-def _encode_video(path: Path, frames: Sequence[npt.NDArray[np.uint8]], fps: int) -> None:
-    """H.264 (libx264, yuv420p) in MP4, with one encoder thread and a fixed instruction set
-    so the bytes are the same on every machine for the same frames."""
+def _encode_video(
+    path: Path,
+    frames: Sequence[npt.NDArray[np.uint8]],
+    fps: int,
+    *,
+    crf: int = 17,
+    bitrate_kbps: int | None = None,
+) -> None:
+    """H.264 (libx264, yuv420p) in MP4 at constant quality `crf`, or at an average
+    `bitrate_kbps` (a phone's rate control), with one encoder thread and a fixed instruction
+    set so the bytes are the same on every machine for the same frames."""
     import av
 
     width, height = frames[0].shape[1], frames[0].shape[0]
     with av.open(str(path), "w", format="mp4") as out:
         stream = out.add_stream("libx264", rate=Fraction(fps))
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
-        stream.options = {
-            "preset": "medium",
-            "crf": "17",
-            "threads": "1",
-            "x264-params": f"asm={_x264_cpu_flags()}",
-        }
+        options = {"preset": "medium", "crf": str(crf)}
+        if bitrate_kbps is not None:
+            del options["crf"]
+            stream.bit_rate = bitrate_kbps * 1000
+        stream.options = options | {"threads": "1", "x264-params": f"asm={_x264_cpu_flags()}"}
         for rgb in frames:
             frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
             for packet in stream.encode(frame):
@@ -372,7 +402,9 @@ class CapturePlan:
     """Every seeded decision of one capture, before anything is rendered: the robot and the
     manifest to upload, the robot base pose in the world (4x4), the video camera's
     intrinsics, the hand-held orbit, per-frame exposure gains, and the seeds of the world's
-    textures and layout (`world_seed`) and of the sensor noise (`noise_seed`)."""
+    textures and layout (`world_seed`) and of the sensor noise (`noise_seed`); the
+    photometric options with their per-frame white-balance gains ((N, 3) or None) and the
+    seed of their noise (`photometric_seed`)."""
 
     robot: RobotConfig
     manifest: WorkspaceManifest
@@ -389,6 +421,9 @@ class CapturePlan:
     gains: npt.NDArray[np.float64]
     world_seed: np.random.SeedSequence
     noise_seed: np.random.SeedSequence
+    photometric: Photometric = field(default_factory=Photometric)
+    white_balance: npt.NDArray[np.float64] | None = None
+    photometric_seed: np.random.SeedSequence | None = None
 
     def frame_time(self, index: int) -> float:
         """Seconds since the start of the video of frame `index`."""
@@ -401,9 +436,14 @@ class CapturePlan:
     def build_world(self):
         """The static world this capture films (a CaptureWorld; close() it when done)."""
         # pybullet: heavy, and only building the world needs it (not reading a capture)
-        from services.synthetic.world import CaptureWorld, StaticObject
+        from services.synthetic.world import CaptureWorld, Lighting, StaticObject
 
         manifest = self.manifest
+        options = self.photometric
+        lighting = Lighting(
+            specular=Lighting.specular if options.specular is None else options.specular,
+            shadows=options.shadows,
+        )
         return CaptureWorld.build(
             rng=np.random.default_rng(self.world_seed),
             world_from_base=self.world_from_base,
@@ -418,6 +458,9 @@ class CapturePlan:
                 if not o.movable
             ],
             textured_robot=self.textured_robot,
+            lighting=lighting,
+            table_material=options.table_material,
+            wall_material=options.wall_material,
         )
 
 
@@ -431,6 +474,7 @@ def plan_capture(
     textured_robot: bool = True,
     low_light: bool = False,
     motion_blur: bool = False,
+    photometric: Photometric | None = None,
 ) -> CapturePlan:
     """Validate the arguments and draw every random choice of a capture from `seed` (see
     synthesize_capture). Raises InvalidInput on a bad input, frame count, size or seed."""
@@ -452,8 +496,21 @@ def plan_capture(
     loaded = load_capture_input(scene_or_manifest)
     config = _resolve_robot(robot, loaded)
     spec = _capture_spec(loaded, config)
-    place_seed, path_seed, camera_seed, exposure_seed, world_seed, noise_seed = (
-        np.random.SeedSequence(seed).spawn(6)
+    # SeedSequence children do not depend on how many are spawned: the first six stay the
+    # same as before the seventh (the photometric options') was added.
+    place_seed, path_seed, camera_seed, exposure_seed, world_seed, noise_seed, photo_seed = (
+        np.random.SeedSequence(seed).spawn(7)
+    )
+    photometric = photometric or Photometric()
+    if photometric.seed is not None:
+        photo_seed = np.random.SeedSequence(photometric.seed)
+    wb_seed, photo_noise_seed = photo_seed.spawn(2)
+    white_balance = (
+        white_balance_gains(
+            np.random.default_rng(wb_seed), frames, photometric.white_balance_drift, FPS
+        )
+        if photometric.white_balance_drift > 0
+        else None
     )
     intrinsics = phone_intrinsics(np.random.default_rng(camera_seed), width, height)
     # The upload declares the phone's calibration, as a user who calibrated it would.
@@ -473,9 +530,14 @@ def plan_capture(
         world_from_base=_world_from_base(np.random.default_rng(place_seed), spec.support),
         intrinsics=intrinsics,
         orbit=_orbit(np.random.default_rng(path_seed), spec.manifest, spec.support, frames / FPS),
-        gains=_exposure_gains(np.random.default_rng(exposure_seed), frames, low_light),
+        gains=_exposure_gains(
+            np.random.default_rng(exposure_seed), frames, low_light, photometric.exposure_drift
+        ),
         world_seed=world_seed,
         noise_seed=noise_seed,
+        photometric=photometric,
+        white_balance=white_balance,
+        photometric_seed=photo_noise_seed,
     )
 
 
@@ -491,6 +553,7 @@ def synthesize_capture(
     low_light: bool = False,
     motion_blur: bool = False,
     robot_in_video: bool = True,
+    photometric: Photometric | None = None,
 ) -> CaptureResult:
     """Film the workspace of a scene description or manifest and write into out_dir:
     capture.mp4 (H.264, yuv420p, 30 fps, `size` = (width, height) pixels), fixed_camera.png
@@ -505,7 +568,9 @@ def synthesize_capture(
     textured_robot=False keeps the robot's own plain visuals; low_light darkens the exposure
     and adds sensor noise; motion_blur averages sub-frames over half a frame interval;
     robot_in_video=False films the video without the robot (the stills still show it): a
-    capture that missed the robot.
+    capture that missed the robot. `photometric` adds shadows, highlights, drift, noise,
+    phone bitrates, JPEG stills, rolling shutter and other materials (see Photometric; the
+    default films the classic look byte for byte, and ground_truth.json then records them).
     Deterministic for a seed: same ground truth, same video bytes. Renders use a private
     pybullet DIRECT client (TinyRenderer: about 0.15 s per 640x480 image, 0.1 s at 480x360)."""
     started = time.perf_counter()
@@ -518,6 +583,7 @@ def synthesize_capture(
         textured_robot=textured_robot,
         low_light=low_light,
         motion_blur=motion_blur,
+        photometric=photometric,
     )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -535,7 +601,7 @@ def synthesize_capture(
         fixed = manifest.cameras.fixed
         fixed_pose = pose_to_matrix(fixed.extrinsics)
         fixed_path = out / "fixed_camera.png"
-        _save_png(fixed_path, world.render(fixed_pose, fixed.intrinsics)[0])
+        _save_still(fixed_path, world.render(fixed_pose, fixed.intrinsics)[0], plan)
         renders += 1
         wrist_path = None
         wrist_record = None
@@ -543,7 +609,7 @@ def synthesize_capture(
         if wrist is not None and world.wrist_link_pose_base is not None:
             wrist_pose = world.wrist_link_pose_base @ pose_to_matrix(wrist.hand_eye)
             wrist_path = out / "wrist_camera.png"
-            _save_png(wrist_path, world.render(wrist_pose, wrist.intrinsics)[0])
+            _save_still(wrist_path, world.render(wrist_pose, wrist.intrinsics)[0], plan)
             renders += 1
             wrist_record = {
                 "intrinsics": _intrinsics_dict(wrist.intrinsics),
@@ -558,7 +624,13 @@ def synthesize_capture(
 
     t0 = time.perf_counter()
     video = out / "capture.mp4"
-    _encode_video(video, images, FPS)
+    _encode_video(
+        video,
+        images,
+        FPS,
+        crf=plan.photometric.video_crf,
+        bitrate_kbps=plan.photometric.video_bitrate_kbps,
+    )
     encode_s = time.perf_counter() - t0
 
     manifest_path = out / "manifest.json"
@@ -591,6 +663,8 @@ def _film(plan: CapturePlan, world) -> tuple[list[npt.NDArray[np.uint8]], int]:
     """The video frames (H, W, 3 uint8) and how many images were rendered for them."""
     width, height = plan.size
     noise_rng = np.random.default_rng(plan.noise_seed)
+    options = plan.photometric
+    photo_rng = np.random.default_rng(plan.photometric_seed)
     images = []
     renders = 0
     for i in range(plan.frames):
@@ -599,14 +673,47 @@ def _film(plan: CapturePlan, world) -> tuple[list[npt.NDArray[np.uint8]], int]:
             spread = (np.arange(BLUR_SUBFRAMES) / (BLUR_SUBFRAMES - 1) - 0.5) * BLUR_SHUTTER / FPS
             linear = np.zeros((height, width, 3))
             for dt in spread:
-                linear += world.render(plan.orbit.pose_at(t + dt), plan.intrinsics)[0]
-                renders += 1
+                image, n = _render_exposure(plan, world, t + dt)
+                linear += image
+                renders += n
             linear /= BLUR_SUBFRAMES
+        elif options.rolling_shutter_ms > 0:
+            linear, n = _render_exposure(plan, world, t)
+            linear = linear.astype(np.float64)
+            renders += n
         else:
             linear = world.render(plan.camera_pose(i), plan.intrinsics)[0].astype(np.float64)
             renders += 1
-        images.append(_develop(linear, float(plan.gains[i]), noise_rng, plan.low_light))
+        images.append(
+            _develop(
+                linear,
+                float(plan.gains[i]),
+                noise_rng,
+                plan.low_light,
+                white_balance=None if plan.white_balance is None else plan.white_balance[i],
+                sensor_noise=options.sensor_noise,
+                noise_rng=photo_rng,
+            )
+        )
     return images, renders
+
+
+def _render_exposure(plan: CapturePlan, world, t: float) -> tuple[npt.NDArray[np.uint8], int]:
+    """The image exposed around time t (seconds) and how many renders it took: one render
+    with a global shutter; with a rolling shutter, ROLLING_SHUTTER_BANDS bands of rows, each
+    rendered from where the camera is at its rows' readout time (the middle row at t)."""
+    readout_s = plan.photometric.rolling_shutter_ms / 1000.0
+    if readout_s <= 0:
+        return world.render(plan.orbit.pose_at(t), plan.intrinsics)[0], 1
+    height = plan.size[1]
+    edges = np.linspace(0, height, ROLLING_SHUTTER_BANDS + 1).round().astype(int)
+    out = None
+    for lo, hi in itertools.pairwise(edges):
+        row_time = t + ((lo + hi) / 2 / height - 0.5) * readout_s
+        image = world.render(plan.orbit.pose_at(row_time), plan.intrinsics)[0]
+        out = image.copy() if out is None else out
+        out[lo:hi] = image[lo:hi]
+    return out, ROLLING_SHUTTER_BANDS
 
 
 def _ground_truth(
@@ -624,6 +731,9 @@ def _ground_truth(
         }
         for i in range(plan.frames)
     ]
+    if plan.white_balance is not None:
+        for frame, gains in zip(frames, plan.white_balance, strict=True):
+            frame["white_balance_rgb"] = [round(float(g), 6) for g in gains]
     objects = []
     for o in manifest.objects:
         base_from_obj = pose_to_matrix(o.initial_pose)
@@ -668,7 +778,13 @@ def _ground_truth(
             "aim": list(plan.orbit.aim),
             "arc_deg": round(math.degrees(abs(plan.orbit.arc_rad)), 3),
         },
-    }
+    } | ({} if plan.photometric.is_default else {"photometric": plan.photometric.changed()})
+
+
+def _save_still(path: Path, rgb: npt.NDArray[np.uint8], plan: CapturePlan) -> None:
+    """A deployment still as PNG, after the JPEG round trip the options ask for."""
+    quality = plan.photometric.still_jpeg_quality
+    _save_png(path, rgb if quality is None else jpeg_round_trip(rgb, quality))
 
 
 def _save_png(path: Path, rgb: npt.NDArray[np.uint8]) -> None:

@@ -286,3 +286,55 @@ def _robot_tile(
         pts = [(cx + rng.uniform(-25, 25), cy + rng.uniform(-25, 25)) for _ in range(3)]
         shade = int(rng.integers(90, 160))
         draw.line(pts, fill=(shade, shade, shade + 5), width=int(rng.integers(2, 4)))
+
+
+def brick_texture(rng: np.random.Generator, size: tuple[int, int] = (512, 1024)) -> Rgb:
+    """A brick wall (H, W): running-bond courses of near-identical bricks in pale mortar. The
+    pattern repeats every two courses and every brick length with only faint per-brick tint,
+    the repetitive texture that lets SfM match a view to the wrong bricks."""
+    h, w = size
+    courses = int(rng.integers(14, 20))
+    brick_h = h / courses
+    brick_w = 2.1 * brick_h
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    row = np.floor(yy / brick_h).astype(int)
+    shifted = xx + (row % 2) * brick_w / 2
+    col = np.floor(shifted / brick_w).astype(int)
+    base = rng.uniform(150, 175) * np.array([1.0, 0.52, 0.38])
+    tint = rng.uniform(-6, 6, (courses + 1, int(w / brick_w) + 3))[row, col]
+    noise = fractal_noise(rng, size, base_cells=24, octaves=2)
+    img = base + (tint + 10.0 * (noise - 0.5))[..., None]
+    mortar = int(max(2, brick_h * 0.12))
+    joints = ((yy % brick_h) < mortar) | ((shifted % brick_w) < mortar)
+    img[joints] = rng.uniform(185, 205) * np.array([1.0, 0.97, 0.92])
+    return _to_rgb(img)
+
+
+def tile_texture(
+    rng: np.random.Generator, size: tuple[int, int] = (1024, 1024), *, tiles: int | None = None
+) -> Rgb:
+    """Glazed square tiles (H, W) with dark grout and one small printed motif repeated on every
+    tile: a strictly periodic pattern (a kitchen wall or a tiled work top)."""
+    h, w = size
+    n = tiles or int(rng.integers(10, 16))
+    cell = min(h, w) / n
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    u, v = (xx % cell) / cell, (yy % cell) / cell
+    glaze = np.asarray(rng.integers(170, 240, 3), dtype=np.float64)
+    ink = np.asarray(rng.integers(20, 120, 3), dtype=np.float64)
+    img = np.broadcast_to(glaze, (h, w, 3)).copy()
+    # The motif: a quarter ring in one corner and a dot in the middle, identical on every tile.
+    ring = np.abs(np.hypot(u, v) - 0.45) < 0.06
+    dot = np.hypot(u - 0.62, v - 0.62) < 0.1
+    img[ring | dot] = ink
+    grout = (u < 0.05) | (v < 0.05)
+    img[grout] = 70
+    return _to_rgb(img)
+
+
+def plain_texture(rng: np.random.Generator, size: tuple[int, int] = (512, 512)) -> Rgb:
+    """A near-uniform laminate (H, W): one colour with faint large-scale mottling, the low
+    texture SfM finds few features on."""
+    base = np.asarray(rng.integers(120, 210, 3), dtype=np.float64)
+    noise = fractal_noise(rng, size, base_cells=3, octaves=2)
+    return _to_rgb(_mix(base * 0.96, base, noise))

@@ -125,12 +125,14 @@ class StaticObject:
 
 @dataclass(frozen=True)
 class Lighting:
-    """TinyRenderer light: a direction in the robot base frame and the shading coefficients."""
+    """TinyRenderer light: a direction in the robot base frame, the shading coefficients and
+    whether it casts shadow maps."""
 
     direction_base: tuple[float, float, float] = (0.4, -0.3, 1.0)
     ambient: float = 0.62
     diffuse: float = 0.45
     specular: float = 0.04
+    shadows: bool = False
 
 
 @dataclass
@@ -160,19 +162,27 @@ class CaptureWorld:
         keep_clear: tuple[tuple[float, float], tuple[float, float]],
         static_objects: Sequence[StaticObject] = (),
         textured_robot: bool = True,
+        lighting: Lighting | None = None,
+        table_material: str = "wood",
+        wall_material: str = "painted",
     ) -> CaptureWorld:
         """Room, table (`support`, robot base frame), clutter outside `keep_clear` ((x lo, x hi),
         (y lo, y hi) in the base frame: the randomisation region and the objects), the user's
-        static (non-movable) objects, and the robot."""
+        static (non-movable) objects, and the robot. table_material: wood | tiles | plain;
+        wall_material: painted | brick | tiles."""
         import pybullet as p
 
         client = p.connect(p.DIRECT)
-        world = CaptureWorld(client=client, world_from_base=np.asarray(world_from_base))
+        world = CaptureWorld(
+            client=client,
+            world_from_base=np.asarray(world_from_base),
+            lighting=lighting or Lighting(),
+        )
         try:
             with tempfile.TemporaryDirectory(prefix="dream-capture-") as tmp:
                 scratch = Path(tmp)
-                world._add_room(rng, scratch, support)
-                world._add_table(rng, scratch, support)
+                world._add_room(rng, scratch, support, wall_material)
+                world._add_table(rng, scratch, support, table_material)
                 world._add_clutter(rng, scratch, support, keep_clear)
                 for obj in static_objects:
                     world._add_static_object(rng, scratch, obj)
@@ -271,7 +281,9 @@ class CaptureWorld:
             physicsClientId=self.client,
         )
 
-    def _add_room(self, rng: np.random.Generator, scratch: Path, support: Support) -> None:
+    def _add_room(
+        self, rng: np.random.Generator, scratch: Path, support: Support, material: str = "painted"
+    ) -> None:
         floor_z = support.top_z - 0.75
         cx, cy = support.center_xy
         half = (rng.uniform(2.0, 2.6), rng.uniform(2.0, 2.6))
@@ -304,11 +316,13 @@ class CaptureWorld:
                 f"wall{k}",
                 (length, 0.05, height),
                 pose,
-                tex.wall_texture(rng, (512, 1024)),
+                _wall_texture(rng, material),
                 _atlas_with_main_face(1, 1),
             )
 
-    def _add_table(self, rng: np.random.Generator, scratch: Path, support: Support) -> None:
+    def _add_table(
+        self, rng: np.random.Generator, scratch: Path, support: Support, material: str = "wood"
+    ) -> None:
         sx, sy, sz = support.size_m
         cx, cy = support.center_xy
         top = pose_matrix((cx, cy, support.top_z - sz / 2))
@@ -317,7 +331,7 @@ class CaptureWorld:
             "table_top",
             (sx, sy, sz),
             top,
-            tex.wood_texture(rng, (1024, 1024)),
+            _table_texture(rng, material),
             _atlas_with_main_face(2, 1),
         )
         leg_h = 0.75 - sz
@@ -485,7 +499,7 @@ class CaptureWorld:
             lightAmbientCoeff=self.lighting.ambient,
             lightDiffuseCoeff=self.lighting.diffuse,
             lightSpecularCoeff=self.lighting.specular,
-            shadow=0,
+            shadow=int(self.lighting.shadows),
             renderer=p.ER_TINY_RENDERER,
             flags=flags,
             physicsClientId=self.client,
@@ -503,6 +517,22 @@ class CaptureWorld:
 
         if p.isConnected(self.client):
             p.disconnect(self.client)
+
+
+def _wall_texture(rng: np.random.Generator, material: str) -> tex.Rgb:
+    if material == "brick":
+        return tex.brick_texture(rng, (512, 1024))
+    if material == "tiles":
+        return tex.tile_texture(rng, (512, 1024))
+    return tex.wall_texture(rng, (512, 1024))
+
+
+def _table_texture(rng: np.random.Generator, material: str) -> tex.Rgb:
+    if material == "tiles":
+        return tex.tile_texture(rng, (1024, 1024))
+    if material == "plain":
+        return tex.plain_texture(rng, (512, 512))
+    return tex.wood_texture(rng, (1024, 1024))
 
 
 def _matrix_to_pybullet(matrix: Matrix4) -> tuple[list[float], list[float]]:

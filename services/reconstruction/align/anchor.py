@@ -34,6 +34,9 @@ Matrix4 = npt.NDArray[np.float64]
 StillStatus = Literal["ok", "no_features", "too_few_matches", "no_pose", "too_few_inliers"]
 AnchorStatus = Literal["ok", "too_few_stills", "degenerate"]
 
+# What a user can do about a still that does not register.
+_RETAKE = "take it where the camera sees textured scene that the video also filmed"
+
 # Rows of still descriptors compared with the model at once: bounds the similarity matrix
 # at about 128 x (observations) float32 (50 MB for 100k observations).
 _MATCH_CHUNK = 128
@@ -352,7 +355,8 @@ def register_still(
         return StillRegistration(
             success=False,
             status="no_features",
-            reason=f"{still.name} still: only {len(xy)} SIFT features (blank or blurred image?)",
+            reason=f"{still.name} still: only {len(xy)} SIFT features, need "
+            f"{params.min_inliers} (blank or blurred image?): {_RETAKE}, in focus",
             **base,
         )
     rows, cols = index.match(
@@ -364,7 +368,8 @@ def register_still(
             success=False,
             status="too_few_matches",
             reason=f"{still.name} still: {len(rows)} feature matches with the model, need "
-            f"{params.min_inliers} (does the capture film what this camera sees?)",
+            f"{params.min_inliers} of its {len(xy)} features (does the capture film what this "
+            f"camera sees?): {_RETAKE}",
             **base,
         )
     cam_params = tuple(colmap_pinhole_params(still.intrinsics, width, height)[:4])
@@ -385,7 +390,7 @@ def register_still(
             success=False,
             status="no_pose",
             reason=f"{still.name} still: absolute pose RANSAC found no pose from "
-            f"{len(rows)} matches",
+            f"{len(rows)} matches: {_RETAKE}",
             **base,
         )
     mask = np.asarray(answer["inlier_mask"], dtype=bool)
@@ -398,7 +403,7 @@ def register_still(
             success=False,
             status="too_few_inliers",
             reason=f"{still.name} still: {inliers} of {len(rows)} matches are pose inliers, "
-            f"need {params.min_inliers} and {params.min_inlier_ratio:.0%}",
+            f"need {params.min_inliers} and {params.min_inlier_ratio:.0%}: {_RETAKE}",
             **base,
         )
     return StillRegistration(

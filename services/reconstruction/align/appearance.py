@@ -45,7 +45,10 @@ class RobotAlignResult:
     anchored estimate, one still's, the no-stills pose search's or the coarse FPFH result;
     initial_source says which); spread: RMS change of the estimate over
     bootstrap resamples of the robot points (translation_mm of the robot base origin,
-    rotation_deg, scale_percent), how much the few, noisy points pin it down."""
+    rotation_deg, scale_percent), how much the few, noisy points pin it down (for an estimate
+    refined on image masks: the split-half spread of its silhouette term, see
+    grabcut_masks.refine_with_image_masks); mask_agreement_iou: for that estimate, the mean
+    IoU of the image masks with the model projected under it (None otherwise)."""
 
     success: bool
     status: RobotAlignStatus
@@ -58,6 +61,7 @@ class RobotAlignResult:
     robot_points: int = 0
     rounds: tuple[dict[str, Any], ...] = ()
     spread: dict[str, float] | None = None
+    mask_agreement_iou: float | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -66,6 +70,7 @@ class RobotAlignResult:
             "status": self.status,
             "reason": self.reason,
             "spread": self.spread,
+            "mask_agreement_iou": self.mask_agreement_iou,
             "robot_base_from_sfm": None
             if self.robot_base_from_sfm is None
             else self.robot_base_from_sfm.to_dict(),
@@ -410,3 +415,113 @@ def initial_from_one_still(
     if best[1] is None:
         info["reason"] = "no scale hypothesis put robot points on the robot"
     return best[1], info
+
+
+def fit_scale_about_still(
+    sfm_from_camera: Matrix4,
+    robot_base_from_camera: Matrix4,
+    start_scale: float,
+    observations: ModelObservations,
+    surface: PosedRobotSurface,
+    params: RobotAlignParams | None = None,
+) -> RobotAlignResult:
+    """robot_base_from_sfm with one registered still fixing its rotation and where the still's
+    centre goes (its SfM pose vs its calibrated pose in the robot base frame, meters): only
+    the scale about that centre is fitted, to the robot's points (voted with the projected
+    model, params.rounds rounds), by a bounded 1-D search on their trimmed mean squared
+    distance to the posed surface, starting from start_scale. With the rotation fixed by
+    hundreds of still inliers, the few noisy points of a plain arm pin one number instead of
+    seven. spread: bootstrap of that fit (params.bootstrap_resamples), as sim3_error of the
+    refits. Infeasible (too few robot points) is a result."""
+    from scipy.optimize import minimize_scalar
+
+    params = params or RobotAlignParams()
+    started = time.perf_counter()
+    rotation = robot_base_from_camera[:3, :3] @ sfm_from_camera[:3, :3].T
+    c_sfm, c_robot = sfm_from_camera[:3, 3], robot_base_from_camera[:3, 3]
+
+    def placed(scale: float) -> Sim3:
+        return Sim3(float(scale), rotation, c_robot - scale * rotation @ c_sfm)
+
+    def fit(points: npt.NDArray[np.float64], around: float) -> float:
+        def cost(log_scale: float) -> float:
+            _, d = surface.closest_points(placed(around * math.exp(log_scale)).apply(points))
+            kept = np.sort(d)[: max(1, int(params.icp_trim_fraction * len(d)))]
+            return float(np.mean(np.minimum(kept, params.icp_max_correspondence_m) ** 2))
+
+        answer = minimize_scalar(
+            cost, bounds=(-0.1, 0.1), method="bounded", options={"xatol": 1e-5}
+        )
+        return around * math.exp(float(answer.x))
+
+    scale, rounds = float(start_scale), []
+    initial = placed(scale)
+    robot_xyz = np.zeros((0, 3))
+    for r in range(params.rounds):
+        dilation = params.mask_dilation_px if r == 0 else max(2.0, params.mask_dilation_px / 2)
+        vote = vote_robot_points(
+            observations,
+            projected_robot_masks(surface, placed(scale), dilation),
+            vote_ratio=params.vote_ratio,
+            min_track_length=params.min_track_length,
+        )
+        robot_xyz = observations.xyz[vote.is_robot]
+        if len(robot_xyz) < params.min_robot_points:
+            return RobotAlignResult(
+                success=False,
+                status="too_few_robot_points",
+                reason=f"only {len(robot_xyz)} reconstructed points on the robot, need "
+                f"{params.min_robot_points} to fix the scale about the still",
+                initial=initial,
+                initial_source="one_still",
+                robot_points=len(robot_xyz),
+                rounds=tuple(rounds),
+            )
+        new_scale = fit(robot_xyz, scale)
+        rounds.append(
+            {
+                "scale_about_still": new_scale,
+                "robot_points": len(robot_xyz),
+                "step": new_scale / scale - 1,
+            }
+        )
+        scale = new_scale
+    estimate = placed(scale)
+    _, distances = surface.closest_points(estimate.apply(robot_xyz))
+    trimmed = distances[distances <= np.quantile(distances, params.icp_trim_fraction)]
+    residual = float(np.sqrt(np.mean(trimmed**2)))
+    inlier_ratio = float((distances <= params.inlier_threshold_m).mean())
+    spread = None
+    timings: dict[str, float] = {}
+    if params.bootstrap_resamples > 0:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(params.seed)
+        errors = []
+        for _ in range(params.bootstrap_resamples):
+            pick = rng.integers(0, len(robot_xyz), len(robot_xyz))
+            e = sim3_error(placed(fit(robot_xyz[pick], scale)), estimate)
+            errors.append((e.translation_mm, e.rotation_deg, e.scale_error_percent))
+        rms = np.sqrt((np.asarray(errors) ** 2).mean(0))
+        spread = {
+            "translation_mm": float(rms[0]),
+            "rotation_deg": float(rms[1]),
+            "scale_percent": float(rms[2]),
+        }
+        timings["bootstrap_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - started
+    return RobotAlignResult(
+        success=True,
+        status="ok",
+        reason=f"{len(robot_xyz)} robot points fix the scale about the still, residual "
+        f"{1000 * residual:.1f} mm rms, {inlier_ratio:.0%} within "
+        f"{1000 * params.inlier_threshold_m:.0f} mm",
+        robot_base_from_sfm=estimate,
+        initial=initial,
+        initial_source="one_still",
+        residual_rms_m=residual,
+        inlier_ratio=inlier_ratio,
+        robot_points=len(robot_xyz),
+        rounds=tuple(rounds),
+        spread=spread,
+        timings_s=timings,
+    )

@@ -13,6 +13,7 @@ from typing import Any, Literal
 from services.core.geometry import Sim3Error
 from services.reconstruction.align.anchor import AnchorResult
 from services.reconstruction.align.appearance import RobotAlignResult
+from services.reconstruction.align.observations import RobotVisibility
 from services.reconstruction.sfm import SfmReport
 
 
@@ -44,6 +45,11 @@ class QualityGates:
         failed), its bootstrap spread must stay below these: a textured arm measured
         1.6-2.8 mm / 0.2-0.3 deg, a plain white one 8-10 mm / 1.1-1.4 deg with 14-32 mm of
         actual error, too far off to plan with.
+    min_mask_agreement_iou: when the robot-appearance estimate was refined on GrabCut masks of
+        the frames (no learned model), the mean IoU of those masks with the robot model
+        projected under the final estimate (measured 0.95 on a plain white xArm7 against a
+        wooden table; masks that bled into the background or an estimate they could not fix
+        stay lower).
     min_splat_psnr_db: the trained splat's held-out PSNR (dB); below it the splat cannot
         render the workspace recognisably (a capture that failed).
     max_background_near_robot_fraction: a decomposed background may keep at most this share
@@ -65,11 +71,24 @@ class QualityGates:
     require_cross_check: bool = False
     max_robot_spread_mm: float = 5.0
     max_robot_spread_deg: float = 0.5
+    min_mask_agreement_iou: float = 0.85
     min_splat_psnr_db: float = 18.0
     max_background_near_robot_fraction: float = 0.01
+    # Frames SfM registered off the camera's path (dropped before splat training and
+    # alignment, see services.reconstruction.sfm.trajectory_jumps) over the frames it
+    # registered; more means SfM matched a repetitive texture to the wrong place and the rest
+    # is suspect. Checked by services.reconstruction.run.misregistration_gate.
+    max_misregistered_fraction: float = 0.1
 
     def __post_init__(self) -> None:
-        for name in ("min_registered_fraction", "min_inlier_ratio", "min_anchor_inlier_ratio"):
+        if not 0.0 <= self.max_misregistered_fraction <= 1.0:
+            raise ValueError("max_misregistered_fraction must be in [0, 1]")
+        for name in (
+            "min_registered_fraction",
+            "min_inlier_ratio",
+            "min_anchor_inlier_ratio",
+            "min_mask_agreement_iou",
+        ):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
         if self.min_registered_frames < 2:
@@ -148,26 +167,33 @@ def check_reconstruction_gates(
     disagreement: Sim3Error | None = None,
     robot_is_final: bool = False,
     robot_points_seen: int | None = None,
+    robot_visibility: RobotVisibility | None = None,
 ) -> list[GateResult]:
     """Every applicable gate, in pipeline order: SfM (when `sfm` is given), an alignment
     exists, the robot is in view (robot_points_seen: reconstructed points on the posed robot
     under the anchored estimate, when there is one; else the robot method's voted points),
     each method's own quality (when it succeeded), the robot estimate's spread when
     it is the answer (`robot_is_final`: anchoring failed), and the disagreement between
-    the two estimates (when both exist; `disagreement` = sim3_error(robot, anchor))."""
+    the two estimates (when both exist; `disagreement` = sim3_error(robot, anchor)).
+    robot_visibility (the posed robot under the best estimate there is, projected into the
+    frames) lets the robot-points gate say whether the robot is out of view or in view with
+    too few features."""
     out: list[GateResult] = []
     if sfm is not None:
         out.extend(sfm_gates(gates, sfm))
     if anchor is not None or robot is not None:
         out.append(_estimate_gate(anchor, robot))
     if (robot is not None or robot_points_seen is not None) and gates.min_robot_points > 0:
-        out.append(_robot_points_gate(gates, robot, robot_points_seen))
+        out.append(_robot_points_gate(gates, robot, robot_points_seen, robot_visibility, anchor))
     if anchor is not None and anchor.success:
         out.extend(_anchor_gates(gates, anchor))
     if robot is not None and robot.success:
         out.extend(_robot_fit_gates(gates, robot))
     if robot_is_final and robot is not None and robot.success and robot.spread:
-        out.extend(_robot_spread_gates(gates, robot))
+        out.extend(_robot_spread_gates(gates, robot, anchor))
+    refined_on_masks = robot is not None and robot.mask_agreement_iou is not None
+    if robot_is_final and robot is not None and robot.success and refined_on_masks:
+        out.append(_mask_agreement_gate(gates, robot))
     both = anchor is not None and anchor.success and robot is not None and robot.success
     if both and disagreement is None:
         raise ValueError("both estimates exist: pass their disagreement")
@@ -227,11 +253,16 @@ def _estimate_gate(anchor: AnchorResult | None, robot: RobotAlignResult | None) 
 
 
 def _robot_points_gate(
-    gates: QualityGates, robot: RobotAlignResult | None, robot_points_seen: int | None
+    gates: QualityGates,
+    robot: RobotAlignResult | None,
+    robot_points_seen: int | None,
+    visibility: RobotVisibility | None,
+    anchor: AnchorResult | None,
 ) -> GateResult:
     """The robot is in the capture: enough reconstructed points on it."""
     # The robot must be in the capture even when the stills anchor the model: its
     # appearance is the cross-check and its Gaussians become the robot's splats.
+    anchored = anchor is not None and anchor.success
     return _gate(
         "robot_points",
         "reconstructed points on the robot",
@@ -239,7 +270,41 @@ def _robot_points_gate(
         gates.min_robot_points,
         "min",
         fmt="d",
-        hint="the robot is not in view: film the robot too, from all sides, at its capture joints",
+        hint=robot_view_hint(visibility, anchored),
+    )
+
+
+def robot_view_hint(visibility: RobotVisibility | None, anchored: bool) -> str:
+    """Why the robot gave too few points, from where its projection falls: not in view (it
+    projects into under half the frames, or the frames show the scene behind where it should
+    stand), or in view with too few features (then: the stills, or closer filming when the
+    stills already anchor the model); without any estimate, both are named."""
+    film = "film the robot too, from all sides, at its capture joints"
+    if visibility is None:
+        return (
+            "the robot was not found: it is out of view, or in view but gives too few features "
+            "to locate it (upload the deployment-camera stills)"
+        )
+    where = (
+        f"the robot model projects into {visibility.frames_in_view} of {visibility.frames} frames"
+    )
+    if not visibility.in_view:
+        return f"the robot is not in view ({where}): {film}"
+    if visibility.seen_through_fraction >= 0.5:
+        return (
+            f"the robot is not in view: {where}, but {visibility.seen_through} of the "
+            f"{visibility.inside} features there lie behind it (the video shows the scene where "
+            f"the robot should stand): {film}"
+        )
+    advice = (
+        "film it closer, slower and from all sides"
+        if anchored
+        else "upload the deployment-camera stills"
+    )
+    return (
+        f"the robot is in view but gives too few features to locate it ({where}; "
+        f"{visibility.seen_through} of the {visibility.inside} features there lie behind it): "
+        f"{advice}"
     )
 
 
@@ -293,12 +358,21 @@ def _robot_fit_gates(gates: QualityGates, robot: RobotAlignResult) -> list[GateR
     ]
 
 
-def _robot_spread_gates(gates: QualityGates, robot: RobotAlignResult) -> list[GateResult]:
-    """The robot-appearance estimate's bootstrap spread, when it is the answer."""
-    hint = (
-        "the robot-appearance estimate is too uncertain to use alone; upload both "
-        "deployment-camera stills, or film a robot with more surface detail"
-    )
+def _robot_spread_gates(
+    gates: QualityGates, robot: RobotAlignResult, anchor: AnchorResult | None
+) -> list[GateResult]:
+    """The robot-appearance estimate's bootstrap spread, when it is the answer; the hint names
+    the stills that did not register and why (their own reasons), else asks for the stills."""
+    failed = [s for s in anchor.stills if not s.success] if anchor is not None else []
+    if failed:
+        hint = "the robot-appearance estimate is too uncertain to use alone; " + "; ".join(
+            s.reason for s in failed
+        )
+    else:
+        hint = (
+            "the robot-appearance estimate is too uncertain to use alone; upload both "
+            "deployment-camera stills, or film a robot with more surface detail"
+        )
     return [
         _gate(
             "robot_spread_mm",
@@ -320,6 +394,19 @@ def _robot_spread_gates(gates: QualityGates, robot: RobotAlignResult) -> list[Ga
             hint=hint,
         ),
     ]
+
+
+def _mask_agreement_gate(gates: QualityGates, robot: RobotAlignResult) -> GateResult:
+    """The GrabCut masks the estimate was refined on agree with the model it places."""
+    return _gate(
+        "mask_agreement_iou",
+        "image-mask agreement (IoU)",
+        robot.mask_agreement_iou,
+        gates.min_mask_agreement_iou,
+        "min",
+        hint="the robot's outline in the frames does not match the robot model placed by the "
+        "estimate (low contrast against the background?): upload the deployment-camera stills",
+    )
 
 
 def _disagreement_gates(

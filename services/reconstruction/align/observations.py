@@ -174,3 +174,72 @@ def count_seen_through(
     rays = np.concatenate([origin, ray / np.maximum(length, 1e-12)[:, None]], axis=1)
     hit = surface.scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
     return int((hit < length - margin_m).sum())
+
+
+@dataclass(frozen=True)
+class RobotVisibility:
+    """Where the posed robot, placed by an estimate, falls in the registered frames.
+    frames_in_view: frames whose grid it covers in at least min_cells cells; inside: SfM
+    observations whose keypoint falls on it; seen_through: of those, the ones whose 3-D point
+    lies behind the robot (the frame shows the scene where the robot should stand)."""
+
+    frames: int
+    frames_in_view: int
+    inside: int
+    seen_through: int
+
+    @property
+    def in_view(self) -> bool:
+        """The robot projects into at least half the frames."""
+        return self.frames > 0 and 2 * self.frames_in_view >= self.frames
+
+    @property
+    def seen_through_fraction(self) -> float:
+        return self.seen_through / self.inside if self.inside else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "frames_in_view": self.frames_in_view,
+            "inside": self.inside,
+            "seen_through": self.seen_through,
+            "seen_through_fraction": self.seen_through_fraction,
+        }
+
+
+def robot_visibility(
+    observations: ModelObservations,
+    surface: PosedRobotSurface,
+    robot_from_sfm: Sim3,
+    *,
+    min_cells: int = 50,
+    margin_m: float = 0.02,
+) -> RobotVisibility:
+    """Is the robot in the frames under robot_from_sfm? Its projection per frame (frames in
+    view), and the observations on it that see their point more than margin_m meters behind
+    the robot's surface: few when the robot was filmed (its own points, boundary leaks), most
+    when the video missed it (the table where it should stand)."""
+    in_view, inside = 0, np.zeros(len(observations.obs_point), dtype=bool)
+    for k, view in enumerate(observations.views):
+        mask = surface.silhouette(view, robot_from_sfm)
+        if int(mask.sum()) >= min_cells:
+            in_view += 1
+        sel = np.flatnonzero(observations.obs_view == k)
+        if len(sel) == 0:
+            continue
+        h, w = mask.shape
+        cols = np.clip((observations.obs_xy[sel, 0] // view.stride).astype(int), 0, w - 1)
+        rows = np.clip((observations.obs_xy[sel, 1] // view.stride).astype(int), 0, h - 1)
+        inside[sel] = mask[rows, cols]
+    picked = np.flatnonzero(inside)
+    seen_through = 0
+    if len(picked):
+        centres = np.array([v.sfm_from_camera[:3, 3] for v in observations.views]).reshape(-1, 3)
+        origin = robot_from_sfm.apply(centres)[observations.obs_view[picked]]
+        target = robot_from_sfm.apply(observations.xyz)[observations.obs_point[picked]]
+        ray = target - origin
+        length = np.linalg.norm(ray, axis=1)
+        rays = np.concatenate([origin, ray / np.maximum(length, 1e-12)[:, None]], axis=1)
+        hit = surface.scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+        seen_through = int((hit < length - margin_m).sum())
+    return RobotVisibility(len(observations.views), in_view, len(picked), seen_through)

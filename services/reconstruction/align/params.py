@@ -31,6 +31,15 @@ class RobotAlignParams:
         on a plain white xArm7 (block_into_bowl seed 11, 48 frames 640x480, no stills, masks
         from an oracle): ICP alone 2.57 mm / 0.71 deg; with the term at 160 cells 0.96 mm /
         0.18 deg (5 s), at 320 cells 0.35 mm / 0.034 deg (22 s).
+    image_masks / image_mask_silhouette_side: with no backend masks and no anchored estimate,
+        the robot estimate is refined by the silhouette term on GrabCut masks of the frames
+        seeded by the projected robot (grabcut_masks.refine_with_image_masks), on a grid of
+        at most this many cells per side. Measured on a plain white xArm7 (block_into_bowl
+        seed 11, 48 frames 640x480, no stills): pose search + ICP 6.45 mm / 0.59 deg / 0.45 %,
+        then one GrabCut round 2.51 mm / 0.19 deg / 0.21 % at 160 cells (1.65 mm / 0.14 deg /
+        0.13 % at 320 cells, 3-4x the time); the GrabCut masks had IoU 0.95 with the true
+        silhouette, seeded at the estimate or at the truth alike. image_mask_restart
+        (mm, deg, %): the displacement its spread restarts the silhouette term from.
     seed: RANSAC and surface sampling.
     """
 
@@ -58,6 +67,9 @@ class RobotAlignParams:
     silhouette_max_side: int = 320
     silhouette_max_evals: int = 400
     silhouette_point_weight: float = 0.3
+    image_masks: bool = True
+    image_mask_silhouette_side: int = 160
+    image_mask_restart: tuple[float, float, float] = (6.0, 0.6, 0.6)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -81,6 +93,8 @@ class RobotAlignParams:
             raise ValueError("bootstrap_resamples must be >= 0")
         if self.silhouette_views < 0 or self.silhouette_max_side < 16:
             raise ValueError("silhouette_views must be >= 0 and silhouette_max_side >= 16")
+        if self.image_mask_silhouette_side < 16:
+            raise ValueError("image_mask_silhouette_side must be >= 16")
         if self.silhouette_max_evals < 1:
             raise ValueError("silhouette_max_evals must be >= 1")
         if not self.fpfh_scale_hypotheses or min(self.fpfh_scale_hypotheses) <= 0:

@@ -190,7 +190,8 @@ def _robot_cluster(
     if len(candidates) < robot_params.min_robot_points:
         info["reason"] = (
             f"only {len(candidates)} reconstructed points stand above the support plane: "
-            "the robot is out of view or has too little surface detail"
+            "the robot is out of view, or in view but gives too few features to find it "
+            "(upload the deployment-camera stills)"
         )
         return None
     labels = np.asarray(
@@ -215,7 +216,8 @@ def _robot_cluster(
     if len(cluster) < robot_params.min_robot_points:
         info["reason"] = (
             f"the biggest cluster on the support has {len(cluster)} points, need "
-            f"{robot_params.min_robot_points}: the robot is out of view"
+            f"{robot_params.min_robot_points}: the robot is out of view, or in view but gives "
+            "too few features to find it (upload the deployment-camera stills)"
         )
         return None
     return cluster

@@ -18,16 +18,27 @@ from services.reconstruction.align.anchor import (
     AnchorParams,
     AnchorResult,
     DeploymentStill,
+    StillRegistration,
     anchor_to_deployment_cameras,
     deployment_stills,
 )
 from services.reconstruction.align.appearance import (
     RobotAlignResult,
     align_by_robot_appearance,
+    fit_scale_about_still,
     initial_from_one_still,
 )
 from services.reconstruction.align.gates import GateResult, QualityGates, check_reconstruction_gates
-from services.reconstruction.align.observations import MaskSource, ModelObservations
+from services.reconstruction.align.grabcut_masks import (
+    refine_scale_on_image_masks,
+    refine_with_image_masks,
+)
+from services.reconstruction.align.observations import (
+    MaskSource,
+    ModelObservations,
+    RobotVisibility,
+    robot_visibility,
+)
 from services.reconstruction.align.params import RobotAlignParams
 from services.reconstruction.align.pose_search import search_robot_pose, support_height
 from services.reconstruction.align.surface import PosedRobotSurface
@@ -43,7 +54,9 @@ class AlignmentResult:
     """The align stage's outcome. robot_base_from_sfm: the chosen estimate (maps SfM points
     into the robot base frame, meters) from `method`; anchor / robot: each method's own
     result (None when it did not run); disagreement: robot-appearance vs anchoring, in the
-    robot base frame; gates: every quality gate; success only when all passed."""
+    robot base frame; gates: every quality gate; success only when all passed;
+    visibility: where the robot falls in the frames under the best estimate there was,
+    measured only when too few points were found on it (None otherwise)."""
 
     success: bool
     status: AlignmentStatus
@@ -55,6 +68,7 @@ class AlignmentResult:
     disagreement: Sim3Error | None
     gates: tuple[GateResult, ...]
     timings_s: dict[str, float] = field(default_factory=dict)
+    visibility: RobotVisibility | None = None
 
     @property
     def failed_gates(self) -> list[GateResult]:
@@ -74,6 +88,7 @@ class AlignmentResult:
             "disagreement": None if self.disagreement is None else self.disagreement.to_dict(),
             "gates": [g.to_dict() for g in self.gates],
             "timings_s": self.timings_s,
+            "visibility": None if self.visibility is None else self.visibility.to_dict(),
         }
 
 
@@ -82,11 +97,12 @@ class AlignmentStart:
     """Where the robot-appearance method starts: `estimate` (robot_base_from_sfm, None when
     nothing gave one) and its source: "given" (the anchored estimate, or none), "one_still"
     (initial_from_one_still) or "pose_search" (search_robot_pose); `info`: what that search
-    saw (None for "given")."""
+    saw (None for "given"); still: the one registered still ("one_still")."""
 
     estimate: Sim3 | None
     source: StartSource
     info: dict[str, Any] | None = None
+    still: StillRegistration | None = None
 
 
 @dataclass(frozen=True)
@@ -152,8 +168,46 @@ def align_scene_to_robot(
     t0 = time.perf_counter()
     robot_result = _robot_estimate(observations, surface, start, masks, robot_params)
     timings["robot_s"] = time.perf_counter() - t0
+    params = robot_params or RobotAlignParams()
+    image_dir = getattr(sfm_result, "image_dir", None)
+    if (
+        anchored is None
+        and masks is None
+        and start.source == "pose_search"
+        and robot_result.success
+        and params.image_masks
+        and image_dir is not None
+    ):
+        # No stills: the robot's few SfM points leave it 6-30 mm off on a plain arm; its
+        # outline in the frames (GrabCut seeded by the projected model) pins it.
+        t0 = time.perf_counter()
+        robot_result = dataclasses.replace(
+            refine_with_image_masks(
+                observations, surface, robot_result.robot_base_from_sfm, image_dir, params
+            ),
+            initial_source="pose_search",
+        )
+        timings["image_masks_s"] = time.perf_counter() - t0
+    one_still = start.source == "one_still" and start.still is not None
+    if anchored is None and masks is None and one_still and params.image_masks and image_dir:
+        # The still fixes all but the scale; the robot's outline fixes the scale better than
+        # its few SfM points on a plain arm (0.39 % off: 5.2 mm at the base, measured).
+        t0 = time.perf_counter()
+        robot_result = refine_scale_on_image_masks(
+            observations,
+            surface,
+            robot_result,
+            start.still.sfm_from_camera,
+            start.still.robot_base_from_camera,
+            image_dir,
+            params,
+        )
+        timings["image_masks_s"] = time.perf_counter() - t0
 
     check = cross_check(observations, surface, anchored, robot_result, robot_params)
+    visibility = _visibility_if_few_points(
+        observations, surface, anchored, robot_result, start, check, gates
+    )
     if anchored is not None:
         final, method = anchored, "anchoring"
     elif robot_result.success:
@@ -169,10 +223,11 @@ def align_scene_to_robot(
             disagreement=check.disagreement,
             robot_is_final=method == "robot_appearance",
             robot_points_seen=check.robot_points_seen,
+            robot_visibility=visibility,
         )
     )
     timings["total_s"] = time.perf_counter() - started
-    status, reason = alignment_status(final, method, checked, robot_result, start, check)
+    status, reason = alignment_status(final, method, checked, robot_result, start, check, anchor)
     result = AlignmentResult(
         success=status == "ok",
         status=status,
@@ -184,8 +239,31 @@ def align_scene_to_robot(
         disagreement=check.disagreement,
         gates=checked,
         timings_s=timings,
+        visibility=visibility,
     )
     return _write_report(result, out_dir)
+
+
+def _visibility_if_few_points(
+    observations: ModelObservations,
+    surface: PosedRobotSurface,
+    anchored: Sim3 | None,
+    robot_result: RobotAlignResult,
+    start: AlignmentStart,
+    check: CrossCheck,
+    gates: QualityGates,
+) -> RobotVisibility | None:
+    """Where the robot falls in the frames (robot_visibility) under the best estimate there
+    is (anchored, the robot method's, or where it started), measured only when too few
+    points were found on it: the robot-points gate then says out of view or too few
+    features. None without an estimate or with enough points."""
+    seen = check.robot_points_seen if anchored is not None else robot_result.robot_points
+    if seen is not None and seen >= gates.min_robot_points:
+        return None
+    estimate = anchored or robot_result.robot_base_from_sfm or start.estimate
+    if estimate is None:
+        return None
+    return robot_visibility(observations, surface, estimate)
 
 
 def _write_report(result: AlignmentResult, out_dir: str | Path | None) -> AlignmentResult:
@@ -258,7 +336,7 @@ def choose_start(
         )
         one_still["still"] = still.name
         timings["one_still_s"] = time.perf_counter() - t0
-        return AlignmentStart(start, "one_still", one_still)
+        return AlignmentStart(start, "one_still", one_still, still)
     if masks is None and not still_list:
         # No stills and no segmentation backend: find the robot standing on the support by
         # analysis-by-synthesis. (Stills that were uploaded but do not anchor mean the
@@ -281,10 +359,22 @@ def _robot_estimate(
     robot_params: RobotAlignParams | None,
 ) -> RobotAlignResult:
     """The robot-appearance method from `start`; a searched start is recorded as its first
-    round, a pose search that found nothing as its reason."""
-    robot_result = align_by_robot_appearance(
-        observations, surface, initial=start.estimate, masks=masks, params=robot_params
-    )
+    round, a pose search that found nothing as its reason. From one still, only the scale
+    about the still's centre is fitted (its rotation and position come from the still)."""
+    if start.source == "one_still" and start.estimate is not None and start.still is not None:
+        still = start.still
+        robot_result = fit_scale_about_still(
+            still.sfm_from_camera,
+            still.robot_base_from_camera,
+            start.estimate.scale,
+            observations,
+            surface,
+            robot_params,
+        )
+    else:
+        robot_result = align_by_robot_appearance(
+            observations, surface, initial=start.estimate, masks=masks, params=robot_params
+        )
     if start.estimate is not None and start.source in ("one_still", "pose_search"):
         return dataclasses.replace(
             robot_result,
@@ -327,6 +417,7 @@ def alignment_status(
     robot_result: RobotAlignResult,
     start: AlignmentStart,
     check: CrossCheck,
+    anchor: AnchorResult | None = None,
 ) -> tuple[AlignmentStatus, str]:
     """(status, reason): no estimate, a failed gate (their messages), or ok with how the
     estimate was found and how well the two methods agree."""
@@ -337,9 +428,13 @@ def alignment_status(
         return "gate_failed", "; ".join(g.message for g in failed)
     reason = f"aligned by {method.replace('_', ' ')}"
     if robot_result.initial_source == "one_still" and method == "robot_appearance":
-        reason += f", started from the {start.info['still']} still alone"
+        reason += f": the {start.info['still']} still fixed the pose, the robot the scale"
+        if anchor is not None:
+            reason += "".join(f" ({s.reason})" for s in anchor.stills if not s.success)
     if robot_result.initial_source == "pose_search":
         reason += ", found with no stills by the pose search over the support plane"
+        if robot_result.mask_agreement_iou is not None:
+            reason += ", refined on GrabCut masks of the frames"
     disagreement = check.disagreement
     if disagreement is not None:
         reason += (

@@ -69,31 +69,43 @@ def look_at(eye, target) -> np.ndarray:
     return pose
 
 
-def make_observations(surface: PosedRobotSurface, rng: np.random.Generator):
+def make_observations(
+    surface: PosedRobotSurface,
+    rng: np.random.Generator,
+    *,
+    size: tuple[int, int] = (160, 120),
+    robot_filmed: bool = True,
+):
     """A synthetic 'SfM model': points on the robot and on a floor around it (robot frame),
-    eight cameras on a ring, every point observed where it projects and is not hidden by
-    the robot. Returns (ModelObservations in the SfM frame, is_robot (P,))."""
+    eight cameras on a ring (`size` pixels, focal 0.875 x the width), every point observed
+    where it projects and is not hidden by the robot; robot_filmed=False: a video that
+    missed the robot (no robot points, the floor seen where it stands). Returns
+    (ModelObservations in the SfM frame, is_robot (P,))."""
     import open3d as o3d
     import pycolmap
 
-    robot_pts = surface.sample(500, rng)
+    robot_pts = surface.sample(500 if robot_filmed else 0, rng)
     floor = np.c_[rng.uniform(-0.6, 0.9, 1500), rng.uniform(-0.7, 0.7, 1500), np.zeros(1500)]
     floor = floor[np.hypot(floor[:, 0], floor[:, 1]) > 0.1]
     world = np.concatenate([robot_pts, floor])
     is_robot = np.r_[np.ones(len(robot_pts), bool), np.zeros(len(floor), bool)]
-    camera = pycolmap.Camera(model="PINHOLE", width=160, height=120, params=[140, 140, 80, 60])
+    width, height = size
+    focal = 0.875 * width
+    camera = pycolmap.Camera(
+        model="PINHOLE", width=width, height=height, params=[focal, focal, width / 2, height / 2]
+    )
     views, obs_point, obs_view, obs_xy = [], [], [], []
     for k, azimuth in enumerate(np.linspace(0, 2 * np.pi, 8, endpoint=False)):
         eye = np.array([0.2 + 1.3 * np.cos(azimuth), 1.3 * np.sin(azimuth), 0.9])
         robot_from_cam = look_at(eye, (0.15, 0.0, 0.25))
         cam_pts = (world - eye) @ robot_from_cam[:3, :3]
-        uv = cam_pts[:, :2] / cam_pts[:, 2:3] * 140 + [80, 60]
-        inside = (cam_pts[:, 2] > 0) & (uv >= 0).all(1) & (uv < [160, 120]).all(1)
+        uv = cam_pts[:, :2] / cam_pts[:, 2:3] * focal + [width / 2, height / 2]
+        inside = (cam_pts[:, 2] > 0) & (uv >= 0).all(1) & (uv < [width, height]).all(1)
         dirs = world - eye
         depth = np.linalg.norm(dirs, axis=1)
         rays = np.c_[np.broadcast_to(eye, dirs.shape), dirs / depth[:, None]].astype(np.float32)
         hit = surface.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        seen = inside & (hit >= depth - 2e-3)
+        seen = inside & (hit >= depth - 2e-3) if robot_filmed else inside
         sfm_from_cam = ROBOT_FROM_SFM.inverse().apply_to_pose(robot_from_cam)
         views.append(CameraView(k, f"view_{k}", camera, sfm_from_cam, stride=1))
         obs_point.append(np.flatnonzero(seen))

@@ -20,6 +20,7 @@ from services.reconstruction.align.gates import (
     check_splat_gates,
     failed_gates,
 )
+from services.reconstruction.align.observations import RobotVisibility
 from services.reconstruction.sfm import SfmReport
 
 
@@ -199,7 +200,13 @@ def test_a_robot_estimate_used_alone_must_be_certain_enough():
     failed = {g.name: g for g in failed_gates(gates)}
     assert set(failed) == {"robot_spread_mm", "robot_spread_deg"}
     assert failed["robot_spread_mm"].message.startswith("robot-appearance spread 9.0 mm > 5.0 mm")
-    assert "upload both deployment-camera stills" in failed["robot_spread_mm"].message
+    # Uploaded stills that did not register are named with their own reasons (issue 16
+    # item 4), not a generic "upload both stills".
+    message = failed["robot_spread_mm"].message
+    assert "fixed still had 3 matches" in message and "wrist still had 3 matches" in message
+    assert "upload both" not in message
+    no_stills = check_reconstruction_gates(QualityGates(), robot=shaky, robot_is_final=True)
+    assert "upload both deployment-camera stills" in by_name(no_stills)["robot_spread_mm"].message
     # As a cross-check next to anchoring, the same spread only widens the disagreement gates.
     gates = check_reconstruction_gates(
         QualityGates(), anchor=make_anchor(), robot=shaky, disagreement=Sim3Error(0.001, 0.1, 0.0)
@@ -208,14 +215,69 @@ def test_a_robot_estimate_used_alone_must_be_certain_enough():
 
 
 def test_a_capture_that_missed_the_robot_fails_even_when_the_stills_anchor_it():
+    # Where the anchored robot projects (46 of 48 frames), the frames show the table behind it.
+    missed_video = RobotVisibility(frames=48, frames_in_view=46, inside=900, seen_through=850)
     gates = check_reconstruction_gates(
-        QualityGates(), anchor=make_anchor(), robot=make_robot(success=False)
+        QualityGates(),
+        anchor=make_anchor(),
+        robot=make_robot(success=False),
+        robot_visibility=missed_video,
     )
     assert by_name(gates)["alignment_estimate"].passed
     (missed,) = failed_gates(gates)
     assert missed.name == "robot_points" and missed.value == 0 and missed.threshold == 30
     assert missed.message.startswith("reconstructed points on the robot 0 < 30")
     assert "the robot is not in view" in missed.message
+    assert "850 of the 900 features there lie behind it" in missed.message
+
+
+def test_robot_points_gate_says_out_of_view_only_when_the_projected_robot_is_not_there():
+    # Issue 16 item 5: "not in view" only when it is not; else "in view, too few features".
+    robot = make_robot(success=False)
+    cases = {
+        "outside": RobotVisibility(frames=48, frames_in_view=3, inside=10, seen_through=2),
+        "plain": RobotVisibility(frames=48, frames_in_view=48, inside=40, seen_through=3),
+    }
+    messages = {
+        name: by_name(
+            check_reconstruction_gates(QualityGates(), robot=robot, robot_visibility=visibility)
+        )["robot_points"].message
+        for name, visibility in cases.items()
+    }
+    assert (
+        "the robot is not in view (the robot model projects into 3 of 48 frames)"
+        in (messages["outside"])
+    )
+    assert "the robot is in view but gives too few features to locate it" in messages["plain"]
+    assert "projects into 48 of 48 frames; 3 of the 40 features" in messages["plain"]
+    assert "upload the deployment-camera stills" in messages["plain"]
+    assert "not in view" not in messages["plain"]
+    # Anchored already: the advice is to film the robot better, not to upload stills.
+    anchored = check_reconstruction_gates(
+        QualityGates(),
+        anchor=make_anchor(),
+        robot=robot,
+        robot_points_seen=12,
+        robot_visibility=cases["plain"],
+    )
+    assert "film it closer" in by_name(anchored)["robot_points"].message
+    # With no estimate to project, neither cause is claimed alone.
+    unknown = by_name(check_reconstruction_gates(QualityGates(), robot=robot))["robot_points"]
+    assert "out of view, or in view but gives too few features" in unknown.message
+
+
+def test_an_estimate_refined_on_image_masks_is_gated_on_their_agreement():
+    refined = dataclasses.replace(
+        make_robot(spread={"translation_mm": 0.5, "rotation_deg": 0.05, "scale_percent": 0.05}),
+        mask_agreement_iou=0.6,
+    )
+    gates = check_reconstruction_gates(QualityGates(), robot=refined, robot_is_final=True)
+    (failed,) = failed_gates(gates)
+    assert failed.name == "mask_agreement_iou" and failed.value == 0.6
+    assert failed.message.startswith("image-mask agreement (IoU) 0.60 < 0.85")
+    agreeing = dataclasses.replace(refined, mask_agreement_iou=0.95)
+    gates = check_reconstruction_gates(QualityGates(), robot=agreeing, robot_is_final=True)
+    assert failed_gates(gates) == [] and by_name(gates)["mask_agreement_iou"].passed
 
 
 def test_the_cross_check_is_not_measured_with_one_estimate_and_fails_only_when_required():
