@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import sys
 
-from services.cli import admin, dataset, jobs, reconstruct, scene, servers, stages  # noqa: F401
+from services.cli import (  # noqa: F401
+    admin,
+    dataset,
+    finetune,
+    jobs,
+    reconstruct,
+    scene,
+    servers,
+    stages,
+)
 from services.cli.app import app
 
 

@@ -1,25 +1,45 @@
 """Assembling a job's dataset (the assemble stage, `run_assemble`): merge the render shards'
 LeRobot datasets in shard order with `lerobot.datasets.aggregate.aggregate_datasets`, then
 write the dataset card (README.md with lineage: video sha256, scene, seeds, code version,
-rubric); and the file listing and completion manifest that tell readers the dataset is whole."""
+rubric, the splats it was rendered from, the replay gate); and the file listing and completion
+manifest that tell readers the dataset is whole."""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import services
+from services.core.errors import StageError
 from services.core.manifest import Generation
 from services.core.scene import SceneDescription
 from services.dataset.writer import canonical_stats_json
 
 COMPLETION_MANIFEST = "_dream_complete.json"
+# The card's `renderer` line per splat source of the render stage.
+RENDERERS = {
+    "reconstruction": "Gaussian splats from the job's decomposed reconstruction",
+    "mesh fallback": "Gaussian splats sampled from meshes (mesh fallback: no reconstruction)",
+}
+
+
+class DatasetGate(Protocol):
+    """A check of the merged dataset (the replay gate): passed, a message a user can act on,
+    and its JSON for the card."""
+
+    @property
+    def passed(self) -> bool: ...
+
+    @property
+    def message(self) -> str: ...
+
+    def to_json(self) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)
@@ -128,7 +148,9 @@ def completion_manifest_bytes(manifest: dict[str, Any]) -> bytes:
 class AssembleInputs:
     """The render shards' dataset roots in shard order, the merged dataset's id and root
     (replaced if present), and the job's lineage: its id, instruction, uploaded video, scene,
-    goals and rubric (the task spec's JSON) and generation settings."""
+    goals and rubric (the task spec's JSON) and generation settings. splats: what the render
+    stage rendered from ("reconstruction" or "mesh fallback"). replay_check: run on the merged
+    dataset's root (the replay gate); a failed check fails the stage with its message."""
 
     shard_roots: Sequence[Path]
     repo_id: str
@@ -140,10 +162,13 @@ class AssembleInputs:
     goals: Sequence[str]
     rubric: dict[str, Any]
     generation: Generation
+    splats: str = "mesh fallback"
+    replay_check: Callable[[Path], DatasetGate] | None = None
 
 
 def run_assemble(inputs: AssembleInputs) -> DatasetSummary:
-    """The assemble stage: merge the shards into one dataset and write its card."""
+    """The assemble stage: merge the shards into one dataset, run the replay check on it and
+    write its card. Raises StageError with the gate's message when the check fails."""
     summary = merge_shard_datasets(inputs.shard_roots, inputs.repo_id, inputs.out_dir)
     gen = inputs.generation
     lineage = {
@@ -157,9 +182,14 @@ def run_assemble(inputs: AssembleInputs) -> DatasetSummary:
         "generation": json.loads(gen.model_dump_json()),
         "code_version": getattr(services, "__version__", None) or _package_version(),
         "render_shards": len(inputs.shard_roots),
-        "renderer": "Gaussian splats (mesh fallback until reconstruction publishes assets)",
+        "renderer": RENDERERS[inputs.splats],
     }
+    gate = inputs.replay_check(summary.root) if inputs.replay_check is not None else None
+    if gate is not None:
+        lineage["replay_gate"] = gate.to_json()
     write_dataset_card(summary.root, summary, lineage)
+    if gate is not None and not gate.passed:
+        raise StageError(f"assemble: {gate.message}")
     return summary
 
 
@@ -172,7 +202,9 @@ def _package_version() -> str:
 
 __all__ = [
     "COMPLETION_MANIFEST",
+    "RENDERERS",
     "AssembleInputs",
+    "DatasetGate",
     "DatasetSummary",
     "completion_manifest",
     "completion_manifest_bytes",

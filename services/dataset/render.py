@@ -1,5 +1,6 @@
 """The render stage: accepted episodes rendered through the Gaussian-splat frame composer
-(fixed + wrist cameras) and written as one LeRobot shard dataset with lerobot's writer."""
+(fixed + wrist cameras) and written as one LeRobot shard dataset with lerobot's writer, with
+the objects' poses per frame and each episode's trial, seed and initial layout."""
 
 from __future__ import annotations
 
@@ -29,9 +30,13 @@ BACKGROUND_RGB = (0.6, 0.6, 0.6)
 class RenderableEpisode(Protocol):
     """What rendering needs of a recorded episode (the planner's SourceDemo is one): per frame
     arm_q (T, n) radians, gripper_opening (T,), arm_target (T, n), gripper_command (T,),
-    ee_pose (T, 7) xyz + wxyz, object_poses (T, O, 7) in object_names order; robot base
-    frame, meters."""
+    ee_pose (T, 7) xyz + wxyz, object_poses (T, O, 7) in object_names order; episode (the
+    trial index), seed (its seed sequence) and initial_poses (O, 7) the settled layout it
+    started from; robot base frame, meters."""
 
+    episode: int
+    seed: Sequence[int]
+    initial_poses: npt.NDArray[np.float64]
     arm_q: npt.NDArray[np.float64]
     arm_target: npt.NDArray[np.float64]
     gripper_command: npt.NDArray[np.float64]
@@ -45,13 +50,15 @@ class RenderableEpisode(Protocol):
 
 @dataclass(frozen=True)
 class RenderParams:
-    """Image size (pixels), frame rate, action space and video codec of the dataset."""
+    """Image size (pixels), frame rate, action space and video codec of the dataset;
+    environment_state: write the objects' poses per frame (`observation.environment_state`)."""
 
     width: int
     height: int
     fps: int
     action_space: ActionSpace
     video_codec: str
+    environment_state: bool = True
 
     @classmethod
     def from_generation(cls, generation: Generation) -> RenderParams:
@@ -61,6 +68,7 @@ class RenderParams:
             fps=generation.fps,
             action_space=generation.action_space,
             video_codec=generation.video_codec,
+            environment_state=generation.environment_state,
         )
 
 
@@ -128,7 +136,19 @@ def run_render(
                 ee_pose=demo.ee_pose,
                 action_space=params.action_space,
             )
-            yield EpisodeRecord(state, action, images(demo), inputs.instruction)
+            n_objects = len(demo.object_names)
+            yield EpisodeRecord(
+                state,
+                action,
+                images(demo),
+                inputs.instruction,
+                environment_state=(
+                    np.asarray(demo.object_poses, np.float32).reshape(len(demo), 7 * n_objects)
+                    if params.environment_state
+                    else None
+                ),
+                metadata=episode_metadata(demo),
+            )
 
     n_eps, n_frames = write_dataset(
         inputs.out_dir,
@@ -140,6 +160,7 @@ def run_render(
             params.height,
             list(inputs.robot.arm_joints),
             action_space=params.action_space,
+            object_names=_object_names(inputs.episodes) if params.environment_state else (),
         ),
         episodes=episodes(),
         vcodec=params.video_codec,
@@ -147,4 +168,36 @@ def run_render(
     return RenderResult(Path(inputs.out_dir), n_eps, n_frames)
 
 
-__all__ = ["BACKGROUND_RGB", "RenderInputs", "RenderParams", "RenderResult", "run_render"]
+def episode_metadata(demo: RenderableEpisode) -> dict:
+    """A recorded episode's row of DREAM metadata: its trial index, seed sequence and initial
+    layout (each object's settled pose xyz + wxyz, the first arm configuration in radians and
+    the gripper command, 1 open .. 0 closed), what a replay starts from."""
+    return {
+        "trial": int(demo.episode),
+        "seed": [int(v) for v in demo.seed],
+        "initial_layout": {
+            "objects": {
+                name: [float(v) for v in demo.initial_poses[j]]
+                for j, name in enumerate(demo.object_names)
+            },
+            "arm_q": [float(v) for v in demo.arm_q[0]],
+            "gripper_command": float(demo.gripper_command[0]),
+        },
+    }
+
+
+def _object_names(episodes: Sequence[RenderableEpisode]) -> tuple[str, ...]:
+    names = {tuple(d.object_names) for d in episodes}
+    if len(names) != 1:
+        raise ValueError(f"episodes disagree on their objects: {sorted(names)}")
+    return names.pop()
+
+
+__all__ = [
+    "BACKGROUND_RGB",
+    "RenderInputs",
+    "RenderParams",
+    "RenderResult",
+    "episode_metadata",
+    "run_render",
+]

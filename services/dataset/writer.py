@@ -1,20 +1,22 @@
 """Writing rendered episodes as a LeRobot v3.0 dataset with lerobot's own writer
 (`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`): two camera videos, the
-robot state (arm joints + gripper opening) and the action (next arm joint target + gripper
-command, or an end-effector pose action), one task string per episode."""
+robot state (arm joints + gripper opening), the objects' poses (`observation.environment_state`)
+and the action (next arm joint target + gripper command, or an end-effector pose action), one
+task string per episode, and DREAM's episode metadata (trial, seed, initial layout)."""
 
 from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from services.core.dataset_format import ENVIRONMENT_STATE, EPISODE_METADATA_COLUMNS, POSE_FIELDS
 from services.core.stdio import redirect_fd
 
 ActionSpace = Literal["joint", "ee"]
@@ -24,18 +26,28 @@ CAMERAS = ("front", "wrist")
 @dataclass(frozen=True)
 class EpisodeRecord:
     """One episode to write: state (T, n_state) and action (T, n_action) float32 rows and
-    an iterator of (front, wrist) uint8 (H, W, 3) images, one pair per row."""
+    an iterator of (front, wrist) uint8 (H, W, 3) images, one pair per row. environment_state
+    (T, 7 O) float32: object poses (xyz m + wxyz, robot base frame) when the dataset has that
+    feature. metadata: {"trial": int, "seed": [...], "initial_layout": {...}} for the episode's
+    row in meta/episodes (every episode of a dataset has it or none does)."""
 
     state: npt.NDArray[np.float32]
     action: npt.NDArray[np.float32]
     images: Iterator[tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]]
     task: str
+    environment_state: npt.NDArray[np.float32] | None = None
+    metadata: dict[str, Any] | None = None
 
 
 def dataset_features(
-    width: int, height: int, joint_names: list[str], action_space: ActionSpace = "joint"
+    width: int,
+    height: int,
+    joint_names: list[str],
+    action_space: ActionSpace = "joint",
+    object_names: Sequence[str] = (),
 ) -> dict:
-    """The LeRobot features dict of a DREAM dataset."""
+    """The LeRobot features dict of a DREAM dataset; with object_names, also
+    `observation.environment_state`: each object's pose (x y z qw qx qy qz) in that order."""
     video = {
         "dtype": "video",
         "shape": (height, width, 3),
@@ -48,7 +60,7 @@ def dataset_features(
         action_names = ["x", "y", "z", "qw", "qx", "qy", "qz", "gripper"]
     else:
         raise ValueError(f"action_space must be 'joint' or 'ee', got {action_space!r}")
-    return {
+    features = {
         "observation.images.front": dict(video),
         "observation.images.wrist": dict(video),
         "observation.state": {
@@ -58,6 +70,10 @@ def dataset_features(
         },
         "action": {"dtype": "float32", "shape": (len(action_names),), "names": action_names},
     }
+    if object_names:
+        names = [f"{o}.{f}" for o in object_names for f in POSE_FIELDS]
+        features[ENVIRONMENT_STATE] = {"dtype": "float32", "shape": (len(names),), "names": names}
+    return features
 
 
 def state_and_action(
@@ -116,25 +132,49 @@ def write_dataset(
         streaming_encoding=True,
     )
     n_eps = n_frames = 0
+    with_environment = ENVIRONMENT_STATE in features
+    metadata: list[dict[str, Any] | None] = []
     # SVT-AV1 and ffmpeg print to the C-level stderr for every episode.
     with redirect_fd(2):
         for ep in episodes:
+            if with_environment and ep.environment_state is None:
+                raise ValueError(f"episode {n_eps}: the dataset has {ENVIRONMENT_STATE}")
             for i, (front, wrist) in enumerate(ep.images):
-                ds.add_frame(
-                    {
-                        "observation.images.front": front,
-                        "observation.images.wrist": wrist,
-                        "observation.state": ep.state[i],
-                        "action": ep.action[i],
-                        "task": ep.task,
-                    }
-                )
+                frame = {
+                    "observation.images.front": front,
+                    "observation.images.wrist": wrist,
+                    "observation.state": ep.state[i],
+                    "action": ep.action[i],
+                    "task": ep.task,
+                }
+                if with_environment:
+                    frame[ENVIRONMENT_STATE] = np.asarray(ep.environment_state[i], np.float32)
+                ds.add_frame(frame)
                 n_frames += 1
             ds.save_episode()
+            metadata.append(ep.metadata)
             n_eps += 1
         ds.finalize()
+    if any(m is not None for m in metadata):
+        if any(m is None for m in metadata):
+            raise ValueError("episode metadata: every episode has it or none does")
+        _write_episode_metadata(root, metadata)
     canonical_stats_json(root)
     return n_eps, n_frames
+
+
+def _write_episode_metadata(root: Path, metadata: list[dict[str, Any]]) -> None:
+    """Add the EPISODE_METADATA_COLUMNS to lerobot's episode parquet files (by episode_index),
+    as JSON text: aggregate_datasets carries extra columns through unchanged."""
+    import pandas as pd
+
+    for path in sorted((root / "meta" / "episodes").rglob("*.parquet")):
+        df = pd.read_parquet(path)
+        for key, column in EPISODE_METADATA_COLUMNS.items():
+            df[column] = [
+                json.dumps(metadata[int(i)][key], sort_keys=True) for i in df["episode_index"]
+            ]
+        df.to_parquet(path)
 
 
 def canonical_stats_json(root: str | Path) -> Path:

@@ -34,7 +34,12 @@ TIME_LIMITS: dict[Queue, tuple[int, int]] = {
 def get_celery() -> Celery:
     settings = get_settings()
     # By name: the worker imports them at start; this module imports neither (no cycle).
-    tasks = ["services.workers.tasks", "services.workers.reconciler"]
+    tasks = [
+        "services.workers.tasks",
+        "services.workers.reconciler",
+        "services.workers.finetune",
+        "services.workers.schedules",
+    ]
     app = Celery("dream", broker=settings.broker_url, include=tasks)
     longest = max(hard for _, hard in TIME_LIMITS.values())
     app.conf.update(
@@ -61,6 +66,13 @@ def get_celery() -> Celery:
                 "task": RECONCILE_TASK,
                 "schedule": 30.0,
                 "options": {"queue": Queue.ASSEMBLE.value},
+            },
+            # Fine-tune schedules live in Postgres; this only looks for due ones (a second beat
+            # is harmless: each (schedule, slot) fires once, see services/workers/schedules.py).
+            "fire-finetune-schedules": {
+                "task": "dream.fire_finetune_schedules",
+                "schedule": 1.0,
+                "options": {"queue": Queue.ASSEMBLE.value, "expires": 10},
             },
         },
     )
