@@ -9,6 +9,7 @@ import logging
 import math
 import os
 import socket
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Literal
@@ -436,15 +437,29 @@ def claim_shard(
     return Claim("run", "claimed", row.id, row.attempts)
 
 
-def renew_lease(session: Session, *, stage_run_id: int, worker_id: str, lease_s: float) -> bool:
-    """Extends a running shard's lease; False when this worker no longer holds it."""
+def _held_by(stage_run_id: int, worker_id: str, attempt: int | None):
+    """WHERE clause: the RUNNING row held by worker_id (and by that attempt, when given)."""
+    clause = (
+        (StageRun.id == stage_run_id)
+        & (StageRun.worker_id == worker_id)
+        & (StageRun.state == StageState.RUNNING)
+    )
+    return clause if attempt is None else clause & (StageRun.attempts == attempt)
+
+
+def renew_lease(
+    session: Session,
+    *,
+    stage_run_id: int,
+    worker_id: str,
+    lease_s: float,
+    attempt: int | None = None,
+) -> bool:
+    """Extends a running shard's lease; False when this worker (this attempt, when given) no
+    longer holds it: cancelled, finished, or taken over after its lease ran out."""
     result = session.execute(
         update(StageRun)
-        .where(
-            StageRun.id == stage_run_id,
-            StageRun.worker_id == worker_id,
-            StageRun.state == StageState.RUNNING,
-        )
+        .where(_held_by(stage_run_id, worker_id, attempt))
         .values(lease_expires_at=utcnow() + timedelta(seconds=lease_s))
     )
     return result.rowcount == 1
@@ -461,17 +476,14 @@ def record_progress(
     fraction: float,
     message: str,
     reported_at: datetime,
+    attempt: int | None = None,
 ) -> bool:
     """Stores what a running shard last reported (fraction clamped to [0, 1]); only the worker
     holding the RUNNING row writes, so a lost worker cannot overwrite its successor's progress.
     False when this worker no longer holds it."""
     result = session.execute(
         update(StageRun)
-        .where(
-            StageRun.id == stage_run_id,
-            StageRun.worker_id == worker_id,
-            StageRun.state == StageState.RUNNING,
-        )
+        .where(_held_by(stage_run_id, worker_id, attempt))
         .values(
             progress=min(max(fraction, 0.0), 1.0) if math.isfinite(fraction) else 0.0,
             progress_message=message[:PROGRESS_MESSAGE_MAX_CHARS],
@@ -492,6 +504,43 @@ def _row_with_attempt_costs(
     return row
 
 
+def _refusal(row: StageRun | None, worker_id: str, attempt: int) -> str | None:
+    """Why (worker_id, attempt) no longer holds the shard; None when it does."""
+    if row is None:
+        return "the shard is gone"
+    if row.state != StageState.RUNNING:
+        return f"the shard is {row.state}" + (f" ({row.error})" if row.error else "")
+    if row.attempts != attempt or row.worker_id != worker_id:
+        return f"attempt {row.attempts} on {row.worker_id} took the shard over"
+    return None
+
+
+def hold_attempt(
+    session: Session, *, stage_run_id: int, worker_id: str, attempt: int
+) -> str | None:
+    """Locks the shard's row until commit (Postgres: FOR UPDATE, so no claim can take it over
+    meanwhile) and says why (worker_id, attempt) may not complete it, or None when it may: the
+    runner promotes the attempt's outputs under this lock, then completes the shard."""
+    query = select(StageRun).where(StageRun.id == stage_run_id)
+    if is_postgres(session):
+        query = query.with_for_update()
+    return _refusal(session.scalar(query), worker_id, attempt)
+
+
+def attempt_refusal(
+    session: Session, *, stage_run_id: int, worker_id: str, attempt: int
+) -> str | None:
+    """Like hold_attempt, without a lock: what the lease keeper asks when a renewal fails."""
+    return _refusal(session.get(StageRun, stage_run_id), worker_id, attempt)
+
+
+def record_stopped_attempt(
+    session: Session, *, stage_run_id: int, attempt: int, costs: list[CostItem]
+) -> None:
+    """An attempt that stopped because it lost the shard (cancel, take-over): its costs only."""
+    _row_with_attempt_costs(session, stage_run_id, attempt, costs)
+
+
 def complete_shard(
     session: Session,
     *,
@@ -506,10 +555,13 @@ def complete_shard(
     available: set[str] | frozenset[str],
     max_inflight: int | None = None,
 ) -> list[ShardRef]:
-    """Records a finished shard (outputs already in the store) and advances the job."""
+    """Records a finished shard (outputs already promoted to its prefix) and advances the job.
+    Fenced: only the attempt that holds the RUNNING row (same attempt number and worker) may
+    complete it; a stale attempt's completion (its lease was lost and the shard taken over, or
+    the job was cancelled) records its costs and changes nothing else."""
     row = _row_with_attempt_costs(session, stage_run_id, attempt, costs)
-    if row.state != StageState.RUNNING:
-        return []  # cancelled meanwhile, or a duplicate finished first: outputs are identical
+    if _refusal(row, worker_id, attempt) is not None:
+        return []
     repo.record_artifacts(
         session, job_id=row.job_id, stage=row.stage, shard=row.shard, objects=artifacts
     )
@@ -582,7 +634,7 @@ def release_for_retry(
         return False, 0, _advance_and_release(session, row, available, None)
     row.transient_retries += 1
     row.state, row.error, row.lease_expires_at = StageState.QUEUED, reason, None
-    row.enqueued_at = utcnow()
+    row.enqueued_at = row.ready_at = utcnow()  # the reconciler's backoff starts again
     return True, row.transient_retries, [_ref(row)]
 
 
@@ -651,12 +703,54 @@ def release_all_held_shards(
     return refs
 
 
+# Any constant, the same in every process: the key of the reconciler's advisory lock.
+RECONCILER_LOCK_KEY = 0x445245414D5243  # "DREAMRC"
+# The longest wait between two resends of one queued shard, in requeue_stale_queued_s units.
+MAX_RESEND_BACKOFF = 16
+
+
+def take_reconciler_lead(session: Session) -> bool:
+    """True when this transaction is the one reconciler pass running now: Postgres
+    (pg_try_advisory_xact_lock, released at commit); SQLite (embedded) has one process, so it
+    always leads. Every worker runs a reconciler; only the leader's pass re-sends anything."""
+    if not is_postgres(session):
+        return True
+    return bool(session.scalar(select(func.pg_try_advisory_xact_lock(RECONCILER_LOCK_KEY))))
+
+
+def resend_due(row: StageRun, now: datetime, requeue_stale_queued_s: float) -> bool:
+    """Backoff of a QUEUED shard's resends, doubling without a counter: the wait since its
+    last send must reach the time it had waited when it was last sent (ready_at -> enqueued_at),
+    at least requeue_stale_queued_s and at most MAX_RESEND_BACKOFF times that. Resends of a
+    shard ready at t0 happen at t0 + R, + 2R, + 4R, ... (R = requeue_stale_queued_s)."""
+    sent = _aware(row.enqueued_at)
+    if sent is None:
+        return True
+    ready = _aware(row.ready_at) or sent
+    waited = (sent - ready).total_seconds()
+    backoff = min(max(waited, requeue_stale_queued_s), MAX_RESEND_BACKOFF * requeue_stale_queued_s)
+    return (now - sent).total_seconds() >= backoff
+
+
+def _aware(value: datetime | None) -> datetime | None:
+    """SQLite hands back naive datetimes (written as UTC)."""
+    if value is None or value.tzinfo is not None:
+        return value
+    return value.replace(tzinfo=utcnow().tzinfo)
+
+
 def find_stalled_shards(
-    session: Session, *, requeue_stale_queued_s: float, max_inflight: int | None = None
+    session: Session,
+    *,
+    requeue_stale_queued_s: float,
+    max_inflight: int | None = None,
+    in_broker: Callable[[Sequence[ShardRef]], set[int]] | None = None,
 ) -> list[ShardRef]:
     """Shards whose message may be lost: RUNNING with an expired lease (not re-sent since it
-    expired) or QUEUED for longer than `requeue_stale_queued_s`, marked re-sent now; and held
-    shards that the fairness cap now has room for (release_all_held_shards)."""
+    expired) or QUEUED for longer than their resend backoff (resend_due), marked re-sent now;
+    and held shards that the fairness cap now has room for (release_all_held_shards). A queued
+    shard whose message `in_broker` still finds (ids of the refs asked about) is not re-sent:
+    it is only marked checked. Call it from the reconciler leader (take_reconciler_lead)."""
     now = utcnow()
     stale_queued = now - timedelta(seconds=requeue_stale_queued_s)
     query = (
@@ -672,12 +766,19 @@ def find_stalled_shards(
             )
             | ((StageRun.state == StageState.QUEUED) & (StageRun.enqueued_at < stale_queued))
         )
-        .order_by(StageRun.id)
+        .order_by(StageRun.enqueued_at, StageRun.id)  # the longest unchecked first
         .limit(500)
     )
     if is_postgres(session):
         query = query.with_for_update(skip_locked=True)
-    rows = session.scalars(query).all()
+    rows = [
+        r
+        for r in session.scalars(query).all()
+        if r.state == StageState.RUNNING or resend_due(r, now, requeue_stale_queued_s)
+    ]
+    queued = [_ref(r) for r in rows if r.state == StageState.QUEUED]
+    waiting = in_broker(queued) if in_broker is not None and queued else set()
     for row in rows:
         row.enqueued_at = now
-    return [_ref(r) for r in rows] + release_all_held_shards(session, max_inflight=max_inflight)
+    resend = [_ref(r) for r in rows if r.id not in waiting]
+    return resend + release_all_held_shards(session, max_inflight=max_inflight)

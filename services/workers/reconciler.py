@@ -1,5 +1,6 @@
 """The reconciler inside every worker: a thread that periodically re-sends shards whose message
-may be lost (tasks.reconcile_once), started and stopped on Celery's worker signals."""
+may be lost (tasks.reconcile_once), started and stopped on Celery's worker signals. Every worker
+runs one; only one pass at a time (the Postgres advisory-lock leader) re-sends anything."""
 
 from __future__ import annotations
 

@@ -54,6 +54,8 @@ class ShardContext:
     progress: Callable[[float, str], None] = lambda fraction, message: None
     # The runtime's Settings (embedded and distributed differ); None: get_settings().
     settings: Settings | None = None
+    # Shard count of every stage of the job's DAG (e.g. how many render shards assemble merges).
+    stage_shards: dict[str, int] = field(default_factory=dict)
 
     def key(self, *parts: str) -> str:
         return stage_key(self.job_id, self.stage, self.shard, *parts)

@@ -13,17 +13,32 @@ from datetime import datetime
 from functools import cached_property
 from pathlib import Path
 
-from sqlalchemy.exc import OperationalError, SQLAlchemyError
-from tenacity import Retrying, retry_if_exception_type, stop_after_attempt, wait_exponential
+from sqlalchemy.exc import (
+    DataError,
+    DBAPIError,
+    IntegrityError,
+    InterfaceError,
+    OperationalError,
+    ProgrammingError,
+    SQLAlchemyError,
+)
+from tenacity import Retrying, retry_if_exception, stop_after_delay, wait_exponential
 
 from services.core.costs import machine_costs
-from services.core.errors import DreamError, StageUnavailable, TransientError
+from services.core.errors import (
+    DreamError,
+    StageError,
+    StageUnavailable,
+    StoreUnavailable,
+    TransientError,
+)
 from services.core.manifest import WorkspaceManifest
 from services.settings import Settings
 from services.store.db import session_scope
 from services.store.models import Job, StageRun, utcnow
 from services.store.objects import ObjectStore, object_store_from_settings
 from services.workers import orchestrator
+from services.workers.attempt_outputs import AttemptStore, promote, shard_prefix, staging_prefix
 from services.workers.orchestrator import ShardRef
 from services.workers.registry import ShardContext, StageRegistry, load_stages, scratch_dir
 
@@ -58,7 +73,9 @@ def build_runtime(settings: Settings, *, worker_kind: str = "cpu") -> Runtime:
 
 @dataclass
 class ShardResult:
-    outcome: str  # succeeded | failed | retry | skipped
+    # succeeded | failed | retry | skipped | stopped (the attempt lost the shard while running:
+    # cancelled, taken over) | refused (its completion lost to a newer attempt or a cancel)
+    outcome: str
     ready: list[ShardRef] = field(default_factory=list)
     retry_in_s: float = 0.0
     message: str = ""
@@ -68,19 +85,31 @@ class ShardResult:
 PROGRESS_INTERVAL_S = 1.0
 
 
-class _LeaseKeeper(threading.Thread):
-    """Renews the shard's lease every lease/3 seconds while the stage runs, and writes the
-    latest progress the stage reported (`report`, called from the stage's thread) at most every
-    PROGRESS_INTERVAL_S, so the dashboard sees a long shard move."""
+class ShardStopped(BaseException):
+    """Raised inside the stage, from its progress callback, once its attempt lost the shard
+    (job cancelled, lease lost, shard taken over). A BaseException, so that a stage's broad
+    `except Exception` cannot swallow it and keep working for nobody."""
 
-    def __init__(self, rt: Runtime, stage_run_id: int, worker_id: str) -> None:
+
+class _LeaseKeeper(threading.Thread):
+    """Renews the shard's lease every lease/3 seconds while the stage runs (and while its
+    result is recorded), and writes the latest progress the stage reported (`report`, called
+    from the stage's thread) at most every PROGRESS_INTERVAL_S, so the dashboard sees a long
+    shard move. A renewal or progress write that finds the attempt no longer holding the shard,
+    or renewals failing for a whole lease, marks the attempt lost (`lost`): the stage's next
+    progress report raises ShardStopped."""
+
+    def __init__(self, rt: Runtime, stage_run_id: int, worker_id: str, attempt: int) -> None:
         super().__init__(daemon=True, name=f"lease-{stage_run_id}")
-        self._rt, self._id, self._worker = rt, stage_run_id, worker_id
+        self._rt, self._id, self._worker, self._attempt = rt, stage_run_id, worker_id, attempt
         self._stop_event = threading.Event()
         self._lock = threading.Lock()
         self._latest: tuple[float, str, datetime] | None = None
+        self.lost: str | None = None  # why this attempt no longer holds the shard
 
     def report(self, fraction: float, message: str) -> None:
+        if self.lost is not None:
+            raise ShardStopped(self.lost)
         with self._lock:  # only the latest report is kept; older unwritten ones are dropped
             self._latest = (float(fraction), str(message), utcnow())
 
@@ -92,7 +121,8 @@ class _LeaseKeeper(threading.Thread):
     def run(self) -> None:
         lease_s = self._rt.settings.lease_s
         renew_every = lease_s / 3
-        next_renewal = time.monotonic() + renew_every
+        renewed_at = time.monotonic()  # the claim set the lease
+        next_renewal = renewed_at + renew_every
         while not self._stop_event.wait(min(PROGRESS_INTERVAL_S, renew_every)):
             latest = self._take_latest()
             renew = time.monotonic() >= next_renewal
@@ -100,24 +130,48 @@ class _LeaseKeeper(threading.Thread):
                 continue
             try:
                 with self._rt.session() as s:
+                    held = True
                     if renew:
-                        orchestrator.renew_lease(
-                            s, stage_run_id=self._id, worker_id=self._worker, lease_s=lease_s
+                        held = orchestrator.renew_lease(
+                            s,
+                            stage_run_id=self._id,
+                            worker_id=self._worker,
+                            lease_s=lease_s,
+                            attempt=self._attempt,
                         )
-                    if latest is not None:
+                    if latest is not None and held:
                         fraction, message, reported_at = latest
-                        orchestrator.record_progress(
+                        held = orchestrator.record_progress(
                             s,
                             stage_run_id=self._id,
                             worker_id=self._worker,
                             fraction=fraction,
                             message=message,
                             reported_at=reported_at,
+                            attempt=self._attempt,
                         )
+                    if not held:
+                        self.lost = (
+                            orchestrator.attempt_refusal(
+                                s,
+                                stage_run_id=self._id,
+                                worker_id=self._worker,
+                                attempt=self._attempt,
+                            )
+                            or "it no longer holds the shard"
+                        )
+                if self.lost is not None:
+                    log.warning("shard %s attempt %d stops: %s", self._id, self._attempt, self.lost)
+                    return
                 if renew:
-                    next_renewal = time.monotonic() + renew_every
+                    renewed_at = time.monotonic()
+                    next_renewal = renewed_at + renew_every
             except SQLAlchemyError as exc:  # the next tick tries again; the lease has slack
                 log.warning("lease renewal / progress of shard %s failed: %s", self._id, exc)
+                if time.monotonic() - renewed_at >= lease_s:
+                    self.lost = f"its lease could not be renewed for {lease_s:g} s ({exc})"
+                    log.warning("shard %s attempt %d stops: %s", self._id, self._attempt, self.lost)
+                    return
 
     def stop(self) -> None:
         self._stop_event.set()
@@ -134,7 +188,7 @@ def _progress_sink(
     caller's callback (the embedded executor's progress bars) when there is one."""
 
     def report(fraction: float, message: str) -> None:
-        keeper.report(fraction, message)
+        keeper.report(fraction, message)  # raises ShardStopped once the attempt lost the shard
         if extra is not None:
             extra(fraction, message)
 
@@ -171,7 +225,8 @@ def execute_shard(
             return ShardResult("skipped", message=claim.reason)
         row = s.get(StageRun, stage_run_id)
         job = s.get(Job, row.job_id)
-        shards = next(int(n["shards"]) for n in job.dag if n["stage"] == row.stage)
+        stage_shards = {n["stage"]: int(n["shards"]) for n in job.dag}
+        shards = stage_shards[row.stage]
         ctx_args = {
             "job_id": job.id,
             "tenant_id": job.tenant_id,
@@ -183,7 +238,11 @@ def execute_shard(
         }
         manifest_data = job.manifest
 
-    keeper = _LeaseKeeper(rt, stage_run_id, worker_id)
+    own = shard_prefix(ctx_args["job_id"], ctx_args["stage"], ctx_args["shard"])
+    staging = staging_prefix(
+        ctx_args["job_id"], ctx_args["stage"], ctx_args["shard"], claim.attempt
+    )
+    keeper = _LeaseKeeper(rt, stage_run_id, worker_id, claim.attempt)
     keeper.start()
     wall0, cpu0 = time.perf_counter(), time.process_time()
     error: BaseException | None = None
@@ -196,41 +255,137 @@ def execute_shard(
             ctx = ShardContext(
                 **ctx_args,
                 manifest=WorkspaceManifest.model_validate(manifest_data),
-                store=rt.store,
+                store=AttemptStore(rt.store, own, staging),
                 workdir=Path(tmp),
                 progress=_progress_sink(keeper, progress),
                 settings=rt.settings,
+                stage_shards=stage_shards,
             )
             outcome = impl.run(ctx)
     except BaseException as exc:  # recorded below; KeyboardInterrupt/SystemExit re-raised
         error = exc
-    finally:
-        keeper.stop()
-        keeper.join(timeout=10)  # a progress write in flight lands before the result does
     wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
     costs = machine_costs(wall_s, cpu_s, rt.worker_kind)
+    shard = _Attempt(rt, stage_run_id, worker_id, claim.attempt, own, staging)
+    try:
+        if isinstance(error, ShardStopped):
+            return shard.stopped(str(error), costs)
+        if error is not None and not isinstance(error, Exception):
+            raise error
+        # The keeper goes on renewing while the result is recorded: a database outage at this
+        # point is retried for up to a lease, never thrown away with the finished work. Whether
+        # this attempt still holds the shard is for the fence (hold_attempt) to say, not for
+        # the keeper, which may only have failed to reach the database meanwhile.
+        for retry in Retrying(
+            retry=retry_if_exception(_recording_may_succeed_later),
+            stop=stop_after_delay(settings.lease_s),
+            wait=wait_exponential(0.1, max=2),
+            before_sleep=lambda state: log.warning(
+                "shard %s: recording failed, retrying: %s", stage_run_id, state.outcome.exception()
+            ),
+            reraise=True,
+        ):
+            with retry:
+                return shard.record(outcome, error, costs, wall_s, cpu_s)
+        raise AssertionError("unreachable")
+    finally:
+        keeper.stop()
+        keeper.join(timeout=10)
+        shard.discard_staging()
 
-    if error is not None and not isinstance(error, Exception):
-        raise error
-    for attempt in Retrying(
-        retry=retry_if_exception_type(OperationalError),
-        stop=stop_after_attempt(4),
-        wait=wait_exponential(0.1, max=2),
-        reraise=True,
-    ):
-        with attempt:  # a deadlock or a dropped connection while recording: record again
-            return _record(
-                rt, stage_run_id, worker_id, claim.attempt, outcome, error, costs, wall_s, cpu_s
+
+def _recording_may_succeed_later(exc: BaseException) -> bool:
+    """A dropped connection, a deadlock, a database or object store that is down: yes. A
+    DataError (a value the database refuses) or a bug: no."""
+    if isinstance(exc, DataError | IntegrityError | ProgrammingError):
+        return False
+    if isinstance(exc, OperationalError | InterfaceError | StoreUnavailable):
+        return True
+    return isinstance(exc, DBAPIError) and exc.connection_invalidated
+
+
+@dataclass
+class _Attempt:
+    """One attempt of a shard after its stage returned: records its outcome (fenced: only the
+    attempt holding the shard completes it, promoting its staged outputs under the row lock)."""
+
+    rt: Runtime
+    stage_run_id: int
+    worker_id: str
+    attempt: int
+    own: str
+    staging: str
+
+    def stopped(self, reason: str, costs) -> ShardResult:
+        log.warning("shard %s attempt %d stopped: %s", self.stage_run_id, self.attempt, reason)
+        try:
+            with self.rt.session() as s:
+                orchestrator.record_stopped_attempt(
+                    s, stage_run_id=self.stage_run_id, attempt=self.attempt, costs=costs
+                )
+        except SQLAlchemyError as exc:  # the costs of a lost attempt are not worth a retry
+            log.warning("costs of stopped shard %s not recorded: %s", self.stage_run_id, exc)
+        return ShardResult("stopped", message=reason)
+
+    def discard_staging(self) -> None:
+        """The staged outputs are not needed any more (promoted, failed or refused)."""
+        try:
+            self.rt.store.delete_prefix(self.staging)
+        except Exception as exc:  # leftovers only cost space
+            log.warning("staged outputs %s not deleted: %s", self.staging, exc)
+
+    def record(self, outcome, error, costs, wall_s: float, cpu_s: float) -> ShardResult:
+        if error is None:
+            try:
+                return self._complete(outcome, costs, wall_s, cpu_s)
+            except DataError as exc:  # the database refuses a value: permanent, with its reason
+                error = StageError(f"its result cannot be recorded: {_db_reason(exc)}")
+        return _record_failure(
+            self.rt, self.stage_run_id, self.attempt, error, costs, wall_s, cpu_s
+        )
+
+    def _complete(self, outcome, costs, wall_s: float, cpu_s: float) -> ShardResult:
+        settings = self.rt.settings
+        with self.rt.session() as s:
+            refusal = orchestrator.hold_attempt(
+                s, stage_run_id=self.stage_run_id, worker_id=self.worker_id, attempt=self.attempt
             )
-    raise AssertionError("unreachable")
+            if refusal is not None:
+                orchestrator.record_stopped_attempt(
+                    s, stage_run_id=self.stage_run_id, attempt=self.attempt, costs=costs
+                )
+                log.warning(
+                    "shard %s attempt %d: completion refused: %s",
+                    self.stage_run_id,
+                    self.attempt,
+                    refusal,
+                )
+                return ShardResult("refused", message=refusal)
+            promote(self.rt.store, self.staging, self.own)
+            ready = orchestrator.complete_shard(
+                s,
+                stage_run_id=self.stage_run_id,
+                worker_id=self.worker_id,
+                attempt=self.attempt,
+                artifacts=outcome.artifacts,
+                metrics=outcome.metrics,
+                costs=costs + outcome.costs,
+                wall_s=wall_s,
+                cpu_s=cpu_s,
+                available=self.rt.available,
+                max_inflight=settings.max_inflight_shards,
+            )
+            return ShardResult("succeeded", ready)
 
 
-def _record(
+def _db_reason(exc: DBAPIError) -> str:
+    return f"{type(exc).__name__}: {str(exc.orig).strip().splitlines()[0] if exc.orig else exc}"
+
+
+def _record_failure(
     rt: Runtime,
     stage_run_id: int,
-    worker_id: str,
     attempt: int,
-    outcome,
     error,
     costs,
     wall_s: float,
@@ -238,22 +393,9 @@ def _record(
 ) -> ShardResult:
     settings = rt.settings
     with rt.session() as s:
-        if error is None:
-            ready = orchestrator.complete_shard(
-                s,
-                stage_run_id=stage_run_id,
-                worker_id=worker_id,
-                attempt=attempt,
-                artifacts=outcome.artifacts,
-                metrics=outcome.metrics,
-                costs=costs + outcome.costs,
-                wall_s=wall_s,
-                cpu_s=cpu_s,
-                available=rt.available,
-                max_inflight=settings.max_inflight_shards,
-            )
-            return ShardResult("succeeded", ready)
-        if isinstance(error, TransientError | SQLAlchemyError):
+        if isinstance(error, TransientError) or (
+            isinstance(error, SQLAlchemyError) and _recording_may_succeed_later(error)
+        ):
             reason = f"{type(error).__name__}: {error}"
             will_retry, n, ready = orchestrator.release_for_retry(
                 s,
@@ -270,6 +412,8 @@ def _record(
             return ShardResult("failed", ready, message=reason)
         if isinstance(error, DreamError):
             reason = str(error)
+        elif isinstance(error, DBAPIError):
+            reason = _db_reason(error)
         else:
             reason = f"{type(error).__name__}: {error}"
             log.error(

@@ -3,13 +3,16 @@ ready. Task names are stable; payloads are ids only."""
 
 from __future__ import annotations
 
+import base64
+import json
 import logging
 import os
+from collections.abc import Sequence
 from functools import lru_cache
 
 from services.settings import get_settings
 from services.workers.celery_app import RECONCILE_TASK, RUN_SHARD_TASK, enqueue, get_celery
-from services.workers.orchestrator import find_stalled_shards
+from services.workers.orchestrator import ShardRef, find_stalled_shards, take_reconciler_lead
 from services.workers.runner import Runtime, build_runtime, execute_shard
 
 log = logging.getLogger(__name__)
@@ -49,13 +52,56 @@ def run_shard(stage_run_id: int) -> str:
     return result.outcome
 
 
-def reconcile_once() -> int:
+def shards_in_broker(refs: Sequence[ShardRef], *, chunk: int = 1000) -> set[int]:
+    """Ids of the shards among `refs` whose run_shard message waits in its Redis queue (the
+    list kombu keeps per queue), read in chunks of `chunk` messages."""
+    wanted: dict[str, set[int]] = {}
+    for ref in refs:
+        wanted.setdefault(ref.queue, set()).add(ref.stage_run_id)
+    found: set[int] = set()
+    with get_celery().connection_for_read() as conn:
+        client = conn.default_channel.client
+        for queue, ids in wanted.items():
+            start = 0
+            while ids - found:
+                messages = client.lrange(queue, start, start + chunk - 1)
+                if not messages:
+                    break
+                for raw in messages:
+                    shard_id = _shard_id_of(raw)
+                    if shard_id in ids:
+                        found.add(shard_id)
+                start += chunk
+    return found
+
+
+def _shard_id_of(raw: bytes) -> int | None:
+    """The stage-run id a run_shard message carries (Celery protocol 2), None for others."""
+    try:
+        message = json.loads(raw)
+        if message.get("headers", {}).get("task") != RUN_SHARD_TASK:
+            return None
+        body = message["body"]
+        if message.get("properties", {}).get("body_encoding") == "base64":
+            body = base64.b64decode(body)
+        args = json.loads(body)[0]
+        return int(args[0])
+    except (ValueError, KeyError, IndexError, TypeError):
+        return None
+
+
+def reconcile_once(*, in_broker=shards_in_broker) -> int:
+    """One reconciler pass, by the leader only (take_reconciler_lead; other workers' passes
+    return 0 at once): re-sends shards whose message is lost and is not waiting in its queue."""
     rt = worker_runtime()
     with rt.session() as s:
+        if not take_reconciler_lead(s):
+            return 0
         refs = find_stalled_shards(
             s,
             requeue_stale_queued_s=rt.settings.requeue_stale_queued_s,
             max_inflight=rt.settings.max_inflight_shards,
+            in_broker=in_broker,
         )
     enqueue_all(refs)
     if refs:

@@ -52,3 +52,16 @@ def run_gate(ctx: ShardContext) -> ShardOutcome:
         raise StageError("gate is closed")
     info = ctx.store.put_bytes(ctx.key("passed.txt"), b"ok\n")
     return ShardOutcome(artifacts=[info])
+
+
+@register_stage("debug_attempt", "a.txt, DEBUG_SLEEP_S of sleep, b.txt: both name the attempt")
+def run_attempt(ctx: ShardContext) -> ShardOutcome:
+    seconds = float(os.environ.get("DEBUG_SLEEP_S", "4"))
+    mark = f"attempt {ctx.attempt} pid {os.getpid()}\n".encode()
+    first = ctx.store.put_bytes(ctx.key("a.txt"), mark)
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        ctx.progress(1 - (deadline - time.monotonic()) / seconds, "sleeping")
+        time.sleep(0.1)
+    second = ctx.store.put_bytes(ctx.key("b.txt"), mark)
+    return ShardOutcome(artifacts=[first, second], metrics={"attempt": ctx.attempt})

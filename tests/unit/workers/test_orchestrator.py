@@ -335,22 +335,31 @@ def test_last_stage_succeeds_the_job(rt, submit):
     ]
 
 
-def test_a_stale_and_a_current_worker_can_both_report(rt, submit):
-    job_id, [ref] = submit(rt, [node("a")])
+def test_a_stale_workers_completion_is_refused_and_the_current_one_wins(rt, submit):
+    # Issue 19 item 1: a completion is fenced by (attempt, worker); before, the stale worker's
+    # completion was accepted because only the state was checked.
+    job_id, [ref] = submit(rt, [node("a"), node("b", after=("a",))])
     with rt.session() as s:
         row = held_row(s, ref.stage_run_id)
         claim(s, ref.stage_run_id, "w1")
         expire_lease(row)
         assert claim(s, ref.stage_run_id, "w2").attempt == 2
     with rt.session() as s:
-        complete(s, ref.stage_run_id, "w1", attempt=1)
+        assert complete(s, ref.stage_run_id, "w1", attempt=1) == []
+    row = snapshot(rt, job_id)[1][("a", 0)]
+    assert (row.state, row.worker_id, row.attempts) == ("running", "w2", 2)
     with rt.session() as s:
-        assert complete(s, ref.stage_run_id, "w2", attempt=2) == []
+        refusal = orch.hold_attempt(s, stage_run_id=ref.stage_run_id, worker_id="w1", attempt=1)
+    assert refusal == "attempt 2 on w2 took the shard over"
+    with rt.session() as s:
+        [b] = complete(s, ref.stage_run_id, "w2", attempt=2)
+    assert b.stage == "b"
+    assert snapshot(rt, job_id)[1][("a", 0)].state == "succeeded"
     with rt.session() as s:
         attempts = sorted(
             c.attempt for c in repo.list_costs(s, job_id=job_id) if c.category == "wall"
         )
-    assert attempts == [1, 2]
+    assert attempts == [1, 2]  # the refused attempt's costs are kept
 
 
 def test_unavailable_downstream_stage_fails_the_job(rt, submit):
