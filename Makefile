@@ -75,6 +75,7 @@ bench: setup
 	@$(PY) -m bench.sim --out build/bench/sim.json
 	@deploy/scripts/run-with-services.sh $(PY) -m bench.backbone --out build/bench/backbone.json
 	@deploy/scripts/run-with-services.sh $(PY) -m bench.operator --out build/bench/operator.json
+	@deploy/scripts/run-with-services.sh $(PY) -m bench.hostile --out build/bench/hostile.json
 
 lint: venv
 	@$(VENV)/bin/ruff check services tests bench migrations

@@ -32,6 +32,12 @@ class Settings(BaseSettings):
     s3_bucket: str = "dream"
     s3_secure: bool = False
     s3_region: str | None = None
+    # Presigned download URLs: signed with this key pair (a read-only service account, not the
+    # store's own credentials) and naming the endpoint clients reach; each unset: the store's.
+    s3_presign_access_key: str = ""
+    s3_presign_secret_key: SecretStr = SecretStr("")
+    s3_public_endpoint: str | None = None  # host:port, no scheme
+    s3_public_secure: bool | None = None  # https for the public endpoint; unset: DREAM_S3_SECURE
     store_dir: Path = Path("./.dream/store")
 
     # Uploads.
@@ -108,6 +114,14 @@ class Settings(BaseSettings):
     session_ttl_s: int = Field(default=8 * 3600, ge=60, le=30 * 24 * 3600)
 
     @model_validator(mode="after")
+    def _presign_key_is_a_pair(self):
+        if bool(self.s3_presign_access_key) != bool(self.s3_presign_secret_key.get_secret_value()):
+            raise ValueError(
+                "set both DREAM_S3_PRESIGN_ACCESS_KEY and DREAM_S3_PRESIGN_SECRET_KEY, or neither"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _refuse_placeholders_outside_development(self):
         if self.env == "development":
             return self
@@ -129,7 +143,29 @@ class Settings(BaseSettings):
                 "DREAM_SESSION_SECRET is a placeholder or shorter than 32 characters; "
                 "set a random one (python -c 'import secrets; print(secrets.token_urlsafe(32))')"
             )
+        if self.env == "production":
+            self._refuse_placeholder_credentials()
         return self
+
+    def _refuse_placeholder_credentials(self) -> None:
+        """Production only: every credential is real (the broker's password, the S3 access
+        key, the LLM key when that translator is chosen), not just the secrets above."""
+        broker = make_url(self.broker_url) if "://" in self.broker_url else None
+        if (
+            broker is not None
+            and broker.drivername.startswith("redis")
+            and (broker.password or "").lower() in _PLACEHOLDER_SECRETS
+        ):
+            raise ValueError("DREAM_BROKER_URL has no or a placeholder Redis password; set one")
+        if self.s3_endpoint and self.s3_access_key.lower() in _PLACEHOLDER_SECRETS:
+            raise ValueError("DREAM_S3_ACCESS_KEY is a placeholder; set a real access key")
+        if self.taskspec_translator == "llm" and (
+            self.llm_api_key is None
+            or self.llm_api_key.get_secret_value().lower() in _PLACEHOLDER_SECRETS
+        ):
+            raise ValueError(
+                "DREAM_LLM_API_KEY is unset or a placeholder while DREAM_TASKSPEC_TRANSLATOR=llm"
+            )
 
 
 @lru_cache(maxsize=1)

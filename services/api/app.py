@@ -13,7 +13,16 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from services.api.dashboard import mount_dashboard
 from services.api.metrics import HTTP_LATENCY, HTTP_REQUESTS
 from services.api.problems import unavailable_reason
-from services.api.routers import batches, costs, health, jobs, schemas, uploads, webhooks
+from services.api.routers import (
+    batches,
+    costs,
+    finetunes,
+    health,
+    jobs,
+    schemas,
+    uploads,
+    webhooks,
+)
 from services.api.uploads import UploadTooLarge
 from services.core.errors import InvalidInput, TransientError
 from services.settings import Settings, get_settings
@@ -41,6 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(batches.router)
     app.include_router(costs.router)
     app.include_router(webhooks.router)
+    app.include_router(finetunes.router)
     mount_dashboard(app)
 
     @app.exception_handler(InvalidInput)

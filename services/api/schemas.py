@@ -6,7 +6,7 @@ from datetime import datetime
 
 from pydantic import BaseModel
 
-from services.workers.job_report import JobSummaryPublic
+from services.workers.job_report import JobPublic, JobSummaryPublic
 
 
 class JobListPublic(BaseModel):
@@ -28,7 +28,22 @@ class ArtifactPublic(BaseModel):
 
 
 class ArtifactListPublic(BaseModel):
+    """A page of a job's artifacts (by key); `next` is the URL of the following page, None on
+    the last."""
+
     items: list[ArtifactPublic]
+    next: str | None = None
+
+
+class JobPagePublic(JobPublic):
+    """The job report with its stage rows and cost entries in pages (by row id): every row
+    while there are no more than the limit, else the first page and the URL of the next.
+    stage_summary and the cost totals always cover all rows."""
+
+    stages_total: int
+    stages_next: str | None = None
+    cost_entries_total: int
+    cost_entries_next: str | None = None
 
 
 class DatasetFilePublic(BaseModel):

@@ -213,7 +213,14 @@ def break_even(
             reason=f"marginal cost {marginal_s_per_demo:g} s/demo >= teleoperation "
             f"{teleop_s_per_demo:g} s/demo: generation never breaks even",
         )
-    return replace(result, demos=math.ceil(fixed_s / (teleop_s_per_demo - marginal_s_per_demo)))
+    count = fixed_s / (teleop_s_per_demo - marginal_s_per_demo)
+    if not math.isfinite(count):  # a saving of 5e-324 s/demo: ceil(inf) would raise
+        return replace(
+            result,
+            reason=f"saving {teleop_s_per_demo - marginal_s_per_demo:g} s/demo against "
+            "teleoperation is too small for a finite break-even count",
+        )
+    return replace(result, demos=math.ceil(count))
 
 
 def elapsed_span_s(intervals: Iterable[tuple[datetime | None, datetime | None]]) -> float | None:

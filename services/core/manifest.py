@@ -232,6 +232,14 @@ class Generation(_Model):
         default="default",
         description="Gaussian-splat training budget (demo: minutes on a laptop CPU)",
     )
+    environment_state: bool = Field(
+        default=True,
+        description="write the objects' poses per frame as observation.environment_state",
+    )
+    replay_check_episodes: Annotated[int, Field(ge=0, le=1000)] = Field(
+        default=5,
+        description="episodes the assemble stage replays closed loop in the twin (0: no check)",
+    )
     ingest: FrameSamplingParams = FrameSamplingParams()
     until: StageName | None = Field(
         default=None, description="stop after this stage (the job then holds only its ancestors)"
@@ -262,6 +270,11 @@ class WorkspaceManifest(_Model):
     instruction: Annotated[str, Field(min_length=1, max_length=1000)]
     human_time: HumanTime = HumanTime()
     generation: Generation = Generation()
+    labels: list[Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}$")]] = Field(
+        default_factory=list,
+        max_length=32,
+        description="labels of the job; a fine-tune selector {'labels': [...]} matches them",
+    )
 
     @model_validator(mode="after")
     def _cross_checks(self):

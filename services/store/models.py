@@ -102,6 +102,11 @@ class ApiKey(Base):
     revoked_at: Mapped[datetime | None] = mapped_column(default=None)
 
 
+def _manifest_labels(context) -> list[str]:
+    manifest = context.get_current_parameters().get("manifest") or {}
+    return list(manifest.get("labels") or []) if isinstance(manifest, dict) else []
+
+
 class Job(Base):
     __tablename__ = "jobs"
     __table_args__ = (Index("ix_jobs_tenant_created", "tenant_id", "created_at"),)
@@ -117,6 +122,8 @@ class Job(Base):
     upload_size: Mapped[int] = mapped_column(BigInteger)
     upload_sha256: Mapped[str] = mapped_column(String(64))
     video_probe: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    # The manifest's `labels` (fine-tune selectors match them), copied at insert.
+    labels: Mapped[list[Any]] = mapped_column(default=_manifest_labels)
     error: Mapped[str | None] = mapped_column(Text, default=None)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
@@ -306,3 +313,79 @@ class BatchLine(Base):
     )
     replayed: Mapped[bool] = mapped_column(Boolean, default=False)
     errors: Mapped[list[Any]] = mapped_column(default=list)
+
+
+class FinetuneRun(Base):
+    """One fine-tune run: its request, the jobs whose datasets it trains on, the metrics the
+    trainer logged (one {step, loss, lr, ...} per logged step), the checkpoints uploaded so far
+    (finetunes/{tenant}/{run}/checkpoints/{step}/), its lease and its machine time."""
+
+    __tablename__ = "finetune_runs"
+    __table_args__ = (
+        Index("ix_finetune_runs_tenant_created", "tenant_id", "created_at"),
+        Index("ix_finetune_runs_status_lease", "status", "lease_expires_at"),
+    )
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"))
+    schedule_id: Mapped[str | None] = mapped_column(
+        ForeignKey("finetune_schedules.id", ondelete="SET NULL"), index=True, default=None
+    )
+    status: Mapped[str] = mapped_column(String(16))  # queued|running|succeeded|failed|cancelled
+    request: Mapped[dict[str, Any]] = mapped_column()
+    dataset_job_ids: Mapped[list[Any]] = mapped_column(default=list)
+    metrics: Mapped[list[Any]] = mapped_column(default=list)
+    checkpoints: Mapped[list[Any]] = mapped_column(default=list)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    worker_id: Mapped[str | None] = mapped_column(String(256), default=None)
+    lease_expires_at: Mapped[datetime | None] = mapped_column(default=None)
+    device: Mapped[str | None] = mapped_column(String(16), default=None)
+    machine_s: Mapped[float] = mapped_column(Float, default=0.0)
+    gpu_s: Mapped[float] = mapped_column(Float, default=0.0)
+    costs: Mapped[list[Any]] = mapped_column(default=list)
+    error: Mapped[str | None] = mapped_column(Text, default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(default=None)
+    finished_at: Mapped[datetime | None] = mapped_column(default=None)
+
+
+class FinetuneSchedule(Base):
+    """A tenant's recurring fine-tune: a cron expression, a plain interval (every_s, slots at
+    anchor_at + k * every_s) or an event trigger (on_new_demos), and the run request it makes."""
+
+    __tablename__ = "finetune_schedules"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    cron: Mapped[str | None] = mapped_column(String(256), default=None)
+    every_s: Mapped[int | None] = mapped_column(Integer, default=None)
+    on_new_demos: Mapped[int | None] = mapped_column(Integer, default=None)
+    template: Mapped[dict[str, Any]] = mapped_column()
+    enabled: Mapped[bool] = mapped_column(Boolean, default=True)
+    anchor_at: Mapped[datetime] = mapped_column(default=utcnow)
+    next_fire_at: Mapped[datetime | None] = mapped_column(default=None, index=True)
+    last_fired_at: Mapped[datetime | None] = mapped_column(default=None)
+    last_slot: Mapped[datetime | None] = mapped_column(default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class FinetuneFiring(Base):
+    """One firing of a schedule for one slot; the unique (schedule, slot) row is what makes
+    firing exactly once when several beat processes run."""
+
+    __tablename__ = "finetune_firings"
+    __table_args__ = (
+        UniqueConstraint("schedule_id", "slot", name="uq_finetune_firings_schedule_slot"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    schedule_id: Mapped[str] = mapped_column(
+        ForeignKey("finetune_schedules.id", ondelete="CASCADE")
+    )
+    slot: Mapped[datetime] = mapped_column()
+    run_id: Mapped[str | None] = mapped_column(String(32), default=None)
+    skipped: Mapped[str | None] = mapped_column(Text, default=None)
+    fired_at: Mapped[datetime] = mapped_column(default=utcnow)
+    fired_by: Mapped[str] = mapped_column(String(256), default="")

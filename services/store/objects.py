@@ -65,6 +65,7 @@ class ObjectStore(Protocol):
     def list(self, prefix: str) -> list[str]: ...
     def delete(self, key: str) -> None: ...
     def delete_prefix(self, prefix: str) -> int: ...
+    def copy(self, source: str, dest: str) -> None: ...
     def presigned_url(self, key: str, expires_s: int) -> str: ...
 
 
@@ -170,6 +171,14 @@ class LocalObjectStore(_StoreHelpers):
     def delete(self, key: str) -> None:
         self._path(key).unlink(missing_ok=True)
 
+    def copy(self, source: str, dest: str) -> None:
+        """Copies one object to another key (atomically replacing what is there)."""
+        path = self._path(source)
+        if not path.is_file():
+            raise ObjectNotFound(f"no object {source}")
+        with path.open("rb") as fh:
+            self.put_stream(dest, fh)
+
     def delete_prefix(self, prefix: str) -> int:
         keys = self.list(prefix)
         for key in keys:
@@ -181,6 +190,16 @@ class LocalObjectStore(_StoreHelpers):
         if not path.is_file():
             raise ObjectNotFound(f"no object {key}")
         return path.as_uri()
+
+
+@dataclass(frozen=True)
+class PresignSettings:
+    """Who signs presigned URLs and for which endpoint (host:port); None: the store's own."""
+
+    endpoint: str | None = None
+    access_key: str | None = None
+    secret_key: str | None = None
+    secure: bool | None = None
 
 
 class S3ObjectStore(_StoreHelpers):
@@ -196,6 +215,7 @@ class S3ObjectStore(_StoreHelpers):
         secure: bool = False,
         region: str | None = None,
         timeout_s: float = 10.0,
+        presign: PresignSettings | None = None,
     ) -> None:
         import urllib3
         from minio import Minio
@@ -216,6 +236,17 @@ class S3ObjectStore(_StoreHelpers):
             region=region,
             http_client=http,
         )
+        # Presigned URLs are local HMAC math: a client of their own (the least-privilege key,
+        # the public endpoint, a fixed region so signing never asks the server) never connects.
+        self._signer = self._client
+        if presign is not None:
+            self._signer = Minio(
+                presign.endpoint or endpoint,
+                access_key=presign.access_key or access_key,
+                secret_key=presign.secret_key or secret_key,
+                secure=secure if presign.secure is None else presign.secure,
+                region=region or "us-east-1",
+            )
 
     @contextmanager
     def _translate(self, what: str) -> Iterator[None]:
@@ -277,6 +308,15 @@ class S3ObjectStore(_StoreHelpers):
         with self._translate(f"delete {key}"):
             self._client.remove_object(self.bucket, _check_key(key))
 
+    def copy(self, source: str, dest: str) -> None:
+        """Server-side copy of one object to another key of the bucket."""
+        from minio.commonconfig import CopySource
+
+        with self._translate(f"copy {source} to {dest}"):
+            self._client.copy_object(
+                self.bucket, _check_key(dest), CopySource(self.bucket, _check_key(source))
+            )
+
     def delete_prefix(self, prefix: str) -> int:
         from minio.deleteobjects import DeleteObject
 
@@ -290,7 +330,7 @@ class S3ObjectStore(_StoreHelpers):
     def presigned_url(self, key: str, expires_s: int) -> str:
         # No stat: callers presign keys the artifacts table recorded; presigning is local math.
         with self._translate(f"presign {key}"):
-            return self._client.presigned_get_object(
+            return self._signer.presigned_get_object(
                 self.bucket, _check_key(key), expires=timedelta(seconds=expires_s)
             )
 
@@ -298,6 +338,12 @@ class S3ObjectStore(_StoreHelpers):
 def object_store_from_settings(settings) -> LocalObjectStore | S3ObjectStore:
     """The store the settings point at: S3 when DREAM_S3_ENDPOINT is set, else a directory."""
     if settings.s3_endpoint:
+        presign = PresignSettings(
+            endpoint=settings.s3_public_endpoint,
+            access_key=settings.s3_presign_access_key or None,
+            secret_key=settings.s3_presign_secret_key.get_secret_value() or None,
+            secure=settings.s3_public_secure,
+        )
         return S3ObjectStore(
             settings.s3_endpoint,
             settings.s3_access_key,
@@ -305,5 +351,6 @@ def object_store_from_settings(settings) -> LocalObjectStore | S3ObjectStore:
             settings.s3_bucket,
             secure=settings.s3_secure,
             region=settings.s3_region,
+            presign=presign if presign != PresignSettings() else None,
         )
     return LocalObjectStore(settings.store_dir)

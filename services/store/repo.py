@@ -11,6 +11,7 @@ from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, selectinload
 
 from services.core.costs import CostItem
@@ -22,6 +23,9 @@ from services.store.models import (
     Batch,
     BatchLine,
     CostEntry,
+    FinetuneFiring,
+    FinetuneRun,
+    FinetuneSchedule,
     IdempotencyKey,
     Job,
     StageRun,
@@ -263,11 +267,25 @@ def record_artifacts(
             existing.size, existing.sha256, existing.created_at = obj.size, obj.sha256, utcnow()
 
 
-def list_artifacts(session: Session, *, job_id: str, stage: str | None = None) -> list[Artifact]:
+def list_artifacts(
+    session: Session,
+    *,
+    job_id: str,
+    stage: str | None = None,
+    after_key: str | None = None,
+    limit: int | None = None,
+) -> list[Artifact]:
+    """A job's artifacts by key; a page of them with after_key (keys greater than it) and
+    limit."""
     query = select(Artifact).where(Artifact.job_id == job_id)
     if stage:
         query = query.where(Artifact.stage == stage)
-    return list(session.scalars(query.order_by(Artifact.key)).all())
+    if after_key is not None:
+        query = query.where(Artifact.key > after_key)
+    query = query.order_by(Artifact.key)
+    if limit is not None:
+        query = query.limit(limit)
+    return list(session.scalars(query).all())
 
 
 def add_costs(
@@ -591,3 +609,207 @@ def batch_job_progress(session: Session, *, batch_id: str) -> list[BatchJobProgr
         for j in job_ids
         if j in jobs
     ]
+
+
+# --- fine-tune runs and schedules ---------------------------------------------------------
+
+FINETUNE_ACTIVE = ("queued", "running")
+FINETUNE_FINAL = ("succeeded", "failed", "cancelled")
+
+
+def succeeded_jobs(
+    session: Session,
+    *,
+    tenant_id: str,
+    job_ids: list[str] | None = None,
+    labels: list[str] | None = None,
+    finished_after: datetime | None = None,
+) -> list[Job]:
+    """The tenant's succeeded jobs, oldest finished first: those in `job_ids` when given, those
+    carrying every label in `labels`, finished after `finished_after`."""
+    query = select(Job).where(Job.tenant_id == tenant_id, Job.status == "succeeded")
+    if job_ids is not None:
+        query = query.where(Job.id.in_(job_ids))
+    if finished_after is not None:
+        query = query.where(Job.finished_at > finished_after)
+    jobs = list(session.scalars(query.order_by(Job.finished_at, Job.id)).all())
+    if labels:
+        wanted = set(labels)
+        jobs = [j for j in jobs if wanted <= set(j.labels or [])]
+    return jobs
+
+
+def create_finetune_run(
+    session: Session,
+    *,
+    tenant_id: str,
+    request: dict[str, Any],
+    dataset_job_ids: list[str],
+    schedule_id: str | None = None,
+) -> FinetuneRun:
+    run = FinetuneRun(
+        tenant_id=tenant_id,
+        schedule_id=schedule_id,
+        status="queued",
+        request=request,
+        dataset_job_ids=dataset_job_ids,
+        metrics=[],
+        checkpoints=[],
+        costs=[],
+    )
+    session.add(run)
+    session.flush()
+    return run
+
+
+def get_finetune_run(session: Session, *, tenant_id: str | None, run_id: str) -> FinetuneRun | None:
+    """A run by id; with tenant_id, only when it belongs to that tenant."""
+    query = select(FinetuneRun).where(FinetuneRun.id == run_id)
+    if tenant_id is not None:
+        query = query.where(FinetuneRun.tenant_id == tenant_id)
+    return session.scalar(query)
+
+
+def list_finetune_runs(
+    session: Session, *, tenant_id: str, limit: int, offset: int, schedule_id: str | None = None
+) -> tuple[list[FinetuneRun], int]:
+    """A page of the tenant's runs, newest first, and their total."""
+    query = select(FinetuneRun).where(FinetuneRun.tenant_id == tenant_id)
+    if schedule_id is not None:
+        query = query.where(FinetuneRun.schedule_id == schedule_id)
+    total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
+    items = session.scalars(
+        query.order_by(FinetuneRun.created_at.desc(), FinetuneRun.id).limit(limit).offset(offset)
+    ).all()
+    return list(items), int(total)
+
+
+def claim_finetune_run(
+    session: Session, *, run_id: str, worker_id: str, lease_s: float, now: datetime
+) -> FinetuneRun | None:
+    """Takes the run for this worker (queued, or running under a lease that expired: its worker
+    was lost), one more attempt counted; None when it is final or another worker holds it."""
+    query = select(FinetuneRun).where(FinetuneRun.id == run_id)
+    if is_postgres(session):
+        query = query.with_for_update()
+    run = session.scalar(query)
+    if run is None or run.status in FINETUNE_FINAL:
+        return None
+    if run.status == "running" and run.lease_expires_at and run.lease_expires_at > now:
+        return None
+    run.status, run.worker_id = "running", worker_id
+    run.attempts += 1
+    run.lease_expires_at = now + timedelta(seconds=lease_s)
+    run.started_at = run.started_at or now
+    session.flush()
+    return run
+
+
+def stalled_finetune_runs(
+    session: Session, *, now: datetime, queued_before: datetime, running_before: datetime
+) -> list[str]:
+    """Ids of runs to send again: running under an expired lease and not touched since
+    `running_before` (its worker was lost; not re-sent at every sweep), or queued and not
+    touched since `queued_before` (a lost message)."""
+    return list(
+        session.scalars(
+            select(FinetuneRun.id).where(
+                (
+                    (FinetuneRun.status == "running")
+                    & (FinetuneRun.lease_expires_at < now)
+                    & (FinetuneRun.updated_at < running_before)
+                )
+                | ((FinetuneRun.status == "queued") & (FinetuneRun.updated_at < queued_before))
+            )
+        ).all()
+    )
+
+
+def create_finetune_schedule(
+    session: Session,
+    *,
+    tenant_id: str,
+    template: dict[str, Any],
+    cron: str | None,
+    every_s: int | None,
+    on_new_demos: int | None,
+    enabled: bool,
+    anchor_at: datetime,
+    next_fire_at: datetime | None,
+) -> FinetuneSchedule:
+    schedule = FinetuneSchedule(
+        tenant_id=tenant_id,
+        template=template,
+        cron=cron,
+        every_s=every_s,
+        on_new_demos=on_new_demos,
+        enabled=enabled,
+        anchor_at=anchor_at,
+        next_fire_at=next_fire_at,
+    )
+    session.add(schedule)
+    session.flush()
+    return schedule
+
+
+def get_finetune_schedule(
+    session: Session, *, tenant_id: str, schedule_id: str
+) -> FinetuneSchedule | None:
+    return session.scalar(
+        select(FinetuneSchedule).where(
+            FinetuneSchedule.id == schedule_id, FinetuneSchedule.tenant_id == tenant_id
+        )
+    )
+
+
+def list_finetune_schedules(session: Session, *, tenant_id: str) -> list[FinetuneSchedule]:
+    return list(
+        session.scalars(
+            select(FinetuneSchedule)
+            .where(FinetuneSchedule.tenant_id == tenant_id)
+            .order_by(FinetuneSchedule.created_at, FinetuneSchedule.id)
+        ).all()
+    )
+
+
+def due_finetune_schedules(session: Session, *, now: datetime) -> list[FinetuneSchedule]:
+    """Enabled schedules whose next firing is due (clocked) or that have an event trigger,
+    locked for this transaction; rows another firing process holds are skipped."""
+    query = (
+        select(FinetuneSchedule)
+        .where(
+            FinetuneSchedule.enabled.is_(True),
+            (FinetuneSchedule.next_fire_at <= now) | FinetuneSchedule.on_new_demos.is_not(None),
+        )
+        .order_by(FinetuneSchedule.next_fire_at, FinetuneSchedule.id)
+    )
+    if is_postgres(session):
+        query = query.with_for_update(skip_locked=True)
+    return list(session.scalars(query).all())
+
+
+def record_firing(
+    session: Session, *, schedule_id: str, slot: datetime, fired_by: str
+) -> FinetuneFiring | None:
+    """Inserts the (schedule, slot) firing row in a savepoint; None when that slot has fired
+    already (the unique constraint refused it), which is what keeps firing exactly once."""
+    firing = FinetuneFiring(schedule_id=schedule_id, slot=slot, fired_by=fired_by)
+    try:
+        with session.begin_nested():
+            session.add(firing)
+            session.flush()
+    except IntegrityError:
+        return None
+    return firing
+
+
+def list_firings(session: Session, *, schedule_id: str, limit: int = 50) -> list[FinetuneFiring]:
+    """The schedule's latest firings, newest slot first."""
+    return list(
+        session.scalars(
+            select(FinetuneFiring)
+            .where(FinetuneFiring.schedule_id == schedule_id)
+            .order_by(FinetuneFiring.slot.desc())
+            .limit(limit)
+        ).all()
+    )

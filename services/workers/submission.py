@@ -137,7 +137,9 @@ def submit_job(
     the default limits. Raises LimitExceeded (checked before the probe: nothing stored),
     NotAVideoError, IdempotencyConflict, StorageError or BrokerUnavailable; on any failure
     nothing is kept."""
-    fingerprint = request_fingerprint(manifest, video.sha256)
+    # The stills' bytes are part of the request: the same key with other stills is a conflict.
+    still_shas = {name: hashlib.sha256(data).hexdigest() for name, data in (stills or {}).items()}
+    fingerprint = request_fingerprint(manifest, video.sha256, still_shas)
     if idempotency_key:
         existing = _idempotent_job(rt, tenant_id, idempotency_key, fingerprint)
         if existing:

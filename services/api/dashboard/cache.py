@@ -54,6 +54,11 @@ class TtlCache(Generic[K, V]):
                     self._locks.pop(old, None)
             return value
 
+    def peek(self, key: K) -> tuple[bool, V | None]:
+        """(True, value) while a fresh value is cached, else (False, None); never computes."""
+        hit = self._fresh(key)
+        return (True, hit[1]) if hit is not None else (False, None)
+
     def invalidate(self, key: K) -> None:
         with self._guard:
             self._values.pop(key, None)

@@ -118,11 +118,21 @@ def _session_of(request: Request, rt: Runtime) -> Viewer | None:
     return Viewer(session, tenant, signer) if tenant is not None else None
 
 
-def get_viewer(request: Request, rt: RuntimeDep) -> Viewer:
-    viewer = _session_of(request, rt)
-    if viewer is None:
+async def _tenant_of_async(request: Request, rt: Runtime, session: UiSession) -> Tenant | None:
+    """_tenant_of without leaving the event loop while the answer is cached."""
+    hit, tenant = _caches(request).keys.peek((session.tenant_id, session.key_id))
+    if hit:
+        return tenant
+    return await run_in_threadpool(_tenant_of, request, rt, session)
+
+
+async def get_viewer(request: Request, rt: RuntimeDep) -> Viewer:
+    signer = session_signer(rt.settings)
+    session = signer.read(request.cookies.get(SESSION_COOKIE)) if signer else None
+    tenant = await _tenant_of_async(request, rt, session) if session is not None else None
+    if signer is None or session is None or tenant is None:
         raise SignInRequired()
-    return viewer
+    return Viewer(session, tenant, signer)
 
 
 ViewerDep = Annotated[Viewer, Depends(get_viewer)]
@@ -415,7 +425,7 @@ def _render_job_page(rt: Runtime, tenant: Tenant, job_id: str, notice: str | Non
 
 
 @router.get("/jobs/{job_id}", response_class=HTMLResponse)
-def job_page(
+async def job_page(
     request: Request,
     job_id: str,
     viewer: ViewerDep,
@@ -428,9 +438,15 @@ def job_page(
     pages = _caches(request).pages
     if notice:
         pages.invalidate(key)
-        html = _render_job_page(rt, viewer.tenant, job_id, notice)
+        html = await run_in_threadpool(_render_job_page, rt, viewer.tenant, job_id, notice)
     else:
-        html = pages.get_or_compute(key, lambda: _render_job_page(rt, viewer.tenant, job_id, None))
+        hit, html = pages.peek(key)
+        if not hit:
+            html = await run_in_threadpool(
+                pages.get_or_compute,
+                key,
+                lambda: _render_job_page(rt, viewer.tenant, job_id, None),
+            )
     return HTMLResponse(html.replace(_CSRF_PLACEHOLDER, viewer.csrf_token))
 
 
@@ -476,7 +492,7 @@ async def _event_stream(
     try:
         yield "retry: 2000\n\n"
         while not await request.is_disconnected():
-            if await run_in_threadpool(_tenant_of, request, rt, viewer.session) is None:
+            if await _tenant_of_async(request, rt, viewer.session) is None:
                 yield _sse("gone", {"reason": "signed out"})
                 return
             snapshot = watch.snapshot

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 import logging
+from bisect import bisect_right
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Annotated
+from urllib.parse import urlencode
 
 from fastapi import APIRouter, Header, HTTPException, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
@@ -18,6 +21,7 @@ from services.api.schemas import (
     DatasetFilePublic,
     DatasetPublic,
     JobListPublic,
+    JobPagePublic,
 )
 from services.api.uploads import UPLOAD_SLOTS, parse_job_upload, video_limits
 from services.assets import list_assets
@@ -73,6 +77,35 @@ _MULTIPART_BODY = {
 }
 
 
+# Stage rows, cost entries and artifacts come in pages of at most this many by default (a job
+# with tens of thousands of shards would otherwise be one response of tens of MB).
+DEFAULT_PAGE = 1000
+MAX_PAGE = 5000
+PageLimit = Annotated[int, Query(ge=1, le=MAX_PAGE, description="rows per page")]
+RowCursor = Annotated[
+    int | None, Query(ge=0, description="the previous page's `*_next` link carries it")
+]
+
+
+@dataclass(frozen=True)
+class ReportPage:
+    """Which page of a job report's stage rows and cost entries: the rows after the cursor
+    (a row id; None: from the first), at most limit of them."""
+
+    stages_limit: int = DEFAULT_PAGE
+    stages_cursor: int | None = None
+    costs_limit: int = DEFAULT_PAGE
+    costs_cursor: int | None = None
+
+
+def _page(items: list, ids: list[int], cursor: int | None, limit: int) -> tuple[list, int | None]:
+    """items[k] has row id ids[k] (ascending): the page after cursor and the cursor of the next
+    page (None on the last)."""
+    start = bisect_right(ids, cursor) if cursor is not None else 0
+    end = start + limit
+    return items[start:end], ids[end - 1] if end < len(ids) else None
+
+
 def _enqueue_strict(refs) -> None:
     for ref in refs:
         enqueue(ref)
@@ -88,7 +121,7 @@ def _own_job(session, tenant_id: str, job_id: str) -> Job:
 @router.post(
     "",
     status_code=status.HTTP_202_ACCEPTED,
-    response_model=JobPublic,
+    response_model=JobPagePublic,
     openapi_extra=_MULTIPART_BODY,
     responses={
         413: {"description": "upload too large"},
@@ -102,7 +135,7 @@ async def create_job(
     tenant: TenantDep,
     rt: RuntimeDep,
     idempotency_key: Annotated[str | None, Header(max_length=256)] = None,
-) -> JobPublic:
+) -> JobPagePublic:
     try:
         await run_in_threadpool(ping_broker)
     except Exception as exc:
@@ -142,10 +175,33 @@ async def create_job(
     return await run_in_threadpool(_load_public, rt, tenant.id, result.job_id)
 
 
-def _load_public(rt, tenant_id: str, job_id: str) -> JobPublic:
+def _load_public(rt, tenant_id: str, job_id: str, page: ReportPage = ReportPage()) -> JobPagePublic:
     with rt.session() as s:
         job = _own_job(s, tenant_id, job_id)
-        return job_public(job, repo.list_costs(s, job_id=job.id))
+        costs = repo.list_costs(s, job_id=job.id)
+        report = job_public(job, costs)
+        stage_ids, cost_ids = [r.id for r in job.stages], [c.id for c in costs]
+    stages, stages_next = _page(report.stages, stage_ids, page.stages_cursor, page.stages_limit)
+    entries, costs_next = _page(
+        report.costs.entries, cost_ids, page.costs_cursor, page.costs_limit
+    )
+    base = f"/v1/jobs/{job_id}?"
+    fields = {name: getattr(report, name) for name in JobPublic.model_fields}
+    return JobPagePublic.model_construct(
+        **{
+            **fields,
+            "stages": stages,
+            "costs": report.costs.model_copy(update={"entries": entries}),
+        },
+        stages_total=len(stage_ids),
+        stages_next=None
+        if stages_next is None
+        else base + urlencode({"stages_cursor": stages_next, "stages_limit": page.stages_limit}),
+        cost_entries_total=len(cost_ids),
+        cost_entries_next=None
+        if costs_next is None
+        else base + urlencode({"costs_cursor": costs_next, "costs_limit": page.costs_limit}),
+    )
 
 
 # Read routes open their session inside the function and build the response before it closes:
@@ -176,20 +232,31 @@ def list_jobs(
     )
 
 
-@router.get("/{job_id}", response_model=JobPublic)
-def get_job(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> JobPublic:
-    return _load_public(rt, tenant.id, job_id)
+@router.get("/{job_id}", response_model=JobPagePublic)
+def get_job(
+    job_id: str,
+    tenant: TenantDep,
+    rt: RuntimeDep,
+    stages_limit: PageLimit = DEFAULT_PAGE,
+    stages_cursor: RowCursor = None,
+    costs_limit: PageLimit = DEFAULT_PAGE,
+    costs_cursor: RowCursor = None,
+) -> JobPagePublic:
+    """The job report. Stage rows and cost entries come at most `*_limit` at a time; while
+    there are more, `stages_next` / `cost_entries_next` is the URL of the next page."""
+    page = ReportPage(stages_limit, stages_cursor, costs_limit, costs_cursor)
+    return _load_public(rt, tenant.id, job_id, page)
 
 
-@router.post("/{job_id}/cancel", response_model=JobPublic)
-def cancel_job(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> JobPublic:
+@router.post("/{job_id}/cancel", response_model=JobPagePublic)
+def cancel_job(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> JobPagePublic:
     with rt.session() as s:
         orchestrator.cancel_job(s, job=_own_job(s, tenant.id, job_id))
     return _load_public(rt, tenant.id, job_id)
 
 
-@router.post("/{job_id}/retry", response_model=JobPublic)
-def retry_job(job_id: str, rt: RuntimeDep, tenant: TenantDep) -> JobPublic:
+@router.post("/{job_id}/retry", response_model=JobPagePublic)
+def retry_job(job_id: str, rt: RuntimeDep, tenant: TenantDep) -> JobPagePublic:
     with rt.session() as s:
         job = _own_job(s, tenant.id, job_id)
         if job.status not in (JobState.FAILED, JobState.CANCELLED):
@@ -212,13 +279,25 @@ def list_artifacts(
     tenant: TenantDep,
     rt: RuntimeDep,
     stage: Annotated[str | None, Query(max_length=64)] = None,
+    limit: PageLimit = DEFAULT_PAGE,
+    cursor: Annotated[
+        str | None, Query(max_length=1024, description="the previous page's `next` carries it")
+    ] = None,
 ) -> ArtifactListPublic:
+    """A job's artifacts by key with presigned URLs, at most `limit` at a time; `next` is the
+    URL of the following page while there is one."""
     with rt.session() as s:
         job = _own_job(s, tenant.id, job_id)
         artifacts = [
             (a.key, a.stage, a.shard, a.size, a.sha256)
-            for a in repo.list_artifacts(s, job_id=job.id, stage=stage)
+            for a in repo.list_artifacts(
+                s, job_id=job.id, stage=stage, after_key=cursor, limit=limit + 1
+            )
         ]
+    more, artifacts = len(artifacts) > limit, artifacts[:limit]
+    query = {"cursor": artifacts[-1][0], "limit": limit} if more else None
+    if query is not None and stage:
+        query["stage"] = stage
     expiry = rt.settings.presign_expiry_s
     expires_at = datetime.now(UTC) + timedelta(seconds=expiry)
     items = [
@@ -233,7 +312,8 @@ def list_artifacts(
         )
         for key, stage_name, shard, size, sha in artifacts
     ]
-    return ArtifactListPublic(items=items)
+    next_url = f"/v1/jobs/{job_id}/artifacts?{urlencode(query)}" if query else None
+    return ArtifactListPublic(items=items, next=next_url)
 
 
 @router.get("/{job_id}/dataset", response_model=DatasetPublic)

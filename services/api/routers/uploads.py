@@ -5,6 +5,7 @@ its sha256; batch lines (/v1/batches) name it by id."""
 from __future__ import annotations
 
 import hashlib
+import logging
 import tempfile
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
@@ -37,6 +38,7 @@ from services.reconstruction.frames import (
 from services.store import repo
 from services.store.models import Upload
 
+log = logging.getLogger(__name__)
 router = APIRouter(prefix="/v1/uploads", tags=["uploads"])
 
 _RAW_BODY = {
@@ -179,8 +181,25 @@ def _store_upload(rt, tenant_id: str, spooled: SpooledUpload, filename: str) -> 
         with rt.session() as s:
             winner = repo.get_upload_by_sha256(s, tenant_id=tenant_id, sha256=spooled.sha256)
         if winner is None:
+            _forget_object(rt, tenant_id, spooled.sha256, key)
             raise
         return winner, False
+    except BaseException:  # the database refused the row (a NUL in the filename, or it is down)
+        _forget_object(rt, tenant_id, spooled.sha256, key)
+        raise
+
+
+def _forget_object(rt, tenant_id: str, sha256: str, key: str) -> None:
+    """Deletes the object just put for an upload whose row was not written, unless a row of
+    these bytes exists meanwhile (a concurrent request's: the key is shared). When even that
+    check fails the object stays: an orphan costs bytes, deleting a winner's object loses it."""
+    try:
+        with rt.session() as s:
+            if repo.get_upload_by_sha256(s, tenant_id=tenant_id, sha256=sha256) is not None:
+                return
+        rt.store.delete(key)
+    except Exception as exc:  # the request's own error is the one to answer with
+        log.warning("could not remove the object of a refused upload: %s", type(exc).__name__)
 
 
 @router.post(

@@ -176,6 +176,14 @@ def test_generation_never_breaks_even_when_a_demo_costs_no_less_than_teleop():
         assert result.demos is None and "never breaks even" in result.reason
 
 
+@pytest.mark.parametrize("teleop,marginal", [(5e-324, 0.0), (1e-310, 0.0), (30.0, 30 - 1e-14)])
+def test_a_saving_too_small_for_a_finite_count_is_data_not_an_overflow(teleop, marginal):
+    # Found by tests/integration/test_fuzz.py: ?teleop_s_per_demo=5e-324 answered 500
+    # (math.ceil(inf) raised OverflowError).
+    result = break_even(fixed_s=1e300, marginal_s_per_demo=marginal, teleop_s_per_demo=teleop)
+    assert result.demos is None and result.reason
+
+
 @pytest.mark.parametrize("teleop", [0.0, -1.0, math.inf, math.nan])
 def test_a_teleop_rate_that_is_not_positive_and_finite_is_misuse(teleop):
     with pytest.raises(ValueError, match="teleop_s_per_demo"):

@@ -142,7 +142,7 @@ def test_json_schema_describes_the_top_level():
     assert schema["additionalProperties"] is False
     assert set(schema["properties"]) == {
         "version", "robot", "cameras", "objects", "randomisation", "instruction",
-        "human_time", "generation"}
+        "human_time", "generation", "labels"}
     assert set(schema["required"]) == {"robot", "cameras", "instruction"}
     assert {"Pose", "Robot", "Region", "Generation"} <= set(schema["$defs"])
     json.dumps(schema)  # serialisable as published
