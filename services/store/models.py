@@ -389,3 +389,56 @@ class FinetuneFiring(Base):
     skipped: Mapped[str | None] = mapped_column(Text, default=None)
     fired_at: Mapped[datetime] = mapped_column(default=utcnow)
     fired_by: Mapped[str] = mapped_column(String(256), default="")
+
+
+class FinetuneEvaluation(Base):
+    """A closed-loop evaluation of one checkpoint of a run in one job's twin: the request
+    (episodes, seed, max_steps, episodes_per_shard), its shards, the aggregated report (success
+    rate, Wilson interval, failures by rubric stage, per-episode results and video keys) and
+    its machine time."""
+
+    __tablename__ = "finetune_evaluations"
+    __table_args__ = (Index("ix_finetune_evaluations_run_created", "run_id", "created_at"),)
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"))
+    run_id: Mapped[str] = mapped_column(ForeignKey("finetune_runs.id", ondelete="CASCADE"))
+    job_id: Mapped[str] = mapped_column(String(32))
+    checkpoint_step: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16))  # queued|running|succeeded|failed
+    request: Mapped[dict[str, Any]] = mapped_column()
+    shards: Mapped[int] = mapped_column(Integer)
+    report: Mapped[dict[str, Any] | None] = mapped_column(JSON, default=None)
+    machine_s: Mapped[float] = mapped_column(Float, default=0.0)
+    gpu_s: Mapped[float] = mapped_column(Float, default=0.0)
+    costs: Mapped[list[Any]] = mapped_column(default=list)
+    error: Mapped[str | None] = mapped_column(Text, default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(default=None)
+    finished_at: Mapped[datetime | None] = mapped_column(default=None)
+
+
+class FinetuneEvaluationShard(Base):
+    """Episodes [first_episode, first_episode + episodes) of an evaluation, run by one task on
+    the render queue under a lease; result: its EvaluationReport JSON once done."""
+
+    __tablename__ = "finetune_evaluation_shards"
+    __table_args__ = (
+        Index("ix_finetune_evaluation_shards_status_lease", "status", "lease_expires_at"),
+    )
+
+    evaluation_id: Mapped[str] = mapped_column(
+        ForeignKey("finetune_evaluations.id", ondelete="CASCADE"), primary_key=True
+    )
+    shard: Mapped[int] = mapped_column(Integer, primary_key=True)
+    first_episode: Mapped[int] = mapped_column(Integer)
+    episodes: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16))  # queued|running|succeeded|failed
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    worker_id: Mapped[str | None] = mapped_column(String(256), default=None)
+    lease_expires_at: Mapped[datetime | None] = mapped_column(default=None)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON, default=None)
+    error: Mapped[str | None] = mapped_column(Text, default=None)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(default=None)

@@ -23,6 +23,8 @@ from services.store.models import (
     Batch,
     BatchLine,
     CostEntry,
+    FinetuneEvaluation,
+    FinetuneEvaluationShard,
     FinetuneFiring,
     FinetuneRun,
     FinetuneSchedule,
@@ -813,3 +815,138 @@ def list_firings(session: Session, *, schedule_id: str, limit: int = 50) -> list
             .limit(limit)
         ).all()
     )
+
+
+# --- evaluations of fine-tune checkpoints -----------------------------------------------------
+
+
+def create_finetune_evaluation(
+    session: Session,
+    *,
+    tenant_id: str,
+    run_id: str,
+    job_id: str,
+    checkpoint_step: int,
+    request: dict[str, Any],
+    episodes: int,
+    episodes_per_shard: int,
+) -> FinetuneEvaluation:
+    """The evaluation row and its shards (ceil(episodes / episodes_per_shard), in order)."""
+    shards = -(-episodes // episodes_per_shard)
+    evaluation = FinetuneEvaluation(
+        tenant_id=tenant_id,
+        run_id=run_id,
+        job_id=job_id,
+        checkpoint_step=checkpoint_step,
+        status="queued",
+        request=request,
+        shards=shards,
+        costs=[],
+    )
+    session.add(evaluation)
+    session.flush()
+    for k in range(shards):
+        first = k * episodes_per_shard
+        session.add(
+            FinetuneEvaluationShard(
+                evaluation_id=evaluation.id,
+                shard=k,
+                first_episode=first,
+                episodes=min(episodes_per_shard, episodes - first),
+                status="queued",
+            )
+        )
+    session.flush()
+    return evaluation
+
+
+def get_finetune_evaluation(
+    session: Session, *, tenant_id: str | None, run_id: str | None, evaluation_id: str
+) -> FinetuneEvaluation | None:
+    """An evaluation by id; with tenant_id / run_id, only when it belongs to them."""
+    query = select(FinetuneEvaluation).where(FinetuneEvaluation.id == evaluation_id)
+    if tenant_id is not None:
+        query = query.where(FinetuneEvaluation.tenant_id == tenant_id)
+    if run_id is not None:
+        query = query.where(FinetuneEvaluation.run_id == run_id)
+    return session.scalar(query)
+
+
+def list_finetune_evaluations(session: Session, *, run_id: str) -> list[FinetuneEvaluation]:
+    """A run's evaluations, newest first."""
+    return list(
+        session.scalars(
+            select(FinetuneEvaluation)
+            .where(FinetuneEvaluation.run_id == run_id)
+            .order_by(FinetuneEvaluation.created_at.desc(), FinetuneEvaluation.id)
+        ).all()
+    )
+
+
+def list_evaluation_shards(
+    session: Session, *, evaluation_id: str
+) -> list[FinetuneEvaluationShard]:
+    return list(
+        session.scalars(
+            select(FinetuneEvaluationShard)
+            .where(FinetuneEvaluationShard.evaluation_id == evaluation_id)
+            .order_by(FinetuneEvaluationShard.shard)
+        ).all()
+    )
+
+
+def claim_evaluation_shard(
+    session: Session,
+    *,
+    evaluation_id: str,
+    shard: int,
+    worker_id: str,
+    lease_s: float,
+    now: datetime,
+) -> FinetuneEvaluationShard | None:
+    """Takes the shard for this worker (queued, or running under an expired lease), one more
+    attempt counted; None when it is final, another worker holds it or the evaluation ended."""
+    query = select(FinetuneEvaluationShard).where(
+        FinetuneEvaluationShard.evaluation_id == evaluation_id,
+        FinetuneEvaluationShard.shard == shard,
+    )
+    if is_postgres(session):
+        query = query.with_for_update()
+    row = session.scalar(query)
+    if row is None or row.status in ("succeeded", "failed"):
+        return None
+    if row.status == "running" and row.lease_expires_at and row.lease_expires_at > now:
+        return None
+    evaluation = session.get(FinetuneEvaluation, evaluation_id)
+    if evaluation is None or evaluation.status in ("succeeded", "failed"):
+        return None
+    row.status, row.worker_id = "running", worker_id
+    row.attempts += 1
+    row.lease_expires_at = now + timedelta(seconds=lease_s)
+    if evaluation.status == "queued":
+        evaluation.status, evaluation.started_at = "running", now
+    session.flush()
+    return row
+
+
+def stalled_evaluation_shards(
+    session: Session, *, now: datetime, queued_before: datetime
+) -> list[tuple[str, int]]:
+    """(evaluation, shard) pairs to send again: running under an expired lease (its worker was
+    lost), or queued and not touched since `queued_before` (a lost message)."""
+    rows = session.execute(
+        select(FinetuneEvaluationShard.evaluation_id, FinetuneEvaluationShard.shard)
+        .join(FinetuneEvaluation, FinetuneEvaluation.id == FinetuneEvaluationShard.evaluation_id)
+        .where(
+            FinetuneEvaluation.status.in_(("queued", "running")),
+            (
+                (FinetuneEvaluationShard.status == "running")
+                & (FinetuneEvaluationShard.lease_expires_at < now)
+            )
+            | (
+                (FinetuneEvaluationShard.status == "queued")
+                & (FinetuneEvaluationShard.updated_at < queued_before)
+            ),
+        )
+    ).all()
+    return [(e, int(k)) for e, k in rows]

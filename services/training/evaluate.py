@@ -396,11 +396,13 @@ def evaluate_policy(
     video_dir: Path | None = None,
     seed: int = 0,
     policy_features: Mapping[str, Sequence[int]] | None = None,
+    first_index: int = 0,
 ) -> EvaluationReport:
     """Closed-loop rollouts of `policy` from each layout (episode i seeds torch with (seed, i)
     so a stochastic policy is deterministic given its checkpoint and seed). policy_features:
     the checkpoint's input features, checked against the twin first (FeatureMismatch).
-    video_dir: episode_{i:03d}.mp4 per episode."""
+    video_dir: episode_{i:03d}.mp4 per episode. first_index: the index of layouts[0] in the
+    whole evaluation (a shard of it), so episode i is the same whichever shard runs it."""
     if max_steps < 1:
         raise ValueError("max_steps must be >= 1")
     if policy_features is not None:
@@ -409,7 +411,7 @@ def evaluate_policy(
     if video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
     results = []
-    for i, layout in enumerate(layouts):
+    for i, layout in enumerate(layouts, start=first_index):
         video = None if video_dir is None else Path(video_dir) / f"episode_{i:03d}.mp4"
         torch_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
         results.append(

@@ -38,6 +38,7 @@ def get_celery() -> Celery:
         "services.workers.tasks",
         "services.workers.reconciler",
         "services.workers.finetune",
+        "services.workers.evaluation",
         "services.workers.schedules",
     ]
     app = Celery("dream", broker=settings.broker_url, include=tasks)

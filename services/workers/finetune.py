@@ -305,7 +305,19 @@ def execute_finetune(rt: Runtime, run_id: str, *, worker_id: str | None = None) 
         "worker_kind": rt.worker_kind,
     }
     _finish(rt, run_id, worker_id, status=outcome, cost=cost, **values)
+    if outcome == "succeeded":
+        _evaluate_after(rt, run_id)
     return "requeued" if outcome == "queued" else outcome
+
+
+def _evaluate_after(rt: Runtime, run_id: str) -> None:
+    """A scheduled run's (or a run asking `evaluate`) evaluation; it never fails the run."""
+    from services.workers.evaluation import start_automatic_evaluation  # it imports this module
+
+    try:
+        start_automatic_evaluation(rt, run_id)
+    except Exception:
+        log.exception("run %s: the automatic evaluation could not start", run_id)
 
 
 def requeue_stalled_runs(rt: Runtime, *, stale_queued_s: float) -> list[str]:

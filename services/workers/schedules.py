@@ -18,6 +18,7 @@ from services.store import repo
 from services.store.models import FinetuneRun, FinetuneSchedule, utcnow
 from services.training.schedule import Trigger, latest_slot, next_slot
 from services.workers.celery_app import get_celery
+from services.workers.evaluation import requeue_stalled_evaluation_shards
 from services.workers.finetune import enqueue_finetune, requeue_stalled_runs, select_datasets
 from services.workers.orchestrator import worker_identity
 from services.workers.runner import Runtime
@@ -118,6 +119,7 @@ def fire_schedules() -> int:
     rt = worker_runtime()
     made = fire_due_schedules(rt)
     requeue_stalled_runs(rt, stale_queued_s=rt.settings.requeue_stale_queued_s)
+    requeue_stalled_evaluation_shards(rt, stale_queued_s=rt.settings.requeue_stale_queued_s)
     return len(made)
 
 

@@ -56,6 +56,7 @@ OWN_OBJECT = {
     "endpoint_id": "webhook_id",
     "run_id": "finetune_id",
     "schedule_id": "schedule_id",
+    "evaluation_id": "evaluation_id",
 }
 
 

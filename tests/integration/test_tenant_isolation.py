@@ -38,6 +38,7 @@ class TenantObjects:
     artifact_key: str
     finetune_id: str
     schedule_id: str
+    evaluation_id: str
 
 
 def _png(colour=(120, 30, 200)) -> bytes:
@@ -91,8 +92,19 @@ def make_tenant_objects(api_url: str, runtime, tenant, video) -> TenantObjects:
             anchor_at=utcnow(),
             next_fire_at=None,
         )
-        ids = (batch.id, endpoint.id, run.id, schedule.id)
-    batch_id, webhook_id, finetune_id, schedule_id = ids
+        evaluation = repo.create_finetune_evaluation(
+            s,
+            tenant_id=tenant.tenant_id,
+            run_id=run.id,
+            job_id=job_id,
+            checkpoint_step=0,
+            request={"episodes": 1},
+            episodes=1,
+            episodes_per_shard=1,
+        )
+        evaluation.status = "failed"  # ended: a render worker never claims its shard
+        ids = (batch.id, endpoint.id, run.id, schedule.id, evaluation.id)
+    batch_id, webhook_id, finetune_id, schedule_id, evaluation_id = ids
     return TenantObjects(
         job_id,
         upload.json()["upload_id"],
@@ -101,6 +113,7 @@ def make_tenant_objects(api_url: str, runtime, tenant, video) -> TenantObjects:
         artifact_key,
         finetune_id,
         schedule_id,
+        evaluation_id,
     )
 
 
@@ -149,6 +162,16 @@ CASES: dict[tuple[str, str], Case] = {
     ("DELETE", "/v1/webhooks/{endpoint_id}"): Case("/v1/webhooks/{o.webhook_id}", owner_status=204),
     ("GET", "/v1/finetunes/{run_id}"): Case("/v1/finetunes/{o.finetune_id}"),
     ("POST", "/v1/finetunes/{run_id}/cancel"): Case("/v1/finetunes/{o.finetune_id}/cancel"),
+    ("GET", "/v1/finetunes/{run_id}/evaluations"): Case(
+        "/v1/finetunes/{o.finetune_id}/evaluations"
+    ),
+    # The owner's run has no checkpoint yet: 422 (nothing to evaluate), never 404.
+    ("POST", "/v1/finetunes/{run_id}/evaluations"): Case(
+        "/v1/finetunes/{o.finetune_id}/evaluations", owner_status=422
+    ),
+    ("GET", "/v1/finetunes/{run_id}/evaluations/{evaluation_id}"): Case(
+        "/v1/finetunes/{o.finetune_id}/evaluations/{o.evaluation_id}"
+    ),
     ("GET", "/v1/finetune-schedules/{schedule_id}"): Case(
         "/v1/finetune-schedules/{o.schedule_id}"
     ),

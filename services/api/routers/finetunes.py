@@ -12,9 +12,15 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.api.deps import RuntimeDep, TenantDep
 from services.store import repo
-from services.store.models import FinetuneRun, FinetuneSchedule, utcnow
+from services.store.models import FinetuneEvaluation, FinetuneRun, FinetuneSchedule, utcnow
 from services.training import TrainSpec
 from services.training.schedule import Trigger, next_slot
+from services.workers.evaluation import (
+    enqueue_evaluation,
+    report_key,
+    start_evaluation,
+    video_key,
+)
 from services.workers.finetune import enqueue_finetune, select_datasets
 
 log = logging.getLogger(__name__)
@@ -40,6 +46,24 @@ class Selector(BaseModel):
         return self
 
 
+class EvaluationCreate(BaseModel):
+    """Closed-loop rollouts of a checkpoint in a job's twin from `episodes` held-out layouts
+    (seeded by `seed`), `episodes_per_shard` per task on the render queue."""
+
+    model_config = ConfigDict(extra="forbid")
+    episodes: int = Field(default=10, ge=0, le=10_000, description="0: none (in a template)")
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    max_steps: int | None = Field(
+        default=None, ge=1, le=100_000, description="control steps; default the demos' mean"
+    )
+    episodes_per_shard: int = Field(default=5, ge=1, le=1000)
+    step: int | None = Field(default=None, ge=0, description="checkpoint step; default the last")
+    job_id: str | None = Field(
+        default=None, max_length=32, description="whose twin; default the run's first dataset"
+    )
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+
+
 class FinetuneCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     selector: Selector
@@ -51,6 +75,11 @@ class FinetuneCreate(BaseModel):
     save_freq: int = Field(default=500, ge=1, description="checkpoint every this many steps")
     policy_options: dict[str, Any] = Field(
         default_factory=dict, description="lerobot policy fields (--policy.NAME=VALUE)"
+    )
+    evaluate: EvaluationCreate | None = Field(
+        default=None,
+        description="evaluate the last checkpoint when the run succeeds (a schedule's runs: "
+        "10 episodes, seed 0 unless given; episodes 0: none)",
     )
 
     def spec(self) -> TrainSpec:
@@ -312,3 +341,136 @@ def get_schedule(schedule_id: str, tenant: TenantDep, rt: RuntimeDep) -> Schedul
         if schedule is None:
             raise HTTPException(status.HTTP_404_NOT_FOUND, f"schedule {schedule_id} not found")
         return _schedule_public(s, schedule)
+
+
+class EvaluationShardPublic(BaseModel):
+    shard: int
+    first_episode: int
+    episodes: int
+    status: str
+    attempts: int
+    error: str | None
+
+
+class EvaluationVideoPublic(BaseModel):
+    episode: int
+    success: bool
+    key: str
+    url: str
+
+
+class EvaluationPublic(BaseModel):
+    id: str
+    run_id: str
+    job_id: str
+    checkpoint_step: int
+    status: str
+    request: dict[str, Any]
+    shards: list[EvaluationShardPublic]
+    report: dict[str, Any] | None
+    report_url: str | None
+    videos: list[EvaluationVideoPublic]
+    machine_s: float
+    gpu_s: float
+    costs: list[dict[str, Any]]
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    expires_at: datetime | None = None
+
+
+def _evaluation_public(session, rt, ev: FinetuneEvaluation, *, with_urls: bool) -> EvaluationPublic:
+    expiry = rt.settings.presign_expiry_s
+    shards = repo.list_evaluation_shards(session, evaluation_id=ev.id)
+    episodes = sorted(
+        (e for r in shards if r.result for e in r.result["per_episode"] if e.get("video")),
+        key=lambda e: e["index"],
+    )
+    url = (lambda key: rt.store.presigned_url(key, expiry)) if with_urls else (lambda key: "")
+    return EvaluationPublic(
+        id=ev.id,
+        run_id=ev.run_id,
+        job_id=ev.job_id,
+        checkpoint_step=ev.checkpoint_step,
+        status=ev.status,
+        request=ev.request,
+        shards=[
+            EvaluationShardPublic(
+                shard=r.shard,
+                first_episode=r.first_episode,
+                episodes=r.episodes,
+                status=r.status,
+                attempts=r.attempts,
+                error=r.error,
+            )
+            for r in shards
+        ],
+        report=ev.report,
+        report_url=url(report_key(ev)) if ev.report is not None else None,
+        videos=[
+            EvaluationVideoPublic(
+                episode=e["index"],
+                success=e["success"],
+                key=video_key(ev, e["index"]),
+                url=url(video_key(ev, e["index"])),
+            )
+            for e in episodes
+        ],
+        machine_s=ev.machine_s or 0.0,
+        gpu_s=ev.gpu_s or 0.0,
+        costs=list(ev.costs or []),
+        error=ev.error,
+        created_at=ev.created_at,
+        started_at=ev.started_at,
+        finished_at=ev.finished_at,
+        expires_at=datetime.now(UTC) + timedelta(seconds=expiry) if with_urls else None,
+    )
+
+
+def _load_evaluation(rt, tenant_id: str, run_id: str, evaluation_id: str) -> EvaluationPublic:
+    with rt.session() as s:
+        ev = repo.get_finetune_evaluation(
+            s, tenant_id=tenant_id, run_id=run_id, evaluation_id=evaluation_id
+        )
+        if ev is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"evaluation {evaluation_id} not found")
+        return _evaluation_public(s, rt, ev, with_urls=True)
+
+
+@router.post(
+    "/v1/finetunes/{run_id}/evaluations",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=EvaluationPublic,
+    responses={422: {"description": "no such checkpoint, or no twin (job) to evaluate in"}},
+)
+def create_evaluation(
+    run_id: str, tenant: TenantDep, rt: RuntimeDep, body: EvaluationCreate | None = None
+) -> EvaluationPublic:
+    """Closed-loop evaluation of one of the run's checkpoints in a job's twin, sharded over the
+    render pool; a checkpoint whose input features are not the job's fails naming both. No
+    body: every default."""
+    body = body or EvaluationCreate()
+    with rt.session() as s:
+        run = _own_run(s, tenant.id, run_id)
+        ev = start_evaluation(s, run=run, request=body.model_dump(mode="json", exclude_none=True))
+        evaluation_id, shards = ev.id, ev.shards
+    enqueue_evaluation(evaluation_id, shards)
+    return _load_evaluation(rt, tenant.id, run_id, evaluation_id)
+
+
+@router.get("/v1/finetunes/{run_id}/evaluations", response_model=list[EvaluationPublic])
+def list_evaluations(run_id: str, tenant: TenantDep, rt: RuntimeDep) -> list[EvaluationPublic]:
+    with rt.session() as s:
+        _own_run(s, tenant.id, run_id)
+        return [
+            _evaluation_public(s, rt, ev, with_urls=False)
+            for ev in repo.list_finetune_evaluations(s, run_id=run_id)
+        ]
+
+
+@router.get("/v1/finetunes/{run_id}/evaluations/{evaluation_id}", response_model=EvaluationPublic)
+def get_evaluation(
+    run_id: str, evaluation_id: str, tenant: TenantDep, rt: RuntimeDep
+) -> EvaluationPublic:
+    return _load_evaluation(rt, tenant.id, run_id, evaluation_id)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -43,6 +44,8 @@ from services.reconstruction.align.params import RobotAlignParams
 from services.reconstruction.align.pose_search import search_robot_pose, support_height
 from services.reconstruction.align.surface import PosedRobotSurface
 from services.reconstruction.sfm import require_pycolmap
+
+log = logging.getLogger(__name__)
 
 AlignmentStatus = Literal["ok", "sfm_failed", "no_estimate", "gate_failed"]
 AlignmentMethod = Literal["anchoring", "robot_appearance"]
@@ -181,19 +184,20 @@ def align_scene_to_robot(
         # No stills: the robot's few SfM points leave it 6-30 mm off on a plain arm; its
         # outline in the frames (GrabCut seeded by the projected model) pins it.
         t0 = time.perf_counter()
-        robot_result = dataclasses.replace(
+        refined = dataclasses.replace(
             refine_with_image_masks(
                 observations, surface, robot_result.robot_base_from_sfm, image_dir, params
             ),
             initial_source="pose_search",
         )
+        robot_result = _keep_if_masks_agree(robot_result, refined, gates)
         timings["image_masks_s"] = time.perf_counter() - t0
     one_still = start.source == "one_still" and start.still is not None
     if anchored is None and masks is None and one_still and params.image_masks and image_dir:
         # The still fixes all but the scale; the robot's outline fixes the scale better than
         # its few SfM points on a plain arm (0.39 % off: 5.2 mm at the base, measured).
         t0 = time.perf_counter()
-        robot_result = refine_scale_on_image_masks(
+        refined = refine_scale_on_image_masks(
             observations,
             surface,
             robot_result,
@@ -202,6 +206,7 @@ def align_scene_to_robot(
             image_dir,
             params,
         )
+        robot_result = _keep_if_masks_agree(robot_result, refined, gates)
         timings["image_masks_s"] = time.perf_counter() - t0
 
     check = cross_check(observations, surface, anchored, robot_result, robot_params)
@@ -242,6 +247,27 @@ def align_scene_to_robot(
         visibility=visibility,
     )
     return _write_report(result, out_dir)
+
+
+def _keep_if_masks_agree(
+    before: RobotAlignResult, refined: RobotAlignResult, gates: QualityGates
+) -> RobotAlignResult:
+    """The estimate refined on GrabCut masks when those masks agree with it (IoU at least
+    gates.min_mask_agreement_iou), else the estimate it started from, judged by its own gates.
+    GrabCut finds a plain arm's outline (IoU 0.93-0.95 on the plain capture of bench/align.py)
+    but is misled by decals: IoU 0.67-0.79 on the decal-textured e2e captures, whose feature
+    points alone already give 1-4 mm."""
+    iou = refined.mask_agreement_iou
+    if refined.robot_base_from_sfm is not None and iou is not None:
+        if iou >= gates.min_mask_agreement_iou:
+            return refined
+        log.info(
+            "align: GrabCut masks disagree with the refined estimate (IoU %.2f < %.2f); "
+            "keeping the estimate from the robot's feature points",
+            iou,
+            gates.min_mask_agreement_iou,
+        )
+    return before
 
 
 def _visibility_if_few_points(
