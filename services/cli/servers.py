@@ -62,7 +62,8 @@ def worker(
 
 @app.command()
 def beat(log_level: str = "info") -> None:
-    """Run Celery beat (periodic reconciliation; fine-tune schedules when they exist)."""
+    """Run Celery beat: periodic reconciliation and the fine-tune schedules (fired once per slot
+    from Postgres, so two beats never fire a slot twice; see README "Fine-tuning")."""
     get_celery().start(["beat", "--loglevel", log_level])
 
 

@@ -278,6 +278,73 @@ def logout(viewer: ViewerDep, csrf_token: Annotated[str, Form(max_length=256)] =
     return response
 
 
+# ----------------------------------------------------------------------------- fine-tunes
+
+FINETUNE_RUNS_SHOWN = 50
+
+
+def _trigger_label(schedule) -> str:
+    if schedule.cron:
+        return f"cron {schedule.cron}"
+    if schedule.every_s:
+        return f"every {views.format_duration(schedule.every_s)}"
+    return f"every {schedule.on_new_demos} new demonstrations"
+
+
+def _when(at) -> str | None:
+    return at.strftime("%Y-%m-%d %H:%M:%S UTC") if at is not None else None
+
+
+@router.get("/finetunes", response_class=HTMLResponse)
+def finetunes_page(request: Request, viewer: ViewerDep, rt: RuntimeDep):
+    """The tenant's fine-tune schedules (trigger, last and next firing, recent firings) and its
+    latest runs (status, step, loss, checkpoints)."""
+    now = utcnow()
+    with rt.session() as s:
+        schedules = [
+            {
+                "id": sch.id,
+                "trigger": _trigger_label(sch),
+                "policy": (sch.template or {}).get("policy", "act"),
+                "enabled": sch.enabled,
+                "last_fired": _when(sch.last_fired_at),
+                "next_fire": _when(sch.next_fire_at) if sch.enabled else None,
+                "firings": [
+                    {"slot": _when(f.slot), "run_id": f.run_id, "skipped": f.skipped}
+                    for f in repo.list_firings(s, schedule_id=sch.id, limit=5)
+                ],
+            }
+            for sch in repo.list_finetune_schedules(s, tenant_id=viewer.tenant.id)
+        ]
+        found, total = repo.list_finetune_runs(
+            s, tenant_id=viewer.tenant.id, limit=FINETUNE_RUNS_SHOWN, offset=0
+        )
+        runs = []
+        for run in found:
+            last = (run.metrics or [{}])[-1] if run.metrics else {}
+            loss = last.get("loss")
+            runs.append(
+                {
+                    "id": run.id,
+                    "status": run.status,
+                    "error": run.error,
+                    "policy": (run.request or {}).get("policy", "act"),
+                    "step": last.get("step", 0),
+                    "steps": (run.request or {}).get("steps", "?"),
+                    "loss": f"{loss:.4f}" if isinstance(loss, int | float) else "—",
+                    "checkpoints": len(run.checkpoints or []),
+                    "jobs": list(run.dataset_job_ids or []),
+                    "schedule_id": run.schedule_id,
+                    "age": views.format_age(run.created_at, now),
+                }
+            )
+    return templates.TemplateResponse(
+        request,
+        "finetunes.html",
+        {"viewer": viewer, "schedules": schedules, "runs": runs, "total_runs": total},
+    )
+
+
 # ----------------------------------------------------------------------------- job page
 
 
