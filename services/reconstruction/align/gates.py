@@ -201,6 +201,17 @@ def check_reconstruction_gates(
     return out
 
 
+def robot_estimate_passes(gates: QualityGates, robot: RobotAlignResult) -> bool:
+    """Whether the robot-appearance estimate would stand alone: it succeeded and its own fit
+    and spread gates pass (what decides whether refining it on image masks is worth it)."""
+    if not robot.success:
+        return False
+    checks = _robot_fit_gates(gates, robot)
+    if robot.spread:
+        checks += _robot_spread_gates(gates, robot, None)
+    return all(g.passed for g in checks)
+
+
 def sfm_gates(gates: QualityGates, sfm: SfmReport) -> list[GateResult]:
     """Registered frames (count and fraction) and the mean reprojection error."""
     return [

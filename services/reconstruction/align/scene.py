@@ -29,7 +29,12 @@ from services.reconstruction.align.appearance import (
     fit_scale_about_still,
     initial_from_one_still,
 )
-from services.reconstruction.align.gates import GateResult, QualityGates, check_reconstruction_gates
+from services.reconstruction.align.gates import (
+    GateResult,
+    QualityGates,
+    check_reconstruction_gates,
+    robot_estimate_passes,
+)
 from services.reconstruction.align.grabcut_masks import (
     refine_scale_on_image_masks,
     refine_with_image_masks,
@@ -178,11 +183,14 @@ def align_scene_to_robot(
         and masks is None
         and start.source == "pose_search"
         and robot_result.success
+        and not robot_estimate_passes(gates, robot_result)
         and params.image_masks
         and image_dir is not None
     ):
-        # No stills: the robot's few SfM points leave it 6-30 mm off on a plain arm; its
-        # outline in the frames (GrabCut seeded by the projected model) pins it.
+        # No stills: the robot's few SfM points leave it 6-30 mm off on a plain arm (its
+        # spread gate says so); its outline in the frames (GrabCut seeded by the projected
+        # model) pins it. An estimate that passes its own gates (a textured arm's ~1,500
+        # points) is kept as it is: GrabCut costs ~50 s there and decals mislead it.
         t0 = time.perf_counter()
         refined = dataclasses.replace(
             refine_with_image_masks(
