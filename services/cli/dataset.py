@@ -30,36 +30,40 @@ def dataset_pull(
         if resp.status_code != 200:
             _fail_http(resp)
         info = resp.json()
-        # Every entry is checked before anything is written: a listing is the server's word.
-        store_dir = _local_store_dir()
-        plan = []
-        for f in info["files"]:
-            try:
-                plan.append((f, _destination(to, f["path"]), _source(f["url"], store_dir)))
-            except ValueError as exc:
-                typer.echo(f"dataset pull: refused: {exc}", err=True)
-                raise typer.Exit(1) from None
-        to.mkdir(parents=True, exist_ok=True)
-        for f, dest, source in plan:
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            url = f["url"]
-            if source is not None:  # embedded store: presigned URLs are local paths
-                shutil.copyfile(source, dest)
-            else:
-                # A bare request: presigned URLs carry their own credentials.
-                with httpx.stream("GET", url, timeout=600) as r:
-                    r.raise_for_status()
-                    with dest.open("wb") as fh:
-                        for chunk in r.iter_bytes(1 << 20):
-                            fh.write(chunk)
-            digest = hashlib.sha256(dest.read_bytes()).hexdigest()
-            if digest != f["sha256"]:
-                typer.echo(f"dataset pull: {f['path']}: sha256 mismatch", err=True)
-                raise typer.Exit(1)
+    download_verified(info["files"], to, "dataset pull")
     typer.echo(
         f"dataset {info['repo_id']}: {info['episodes']} episodes, {info['frames']} frames -> {to}"
     )
     typer.echo(f"train: lerobot-train --dataset.repo_id={info['repo_id']} --dataset.root={to}")
+
+
+def download_verified(files: list[dict], to: Path, command: str) -> int:
+    """Downloads listed files ({path, url, sha256}) under `to`, every one checked against its
+    sha256; the number written. Every entry is checked before anything is written (a listing is
+    the server's word): a path outside `to` or a URL that is neither http(s) nor a file of the
+    local store ends the command with `command: refused: ...`."""
+    store_dir = _local_store_dir()
+    try:
+        plan = [(f, _destination(to, f["path"]), _source(f["url"], store_dir)) for f in files]
+    except ValueError as exc:
+        typer.echo(f"{command}: refused: {exc}", err=True)
+        raise typer.Exit(1) from None
+    to.mkdir(parents=True, exist_ok=True)
+    for f, dest, source in plan:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if source is not None:  # embedded store: presigned URLs are local paths
+            shutil.copyfile(source, dest)
+        else:
+            # A bare request: presigned URLs carry their own credentials.
+            with httpx.stream("GET", f["url"], timeout=600) as r:
+                r.raise_for_status()
+                with dest.open("wb") as fh:
+                    for chunk in r.iter_bytes(1 << 20):
+                        fh.write(chunk)
+        if hashlib.sha256(dest.read_bytes()).hexdigest() != f["sha256"]:
+            typer.echo(f"{command}: {f['path']}: sha256 mismatch", err=True)
+            raise typer.Exit(1)
+    return len(plan)
 
 
 def _destination(to: Path, rel: str) -> Path:

@@ -4,18 +4,15 @@ class loads with `from_pretrained`."""
 
 from __future__ import annotations
 
-import hashlib
 import json
-import shutil
 from pathlib import Path
 from typing import Annotated
 
-import httpx
 import typer
 
 from services.cli.app import app
 from services.cli.client import _client, _fail_http
-from services.cli.dataset import _destination, _local_store_dir, _source
+from services.cli.dataset import download_verified
 
 finetune = typer.Typer(no_args_is_help=True, help="Fine-tune runs (lerobot) on published datasets.")
 app.add_typer(finetune, name="finetune")
@@ -129,26 +126,7 @@ def finetune_pull(
         raise typer.Exit(1)
     files = [f for f in chosen["files"]
              if training_state or f["path"].startswith("pretrained_model/")]
-    store_dir = _local_store_dir()
-    try:
-        plan = [(f, _destination(to, f["path"]), _source(f["url"], store_dir)) for f in files]
-    except ValueError as exc:
-        typer.echo(f"finetune pull: refused: {exc}", err=True)
-        raise typer.Exit(1) from None
-    to.mkdir(parents=True, exist_ok=True)
-    for f, dest, source in plan:
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        if source is not None:  # embedded store: presigned URLs are local paths
-            shutil.copyfile(source, dest)
-        else:
-            with httpx.stream("GET", f["url"], timeout=600) as r:
-                r.raise_for_status()
-                with dest.open("wb") as fh:
-                    for chunk in r.iter_bytes(1 << 20):
-                        fh.write(chunk)
-        if hashlib.sha256(dest.read_bytes()).hexdigest() != f["sha256"]:
-            typer.echo(f"finetune pull: {f['path']}: sha256 mismatch", err=True)
-            raise typer.Exit(1)
-    typer.echo(f"checkpoint {chosen['step']} of run {run_id}: {len(plan)} files -> {to}")
+    written = download_verified(files, to, "finetune pull")
+    typer.echo(f"checkpoint {chosen['step']} of run {run_id}: {written} files -> {to}")
     policy = run["request"].get("policy", "act")
     typer.echo(f"load: {policy} policy class .from_pretrained({to / 'pretrained_model'})")
