@@ -107,6 +107,12 @@ def bootstrap_spread(
         refit = scaled_icp(src[pick], surface.closest_points, estimate, **icp_options)
         e = sim3_error(refit.sim3, estimate)
         errors.append((e.translation_mm, e.rotation_deg, e.scale_error_percent))
+    return rms_spread(errors)
+
+
+def rms_spread(errors: list[tuple[float, float, float]]) -> dict[str, float]:
+    """The RMS of (translation_mm, rotation_deg, scale_error_percent) errors of re-fits against
+    an estimate: the spread every uncertainty measure of the robot estimate reports."""
     rms = np.sqrt((np.asarray(errors) ** 2).mean(0))
     return {
         "translation_mm": float(rms[0]),
@@ -501,12 +507,7 @@ def fit_scale_about_still(
             pick = rng.integers(0, len(robot_xyz), len(robot_xyz))
             e = sim3_error(placed(fit(robot_xyz[pick], scale)), estimate)
             errors.append((e.translation_mm, e.rotation_deg, e.scale_error_percent))
-        rms = np.sqrt((np.asarray(errors) ** 2).mean(0))
-        spread = {
-            "translation_mm": float(rms[0]),
-            "rotation_deg": float(rms[1]),
-            "scale_percent": float(rms[2]),
-        }
+        spread = rms_spread(errors)
         timings["bootstrap_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - started
     return RobotAlignResult(

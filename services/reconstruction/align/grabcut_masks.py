@@ -19,7 +19,11 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from services.core.geometry import Sim3, sim3_error
-from services.reconstruction.align.appearance import RobotAlignResult, align_by_robot_appearance
+from services.reconstruction.align.appearance import (
+    RobotAlignResult,
+    align_by_robot_appearance,
+    rms_spread,
+)
 from services.reconstruction.align.observations import (
     CameraView,
     ModelObservations,
@@ -202,12 +206,7 @@ def refine_with_image_masks(
         refit, _ = silhouette_refine(observations, surface, masks, displaced, robot_xyz, run)
         e = sim3_error(refit, final)
         refits.append((e.translation_mm, e.rotation_deg, e.scale_error_percent))
-    rms = np.sqrt((np.asarray(refits) ** 2).mean(0))
-    spread = {
-        "translation_mm": float(rms[0]),
-        "rotation_deg": float(rms[1]),
-        "scale_percent": float(rms[2]),
-    }
+    spread = rms_spread(refits)
     silhouette = next(r["silhouette"] for r in result.rounds if "silhouette" in r)
     info |= {"restart_s": time.perf_counter() - t0, "restart_spread": spread}
     return dataclasses.replace(
@@ -294,12 +293,7 @@ def refine_scale_on_image_masks(
         if half:
             e = sim3_error(placed(fit(half)[0]), final)
             errors.append((e.translation_mm, e.rotation_deg, e.scale_error_percent))
-    rms = np.sqrt((np.asarray(errors) ** 2).mean(0))
-    spread = {
-        "translation_mm": float(rms[0]),
-        "rotation_deg": float(rms[1]),
-        "scale_percent": float(rms[2]),
-    }
+    spread = rms_spread(errors)
     info = {
         "grabcut": masks.summary(),
         "scale_step_percent": 100 * (scale / estimate.scale - 1),
