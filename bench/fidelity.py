@@ -46,6 +46,14 @@ VARIANTS: dict[str, Photometric] = {
     "shadows_specular": Photometric(shadows=True, specular=0.8),
     "drift_noise": Photometric(exposure_drift=2.0, white_balance_drift=0.06, sensor_noise=3.0),
     "phone_bitrate": Photometric(video_bitrate_kbps=1200, still_jpeg_quality=70),
+    # A phone: drifting exposure and white balance, sensor noise and H.264 at a phone bitrate.
+    "drift_noise_bitrate": Photometric(
+        exposure_drift=2.0,
+        white_balance_drift=0.06,
+        sensor_noise=3.0,
+        video_bitrate_kbps=1200,
+        still_jpeg_quality=70,
+    ),
     "rolling_shutter": Photometric(rolling_shutter_ms=30.0),
     "brick_tiles": Photometric(wall_material="brick", table_material="tiles"),
     "plain_table": Photometric(table_material="plain"),
@@ -53,6 +61,13 @@ VARIANTS: dict[str, Photometric] = {
 # The issue's acceptance bounds (mm, degrees, percent scale).
 TEXTURED_BOUND = (3.0, 0.3, 0.3)
 PLAIN_BOUND = (5.0, 0.5, 0.5)
+# The final (anchored) estimate's acceptance since issue 3, either skin.
+FINAL_BOUND = (5.0, 0.5, 0.5)
+
+
+# The issue's priority when a sweep cannot run every case: these variants first (variant-outer
+# order, so a cut-short sweep still covers both robots and both skins).
+PRIORITY = ("classic", "shadows_specular", "drift_noise_bitrate", "brick_tiles")
 
 
 def within(error: dict | None, bound: tuple[float, float, float]) -> bool | None:
@@ -76,8 +91,26 @@ def estimate_errors(estimate, truth, pairs, points) -> dict | None:
     }
 
 
+def outcome(success: bool, error: dict | None, bound) -> str:
+    """within (succeeded inside the bound), outside (succeeded outside it: a defect), refused
+    (a gate failed or there was no estimate)."""
+    if not success or error is None:
+        return "refused"
+    return "within" if within(error, bound) else "outside"
+
+
+def disagreement(result) -> dict | None:
+    """Robot appearance vs anchoring (the cross-check the disagreement gates judge) and the
+    robot estimate's bootstrap spread, as the gates saw them."""
+    if result.disagreement is None:
+        return None
+    return result.disagreement.to_dict() | {
+        "robot_spread": None if result.robot is None else result.robot.spread
+    }
+
+
 def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
-    t0 = time.perf_counter()
+    started = t0 = time.perf_counter()
     capture = synthesize_capture(
         EXAMPLES / example / "manifest.json", work / "capture", seed=seed, robot=robot,
         frames=args.frames, size=(args.width, args.height), textured_robot=textured,
@@ -115,21 +148,28 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
     both = align_scene_to_robot(
         sfm, manifest, {"fixed": capture.fixed_image, "wrist": capture.wrist_image}
     )
+    out["align_both_s"] = round(time.perf_counter() - t0, 2)
+    t0 = time.perf_counter()
     none = align_scene_to_robot(sfm, manifest, {})
-    out["align_s"] = round(time.perf_counter() - t0, 2)
+    out["align_none_s"] = round(time.perf_counter() - t0, 2)
     bound = TEXTURED_BOUND if textured else PLAIN_BOUND
     robot_no_stills = estimate_errors(none.robot_base_from_sfm, truth, pairs, points)
+    final = estimate_errors(both.robot_base_from_sfm, truth, pairs, points)
+    robot_both = estimate_errors(
+        both.robot.robot_base_from_sfm if both.robot else None, truth, pairs, points
+    )
     out["alignment"] = {
         "status": both.status,
         "method": both.method,
         "reason": both.reason,
-        "final": estimate_errors(both.robot_base_from_sfm, truth, pairs, points),
+        "failed_gates": [g.name for g in both.failed_gates],
+        "final": final,
         "anchoring": estimate_errors(
             both.anchor.robot_base_from_sfm if both.anchor else None, truth, pairs, points
         ),
-        "robot_appearance": estimate_errors(
-            both.robot.robot_base_from_sfm if both.robot else None, truth, pairs, points
-        ),
+        "robot_appearance": robot_both,
+        "disagreement": disagreement(both),
+        "no_stills_failed_gates": [g.name for g in none.failed_gates],
         "no_stills_status": none.status,
         "no_stills_reason": none.reason,
         "robot_appearance_no_stills": robot_no_stills,
@@ -137,6 +177,17 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
     }
     # None: refused (a gate failed or no estimate), the other acceptable outcome.
     out["no_stills_within_bound"] = within(robot_no_stills, bound) if none.success else None
+    # Each estimate against its class's bound: the anchored (final) one, robot appearance
+    # with the stills there (judged on its own, whether or not the job used it) and the
+    # no-stills job's answer.
+    out["outcomes"] = {
+        "final": outcome(both.success, final, FINAL_BOUND),
+        "robot_appearance": "refused"
+        if robot_both is None or not both.robot.success
+        else ("within" if within(robot_both, bound) else "outside"),
+        "no_stills": outcome(none.success, robot_no_stills, bound),
+    }
+    out["case_s"] = round(time.perf_counter() - started, 1)
     return out
 
 
@@ -158,11 +209,55 @@ def row(case: dict) -> str:
     )
 
 
+def triple(error: dict | None) -> str:
+    if error is None:
+        return "-"
+    return (
+        f"{error['translation_mm']:.1f} / {error['rotation_deg']:.2f} / "
+        f"{error['scale_error_percent']:.2f}"
+    )
+
+
+def markdown(cases: list[dict]) -> str:
+    """The README table: per case the anchored (final with both stills), robot-appearance
+    (with the stills) and no-stills estimates (mm / deg / % scale) and their outcomes."""
+    lines = [
+        "| robot | skin | variant | seed | SfM reg. / dropped | anchored (final) | "
+        "robot appearance | no stills | no-stills job |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cases:
+        r = c["result"]
+        a = r.get("alignment") or {}
+        o = r.get("outcomes") or {}
+        reason = a.get("no_stills_failed_gates") or []
+        job = o.get("no_stills", "sfm failed")
+        if job == "refused":
+            job += f" ({', '.join(reason) or a.get('no_stills_status')})"
+        lines.append(
+            f"| {c['robot']} | {'textured' if c['textured'] else 'plain'} | {c['variant']} | "
+            f"{c['seed']} | {r['sfm']['registered']}/{r['sfm']['frames']} / "
+            f"{r['sfm']['misregistered']} | {triple(a.get('final'))} ({o.get('final', '-')}) | "
+            f"{triple(a.get('robot_appearance'))} ({o.get('robot_appearance', '-')}) | "
+            f"{triple(a.get('robot_appearance_no_stills'))} | {job} |"
+        )
+    return "\n".join(lines)
+
+
 def write(args, machine: dict, cases: list[dict]) -> dict:
     """Write the JSON (after every case, so a partial sweep keeps what it measured); the
     summary."""
     no_stills = [c["result"].get("no_stills_within_bound") for c in cases]
+    counts: dict = {}
+    for c in cases:
+        skin = "textured" if c["textured"] else "plain"
+        for name, result in c["result"].get("outcomes", {}).items():
+            bucket = counts.setdefault(skin, {}).setdefault(
+                name, {"within": 0, "refused": 0, "outside": 0}
+            )
+            bucket[result] += 1
     summary = {
+        "outcomes": counts,
         "cases": len(cases),
         "misregistered_frames": sum(c["result"]["sfm"]["misregistered"] for c in cases),
         "truth_fit_outliers": sum(
@@ -176,6 +271,7 @@ def write(args, machine: dict, cases: list[dict]) -> dict:
         "benchmark": "fidelity",
         "timestamp": datetime.now(UTC).isoformat(),
         "machine": machine,
+        "load_average_at_end": os.getloadavg(),
         "config": vars(args) | {"out": str(args.out)},
         "notes": (
             "errors against the robust truth fit (services.reconstruction.evaluation); "
@@ -196,19 +292,34 @@ def main() -> None:
     parser.add_argument("--example", default="block_into_bowl")
     parser.add_argument("--robots", default="xarm7,panda")
     parser.add_argument("--skins", default="textured,plain")
-    parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument("--variants", default=",".join(PRIORITY))
     parser.add_argument("--seeds", default="0")
     parser.add_argument("--frames", type=int, default=120, help="video frames (30 fps)")
     parser.add_argument("--sampled", type=int, default=48, help="frames ingest keeps")
     parser.add_argument("--width", type=int, default=480)
     parser.add_argument("--height", type=int, default=360)
+    parser.add_argument(
+        "--merge", nargs="+", type=Path, help="combine these shards' JSON into --out instead"
+    )
     args = parser.parse_args()
+    if args.merge:
+        shards = [json.loads(path.read_text()) for path in args.merge]
+        machine = shards[0]["machine"]
+        cases = [case for shard in shards for case in shard["cases"]]
+        args.shards = [
+            {"out": str(path), "config": shard["config"], "machine": shard["machine"],
+             "load_average_at_end": shard["load_average_at_end"], "timestamp": shard["timestamp"]}
+            for path, shard in zip(args.merge, shards, strict=True)
+        ]  # fmt: skip
+        print(json.dumps(write(args, machine, cases), indent=2))
+        print(markdown(cases))
+        return
     machine = machine_info()
     cases = []
-    for robot in args.robots.split(","):
-        for skin in args.skins.split(","):
-            for variant in args.variants.split(","):
-                for seed in (int(s) for s in args.seeds.split(",")):
+    for variant in args.variants.split(","):
+        for seed in (int(s) for s in args.seeds.split(",")):
+            for robot in args.robots.split(","):
+                for skin in args.skins.split(","):
                     with tempfile.TemporaryDirectory(prefix="dream-bench-fidelity-") as tmp:
                         result = run_case(
                             args.example, robot, skin == "textured", variant, seed, args, Path(tmp)

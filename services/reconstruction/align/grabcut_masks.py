@@ -84,7 +84,9 @@ def grabcut_refine(
     """GrabCut of one frame (H, W, 3 uint8 RGB on the mask grid) seeded by the projected robot
     mask (H, W bool): sure foreground the projection eroded, sure background outside it
     dilated (radii in full-frame pixels, divided by `stride`), the band between probable.
-    Returns the refined robot mask, or None when the eroded projection is too small."""
+    Returns the refined robot mask, or None when the eroded projection is too small or the
+    projection leaves too little of the frame for a background colour model (an estimate that
+    puts the robot over the whole frame: GrabCut cannot start without background samples)."""
     import cv2  # opencv-python-headless (worker extra)
 
     params = params or GrabCutParams()
@@ -92,6 +94,8 @@ def grabcut_refine(
     dilate = math.ceil(params.sure_background_dilation_px / stride)
     sure_fg = ndimage.binary_erosion(projected, structure=_disk(erode)) if erode else projected
     if int(sure_fg.sum()) < params.min_foreground_cells:
+        return None
+    if int((~projected).sum()) < params.min_foreground_cells:
         return None
     maybe = ndimage.binary_dilation(projected, structure=_disk(dilate))
     seeds = np.full(projected.shape, cv2.GC_BGD, dtype=np.uint8)

@@ -20,6 +20,7 @@ from services.reconstruction.align.gates import (
 from services.reconstruction.align.grabcut_masks import (
     GrabCutMasks,
     GrabCutParams,
+    grabcut_refine,
     refine_with_image_masks,
 )
 from services.reconstruction.align.observations import ModelObservations
@@ -109,6 +110,21 @@ def test_grabcut_recovers_a_plain_arm_outline_from_an_offset_projection(tmp_path
     summary = masks.summary()
     assert summary["refined_views"] == len(observations.views)
     assert 0 < summary["min_iou"] <= summary["mean_iou"] < 1
+
+
+def test_a_projection_over_the_whole_frame_is_left_unrefined():
+    # A pose-search estimate far off can put the robot over every pixel of a frame (found by
+    # the fidelity sweep's test): GrabCut has no background to model and raised; the frame
+    # keeps its projection and is not counted in the agreement.
+    image = np.random.default_rng(0).integers(0, 255, (90, 120, 3), dtype=np.uint8)
+    whole = np.ones((90, 120), dtype=bool)
+    assert grabcut_refine(image, whole, stride=2) is None
+    almost = whole.copy()
+    almost[0, :3] = False
+    assert grabcut_refine(image, almost, stride=2) is None
+    half = whole.copy()
+    half[:, :60] = False
+    assert grabcut_refine(image, half, stride=2) is not None
 
 
 @pytest.mark.parametrize("camouflaged", [False, True], ids=["white_on_wood", "camouflaged"])
