@@ -5,13 +5,18 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 EXTRAS ?= api,worker,dev
-STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha256sum | cut -c1-12)-$(subst $(comma),_,$(EXTRAS))
 comma := ,
+# The hashed lock of the extras installed (`make lock` writes one per image's set of extras).
+LOCK := requirements/$(subst $(comma),-,$(EXTRAS)).txt
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml $(LOCK) 2>/dev/null | sha256sum | cut -c1-12)-$(subst $(comma),_,$(EXTRAS))
+# Linux x86_64, CPython 3.11, glibc >= 2.35 (open3d's wheels): the images and the dev machines.
+LOCK_COMPILE = $(VENV)/bin/uv pip compile --quiet --generate-hashes --python-version 3.11 \
+	--python-platform x86_64-manylinux_2_35 --custom-compile-command 'make lock' $(LOCK_ARGS)
 SERVICES_DIR ?= /tmp/dream-services
 DEMO_DIR ?= build/demo
 PYTEST_ARGS ?=
 
-.PHONY: help setup deps deps-embedded venv services services-stop test unit demo bench lint clean
+.PHONY: help setup deps deps-embedded venv lock services services-stop test unit demo bench lint clean
 
 help:
 	@echo "make demo      run a whole job embedded on the bundled synthetic capture"
@@ -19,6 +24,7 @@ help:
 	@echo "make services  start the servers for manual use: eval \"\$$(make -s services)\""
 	@echo "make bench     run the benchmarks in bench/ (JSON under build/bench/)"
 	@echo "make lint      ruff and the import contract (lint-imports)"
+	@echo "make lock      re-resolve requirements/*.txt (hashed; LOCK_ARGS=--upgrade to bump)"
 
 setup: deps venv
 
@@ -30,13 +36,31 @@ deps-embedded:
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+# Every third-party package comes from the hashed lock (--require-hashes); the project itself is
+# installed editable on top, without dependencies and with the locked setuptools.
+$(STAMP): pyproject.toml $(LOCK)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) >&2
 	@echo "setup: installing the project into $(VENV) (log: $(VENV)/install.log)" >&2
-	@{ $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e '.[$(EXTRAS)]' && \
-		$(PY) -m pip install -q --no-deps 'robosuite==1.5.2'; } \
+	@{ $(PY) -m pip install -q --require-hashes -r $(LOCK) && \
+		$(PY) -m pip install -q --require-hashes --no-deps -r requirements/robosuite.txt && \
+		$(PY) -m pip install -q --no-deps --no-build-isolation -e .; } \
 		> $(VENV)/install.log 2>&1 || { tail -40 $(VENV)/install.log >&2; exit 1; }
 	@rm -f $(VENV)/.installed-* && touch $@
+
+$(LOCK):
+	@echo "setup: no lock for EXTRAS=$(EXTRAS): run 'make lock' after adding it there" >&2; exit 1
+
+# Re-resolve the locks from pyproject.toml, keeping every pin that still fits (the existing output
+# is uv's preference); the smaller sets are constrained by the full one so all images agree.
+lock:
+	@test -x $(VENV)/bin/uv || $(PY) -m pip install -q 'uv>=0.9,<1'
+	$(LOCK_COMPILE) pyproject.toml requirements/build.in --extra api --extra worker --extra dev \
+		-o requirements/api-worker-dev.txt
+	$(LOCK_COMPILE) pyproject.toml requirements/build.in --extra api --extra worker \
+		-c requirements/api-worker-dev.txt -o requirements/api-worker.txt
+	$(LOCK_COMPILE) pyproject.toml requirements/build.in --extra api \
+		-c requirements/api-worker-dev.txt -o requirements/api.txt
+	$(LOCK_COMPILE) --no-deps requirements/robosuite.in -o requirements/robosuite.txt
 
 services: setup
 	@if deploy/scripts/services.sh status $(SERVICES_DIR) >/dev/null 2>&1; then \

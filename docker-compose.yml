@@ -15,8 +15,13 @@ x-dream-env: &dream-env
   DREAM_S3_ENDPOINT: minio:9000
   DREAM_S3_ACCESS_KEY: ${DREAM_S3_ACCESS_KEY:?set DREAM_S3_ACCESS_KEY}
   DREAM_S3_SECRET_KEY: ${DREAM_S3_SECRET_KEY:?set DREAM_S3_SECRET_KEY}
+  # Presigned download URLs are signed by the read-only account minio-init creates, never root.
+  DREAM_S3_PRESIGN_ACCESS_KEY: ${DREAM_S3_PRESIGN_ACCESS_KEY:?set DREAM_S3_PRESIGN_ACCESS_KEY}
+  DREAM_S3_PRESIGN_SECRET_KEY: ${DREAM_S3_PRESIGN_SECRET_KEY:?set DREAM_S3_PRESIGN_SECRET_KEY}
   DREAM_S3_BUCKET: ${DREAM_S3_BUCKET:-dream}
   DREAM_S3_SECURE: "false"
+  # Encrypts webhook signing secrets at rest (services/core/secretbox.py).
+  DREAM_SECRETS_KEY: ${DREAM_SECRETS_KEY:?set DREAM_SECRETS_KEY}
   DREAM_API_URL: http://api:8000
   DREAM_MIGRATIONS_DIR: /app/migrations
 
@@ -85,8 +90,10 @@ services:
       retries: 20
     restart: unless-stopped
 
+  # The last MinIO release before the commit deploy/scripts/install-deps.sh builds for the tests
+  # (no release tag exists for that commit); the image also carries the `mc` client.
   minio:
-    image: minio/minio:${MINIO_IMAGE_TAG:-latest}
+    image: minio/minio:${MINIO_IMAGE_TAG:-RELEASE.2025-10-15T17-29-55Z}
     command: ["server", "/data", "--console-address", ":9001"]
     environment:
       MINIO_ROOT_USER: ${DREAM_S3_ACCESS_KEY:?set DREAM_S3_ACCESS_KEY}
@@ -102,9 +109,10 @@ services:
       retries: 20
     restart: unless-stopped
 
-  # One-shot: creates the bucket the app expects (the app does not create it).
+  # One-shot, idempotent: creates the bucket the app expects (the app does not create it) and
+  # the presign account: a MinIO user whose only policy is s3:GetObject on that bucket.
   minio-init:
-    image: minio/minio:${MINIO_IMAGE_TAG:-latest}
+    image: minio/minio:${MINIO_IMAGE_TAG:-RELEASE.2025-10-15T17-29-55Z}
     depends_on:
       minio:
         condition: service_healthy
@@ -112,9 +120,18 @@ services:
       S3_ACCESS_KEY: ${DREAM_S3_ACCESS_KEY:?set DREAM_S3_ACCESS_KEY}
       S3_SECRET_KEY: ${DREAM_S3_SECRET_KEY:?set DREAM_S3_SECRET_KEY}
       S3_BUCKET: ${DREAM_S3_BUCKET:-dream}
-    entrypoint: ["sh", "-c"]
+      PRESIGN_ACCESS_KEY: ${DREAM_S3_PRESIGN_ACCESS_KEY:?set DREAM_S3_PRESIGN_ACCESS_KEY}
+      PRESIGN_SECRET_KEY: ${DREAM_S3_PRESIGN_SECRET_KEY:?set DREAM_S3_PRESIGN_SECRET_KEY}
+    entrypoint: ["sh", "-ec"]
     command:
-      - mc alias set dream http://minio:9000 "$$S3_ACCESS_KEY" "$$S3_SECRET_KEY" >/dev/null && mc mb --ignore-existing "dream/$$S3_BUCKET"
+      - |
+        mc alias set dream http://minio:9000 "$$S3_ACCESS_KEY" "$$S3_SECRET_KEY" >/dev/null
+        mc mb --ignore-existing "dream/$$S3_BUCKET"
+        printf '{"Version":"2012-10-17","Statement":[{"Effect":"Allow","Action":["s3:GetObject"],"Resource":["arn:aws:s3:::%s/*"]}]}' "$$S3_BUCKET" > /tmp/dream-presign.json
+        mc admin policy create dream dream-presign /tmp/dream-presign.json
+        mc admin user add dream "$$PRESIGN_ACCESS_KEY" "$$PRESIGN_SECRET_KEY"
+        mc admin policy attach dream dream-presign --user "$$PRESIGN_ACCESS_KEY" \
+          || mc admin user info dream "$$PRESIGN_ACCESS_KEY" | grep -q dream-presign
     restart: "no"
 
   # One-shot: Alembic migrations to head before anything else touches the database.

@@ -225,7 +225,8 @@ class IdempotencyKey(Base):
 
 class WebhookEndpoint(Base):
     """A tenant's callback URL and the events it receives. `secret` (whsec_...) signs every
-    delivery; it is returned once at creation and never logged or listed."""
+    delivery; it is returned once at creation, never logged or listed, and stored sealed with
+    DREAM_SECRETS_KEY (services/core/secretbox.py; a plaintext from before is sealed when read)."""
 
     __tablename__ = "webhook_endpoints"
 

@@ -24,6 +24,12 @@ from standardwebhooks import Webhook
 from services.core.dag import JobState
 from services.core.errors import InvalidInput
 from services.core.net import CallbackUrl, checked_addresses, parse_callback_url
+from services.core.secretbox import (
+    DEVELOPMENT_KEY_MATERIAL,
+    SealedSecretError,
+    SecretBox,
+    is_sealed,
+)
 from services.core.webhooks import (
     DATASET_PUBLISHED,
     JOB_FAILED,
@@ -34,7 +40,7 @@ from services.core.webhooks import (
 from services.settings import Settings, get_settings
 from services.store import repo
 from services.store.db import session_scope
-from services.store.models import Job, StageRun, WebhookDelivery, utcnow
+from services.store.models import Job, StageRun, WebhookDelivery, WebhookEndpoint, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +51,42 @@ USER_AGENT = "dream-webhooks/1"
 def new_endpoint_secret() -> str:
     """A Standard Webhooks signing secret: whsec_ + base64 of 32 random bytes."""
     return SECRET_PREFIX + base64.b64encode(secrets.token_bytes(32)).decode()
+
+
+# --- signing secrets at rest: sealed with DREAM_SECRETS_KEY (about 115 characters) ------------
+
+_SECRET_CONTEXT = "webhook_endpoints.secret"
+
+
+def secret_box(settings: Settings) -> SecretBox:
+    """The box that seals endpoint secrets: DREAM_SECRETS_KEY, or outside production (where the
+    settings refuse to start without one) the fixed development key."""
+    if settings.secrets_key is not None:
+        return SecretBox(settings.secrets_key.get_secret_value())
+    if settings.env == "production":
+        raise RuntimeError("DREAM_SECRETS_KEY is required in production")
+    return SecretBox(DEVELOPMENT_KEY_MATERIAL)
+
+
+def seal_endpoint_secret(settings: Settings, secret: str) -> str:
+    """What the webhook_endpoints.secret column stores for a new endpoint's whsec_ secret."""
+    return secret_box(settings).seal(secret, context=_SECRET_CONTEXT)
+
+
+def endpoint_signing_secret(settings: Settings, endpoint: WebhookEndpoint) -> str | None:
+    """The whsec_ secret that signs this endpoint's deliveries; None when the stored token does
+    not open (another DREAM_SECRETS_KEY). A plaintext stored before sealing existed is still
+    read, and sealed in place (the caller's transaction commits it)."""
+    box = secret_box(settings)
+    if not is_sealed(endpoint.secret):
+        plain = endpoint.secret
+        endpoint.secret = box.seal(plain, context=_SECRET_CONTEXT)
+        return plain
+    try:
+        return box.open(endpoint.secret, context=_SECRET_CONTEXT)
+    except SealedSecretError as exc:
+        log.error("webhook endpoint %s: %s", endpoint.id, exc)
+        return None
 
 
 # --- events (called inside the orchestrator's transaction) ---------------------------------
@@ -218,7 +260,7 @@ def deliver_due(settings: Settings, *, limit: int = 20) -> int:
                 d.created_at,
                 delivery_body(d),
                 e.url,
-                e.secret,
+                endpoint_signing_secret(settings, e),
             )
             for d, e in claimed
         ]
@@ -229,14 +271,17 @@ def deliver_due(settings: Settings, *, limit: int = 20) -> int:
     ) as client:
         for delivery_id, attempt, event_id, event_type, created_at, body, url, secret in work:
             attempted_at = utcnow()
-            result = send_signed(
-                client,
-                url=url,
-                secret=secret,
-                message_id=event_id,
-                body=body,
-                allow_private=settings.webhook_allow_private,
-            )
+            if secret is None:  # nothing is sent unsigned: the attempt fails and is retried
+                result = AttemptResult(None, _UNREADABLE_SECRET, None, 0.0)
+            else:
+                result = send_signed(
+                    client,
+                    url=url,
+                    secret=secret,
+                    message_id=event_id,
+                    body=body,
+                    allow_private=settings.webhook_allow_private,
+                )
             _record(settings, delivery_id, attempt, created_at, attempted_at, result)
             log.info(
                 "webhook delivery %s (%s) attempt %d: %s",
@@ -246,6 +291,9 @@ def deliver_due(settings: Settings, *, limit: int = 20) -> int:
                 result.status_code if result.ok else result.error,
             )
     return len(work)
+
+
+_UNREADABLE_SECRET = "the endpoint's signing secret does not open (was DREAM_SECRETS_KEY changed?)"
 
 
 def _record(

@@ -11,6 +11,8 @@ import httpx
 import pytest
 from standardwebhooks import Webhook
 
+from services.core.secretbox import is_sealed
+from services.store.models import WebhookEndpoint
 from tests.factories.webhook_receiver import webhook_receiver
 from tests.integration.conftest import start_api, stop_process, wait_for
 from tests.integration.helpers import job_finished, node, submit_dag
@@ -60,6 +62,9 @@ def test_job_succeeded_reaches_the_receiver_and_verifies(
         listed = httpx.get(f"{permissive_api.url}/v1/webhooks", headers=tenant.headers).json()
         assert [e["id"] for e in listed["items"]] == [endpoint["id"]]
         assert "secret" not in listed["items"][0]  # shown once, at creation
+        with runtime.session() as s:  # stored sealed (DREAM_SECRETS_KEY), never in clear
+            stored = s.get(WebhookEndpoint, endpoint["id"]).secret
+        assert is_sealed(stored) and endpoint["secret"] not in stored
 
         workers.start("tamp", "wh1", **FAST_DELIVERY)
         job_id = submit_dag(runtime, tenant.tenant_id, small_video, [node("debug_fanout", 2)])

@@ -1,6 +1,6 @@
 """Settings refuse placeholder credentials in production (issue 18 item 8): the broker's Redis
-password, the S3 access key and, with the LLM translator, its key, besides the secrets that
-every non-development environment checks."""
+password, the S3 access key, the secrets key and, with the LLM translator, its key, besides the
+secrets that every non-development environment checks."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ GOOD = {
     "s3_endpoint": "minio:9000",
     "s3_access_key": "dream-service",
     "s3_secret_key": "Lw9-real-secret",
+    "secrets_key": "Pq4-a-real-secrets-key-of-32-chars-or-more",
 }
 
 
@@ -31,6 +32,9 @@ def test_real_credentials_pass():
         ({"broker_url": "rediss://:change-me@redis:6380/0"}, "DREAM_BROKER_URL"),
         ({"s3_access_key": "minioadmin"}, "DREAM_S3_ACCESS_KEY"),
         ({"s3_access_key": ""}, "DREAM_S3_ACCESS_KEY"),
+        ({"secrets_key": None}, "DREAM_SECRETS_KEY"),
+        ({"secrets_key": "change-me"}, "DREAM_SECRETS_KEY"),
+        ({"secrets_key": "too-short-for-a-key"}, "DREAM_SECRETS_KEY"),
         ({"taskspec_translator": "llm"}, "DREAM_LLM_API_KEY"),
         ({"taskspec_translator": "llm", "llm_api_key": "changeme"}, "DREAM_LLM_API_KEY"),
     ],

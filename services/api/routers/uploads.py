@@ -239,7 +239,9 @@ async def create_upload(
             "send the file itself as the body (curl -T FILE or --data-binary @FILE), "
             "not a multipart form",
         )
-    with UPLOAD_SLOTS.hold(tenant.id, settings.max_concurrent_uploads_per_tenant):
+    async with UPLOAD_SLOTS.hold_async(
+        tenant.id, settings.max_concurrent_uploads_per_tenant, redis_url=settings.broker_url
+    ):
         spooled = await spool_upload(
             request.stream(),
             max_video_bytes=settings.max_upload_bytes,

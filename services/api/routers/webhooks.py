@@ -13,7 +13,11 @@ from services.api.deps import RuntimeDep, TenantDep
 from services.core.webhooks import WEBHOOK_EVENTS, validate_event_names
 from services.store import repo
 from services.store.models import WebhookDelivery, WebhookEndpoint
-from services.workers.webhooks import check_callback_url, new_endpoint_secret
+from services.workers.webhooks import (
+    check_callback_url,
+    new_endpoint_secret,
+    seal_endpoint_secret,
+)
 
 router = APIRouter(prefix="/v1/webhooks", tags=["webhooks"])
 
@@ -112,9 +116,10 @@ def create_webhook(body: WebhookCreate, tenant: TenantDep, rt: RuntimeDep) -> We
     events = validate_event_names(body.events)
     target = check_callback_url(body.url, allow_private=rt.settings.webhook_allow_private)
     secret = new_endpoint_secret()
+    sealed = seal_endpoint_secret(rt.settings, secret)  # stored encrypted, shown once below
     with rt.session() as s:
         endpoint = repo.create_webhook_endpoint(
-            s, tenant_id=tenant.id, url=target.callback.url, events=events, secret=secret
+            s, tenant_id=tenant.id, url=target.callback.url, events=events, secret=sealed
         )
         public = _public(endpoint)
     return WebhookCreatedPublic(**public.model_dump(), secret=secret)

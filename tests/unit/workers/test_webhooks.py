@@ -16,12 +16,18 @@ from standardwebhooks import Webhook, WebhookVerificationError
 from services.core.costs import machine_costs
 from services.core.dag import DagNode, Queue
 from services.core.manifest import parse_manifest
+from services.core.secretbox import is_sealed
 from services.store import repo
-from services.store.models import StageRun, WebhookDelivery
+from services.store.models import StageRun, WebhookDelivery, WebhookEndpoint
 from services.workers import orchestrator as orch
 from services.workers.executor import local_tenant_id, open_embedded
 from services.workers.submission import UploadedVideo, sha256_of_file, submit_job
-from services.workers.webhooks import deliver_due, new_endpoint_secret
+from services.workers.webhooks import (
+    deliver_due,
+    endpoint_signing_secret,
+    new_endpoint_secret,
+    seal_endpoint_secret,
+)
 from tests.factories.manifest import make_manifest
 from tests.factories.webhook_receiver import webhook_receiver
 
@@ -201,3 +207,74 @@ def test_deleting_an_endpoint_gives_up_its_pending_deliveries(rt, small_video):
     assert deliver_due(rt.settings) == 0
     run_one_stage_job(rt, small_video)
     assert len(deliveries(rt)) == 1  # a deleted endpoint gets no new events
+
+
+# --- signing secrets at rest (issue 18): sealed with DREAM_SECRETS_KEY --------------------------
+
+
+def add_sealed_endpoint(rt, url: str) -> tuple[str, str]:
+    """As the API creates one: the column holds the sealed token, the caller the plaintext."""
+    secret = new_endpoint_secret()
+    with rt.session() as s:
+        endpoint = repo.create_webhook_endpoint(
+            s,
+            tenant_id=local_tenant_id(rt),
+            url=url,
+            events=["job.succeeded"],
+            secret=seal_endpoint_secret(rt.settings, secret),
+        )
+        return endpoint.id, secret
+
+
+def stored_secret(rt, endpoint_id: str) -> str:
+    with rt.session() as s:
+        return s.get(WebhookEndpoint, endpoint_id).secret
+
+
+def test_a_sealed_secret_is_not_stored_in_clear_and_still_signs(rt, small_video):
+    with webhook_receiver([204]) as receiver:
+        endpoint_id, secret = add_sealed_endpoint(rt, receiver.url)
+        run_one_stage_job(rt, small_video)
+        assert deliver_due(rt.settings) == 1
+    stored = stored_secret(rt, endpoint_id)
+    assert is_sealed(stored) and secret not in stored and len(stored) <= 128  # String(128)
+    [got] = receiver.requests
+    assert Webhook(secret).verify(got.body, got.headers)["type"] == "job.succeeded"
+
+
+def test_a_plaintext_secret_from_before_sealing_is_read_and_sealed_in_place(rt, small_video):
+    with webhook_receiver([204]) as receiver:
+        endpoint_id, secret = add_endpoint(rt, receiver.url)  # stored in clear, as before
+        assert stored_secret(rt, endpoint_id) == secret
+        run_one_stage_job(rt, small_video)
+        assert deliver_due(rt.settings) == 1
+    [got] = receiver.requests
+    Webhook(secret).verify(got.body, got.headers)
+    stored = stored_secret(rt, endpoint_id)
+    assert is_sealed(stored) and secret not in stored
+    assert endpoint_signing_secret(rt.settings, _endpoint(rt, endpoint_id)) == secret
+
+
+def _endpoint(rt, endpoint_id: str) -> WebhookEndpoint:
+    with rt.session() as s:
+        endpoint = s.get(WebhookEndpoint, endpoint_id)
+        s.expunge(endpoint)
+        return endpoint
+
+
+def test_another_secrets_key_sends_nothing_and_records_why(tmp_path, small_video):
+    first = open_embedded(tmp_path / "rt", webhook_allow_private=True, secrets_key="a" * 32)
+    with webhook_receiver([204]) as receiver:
+        add_sealed_endpoint(first, receiver.url)
+        run_one_stage_job(first, small_video)
+        other = open_embedded(tmp_path / "rt", webhook_allow_private=True, secrets_key="b" * 32)
+        assert deliver_due(other.settings) == 1
+    assert receiver.requests == []  # never sent unsigned or signed with a wrong secret
+    [row] = deliveries(other)
+    assert row.status == "pending" and "DREAM_SECRETS_KEY" in row.attempts_log[0]["error"]
+
+
+def test_production_without_a_secrets_key_cannot_seal(rt):
+    production = rt.settings.model_copy(update={"env": "production", "secrets_key": None})
+    with pytest.raises(RuntimeError, match="DREAM_SECRETS_KEY"):
+        seal_endpoint_secret(production, new_endpoint_secret())

@@ -70,8 +70,11 @@ def test_the_secret_comes_from_settings_and_placeholders_are_refused():
     assert session_signer(Settings(env="development", session_secret=None)) is not None
     assert session_signer(Settings(env="test", session_secret=None)) is None  # refused
     production = Settings(
-        env="production", session_secret=SECRET, broker_url="redis://:r3al-pass@127.0.0.1:6379/0"
-    )  # production also needs a real broker password (tests/unit/test_settings.py)
+        env="production",
+        session_secret=SECRET,
+        broker_url="redis://:r3al-pass@127.0.0.1:6379/0",
+        secrets_key="x" * 32,
+    )  # production also needs a real broker password and secrets key (tests/unit/test_settings.py)
     assert session_signer(production) is not None
     for placeholder in ("change-me", "secret", "short"):
         with pytest.raises(ValueError, match="DREAM_SESSION_SECRET"):
