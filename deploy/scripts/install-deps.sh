@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Installs what `make test` / `make services` need and is missing: Debian packages and a
-# cached MinIO server binary. Idempotent: a second run only checks. `--embedded` installs only
+# Installs what `make test` / `make services` need and is missing: Debian packages and
+# cached MinIO and toxiproxy server binaries (toxiproxy: the fault tests' network faults). Idempotent: a second run only checks. `--embedded` installs only
 # what an embedded run (`make demo`, `dream run`) needs: no servers, no MinIO build.
 set -euo pipefail
 
@@ -10,6 +10,8 @@ embedded=false
 MINIO_VERSION="${MINIO_VERSION:-v0.0.0-20260212201848-7aac2a2c5b7c}"
 CACHE_DIR="${DREAM_CACHE_DIR:-$HOME/.cache/dream}"
 MINIO_BIN="$CACHE_DIR/bin/minio-$MINIO_VERSION"
+TOXIPROXY_VERSION="${TOXIPROXY_VERSION:-v2.11.0}"
+TOXIPROXY_BIN="$CACHE_DIR/bin/toxiproxy-server-$TOXIPROXY_VERSION"
 
 installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q "install ok installed"; }
 need_pkgs=()
@@ -38,5 +40,11 @@ if ! $embedded && [ ! -x "$MINIO_BIN" ]; then
   mkdir -p "$CACHE_DIR/bin" "$CACHE_DIR/gobuild"
   GOBIN="$CACHE_DIR/gobuild" go install "github.com/minio/minio@$MINIO_VERSION" >&2
   mv "$CACHE_DIR/gobuild/minio" "$MINIO_BIN"
+fi
+if ! $embedded && [ ! -x "$TOXIPROXY_BIN" ]; then
+  echo "install-deps: building toxiproxy $TOXIPROXY_VERSION from the Go module proxy (about 1 min, cached in $CACHE_DIR)" >&2
+  mkdir -p "$CACHE_DIR/bin" "$CACHE_DIR/gobuild"
+  GOBIN="$CACHE_DIR/gobuild" go install "github.com/Shopify/toxiproxy/v2/cmd/server@$TOXIPROXY_VERSION" >&2
+  mv "$CACHE_DIR/gobuild/server" "$TOXIPROXY_BIN"
 fi
 echo "install-deps: ok" >&2

@@ -7,6 +7,12 @@
 #   services.sh stop DIR     stop them (tolerates already-stopped ones) and remove DIR
 #                            (keep it with KEEP_SERVICES_DIR=1)
 #   services.sh status DIR   which are up (exit 0 only when all three are)
+#   services.sh stop-one DIR NAME   stop one of them (postgres|redis|minio), keeping its data
+#   services.sh start-one DIR NAME  start it again on the same port with the same credentials
+#                            (the fault tests' server restarts; redis comes back empty)
+#
+# A toxiproxy server (the fault tests' network faults) starts beside them when its binary
+# exists (TOXIPROXY_BIN, default: the one install-deps.sh caches): DREAM_TOXIPROXY_URL.
 #
 # Knobs: MINIO_BIN (default: the binary deploy/scripts/install-deps.sh caches, from
 # MINIO_VERSION and DREAM_CACHE_DIR), PG_BIN_DIR (default: newest
@@ -17,6 +23,8 @@ set -euo pipefail
 MINIO_VERSION="${MINIO_VERSION:-v0.0.0-20260212201848-7aac2a2c5b7c}"
 CACHE_DIR="${DREAM_CACHE_DIR:-$HOME/.cache/dream}"
 MINIO_BIN="${MINIO_BIN:-$CACHE_DIR/bin/minio-$MINIO_VERSION}"
+TOXIPROXY_VERSION="${TOXIPROXY_VERSION:-v2.11.0}"
+TOXIPROXY_BIN="${TOXIPROXY_BIN:-$CACHE_DIR/bin/toxiproxy-server-$TOXIPROXY_VERSION}"
 SERVICES_TIMEOUT="${SERVICES_TIMEOUT:-60}"
 MARKER=".dream-services"
 
@@ -24,7 +32,7 @@ log() { echo "services: $*" >&2; }
 die() { echo "services: error: $*" >&2; exit 1; }
 
 usage() {
-  echo "usage: $0 {start|stop|status} DIR" >&2
+  echo "usage: $0 {start|stop|status} DIR | {stop-one|start-one} DIR {postgres|redis|minio}" >&2
   exit 2
 }
 
@@ -223,6 +231,16 @@ pg_stop() {
   fi
 }
 
+pg_start_again() {  # the same data directory, port and password
+  local dir="$1" bin port logf="$1/pg/postgres.log"
+  bin="$(state_get "$dir" pg_bin)"
+  port="$(state_get "$dir" pg_port)"
+  log "postgres: starting again on 127.0.0.1:$port"
+  as_pg "$bin/pg_ctl" -D "$dir/pg/data" -l "$logf" -w -t "$SERVICES_TIMEOUT" start >/dev/null 2>&1 \
+    && wait_for postgres "$logf" - "$bin/pg_isready" -q -h 127.0.0.1 -p "$port" \
+    || { show_log_tail "$logf"; die "postgres did not start again"; }
+}
+
 pg_status() {
   local dir="$1" port bin
   port="$(state_get "$dir" pg_port)"
@@ -289,6 +307,17 @@ redis_stop() {
       kill "$pid" 2>/dev/null || true
     fi
   fi
+}
+
+redis_start_again() {  # the same port and password; the queues come back empty
+  local dir="$1" port rdir="$1/redis" logf="$1/redis/redis.log"
+  port="$(state_get "$dir" redis_port)"
+  log "redis: starting again on 127.0.0.1:$port"
+  redis-server "$rdir/secret.conf" --port "$port" --bind 127.0.0.1 --save "" \
+    --appendonly no --daemonize yes --dir "$rdir" --logfile "$logf" \
+    --pidfile "$rdir/redis.pid" >/dev/null 2>>"$logf" || true
+  REDISCLI_AUTH="$(redis_pass "$dir")" wait_for redis "$logf" - redis_ping "$port" \
+    || { show_log_tail "$logf"; die "redis did not start again"; }
 }
 
 redis_status() {
@@ -377,16 +406,69 @@ minio_stop() {
   fi
 }
 
+minio_start_again() {  # the same data, ports and credentials
+  local dir="$1" mdir="$1/minio" logf="$1/minio/minio.log" port console user pass pid
+  port="$(state_get "$dir" minio_port)"
+  console="$(state_get "$dir" minio_console_port)"
+  user="$(sed -n 's/^export DREAM_S3_ACCESS_KEY=//p' "$dir/env")"
+  pass="$(sed -n 's/^export DREAM_S3_SECRET_KEY=//p' "$dir/env")"
+  log "minio: starting again on 127.0.0.1:$port"
+  MINIO_ROOT_USER="$user" MINIO_ROOT_PASSWORD="$pass" MINIO_UPDATE=off MINIO_BROWSER=on \
+    nohup "$MINIO_BIN" server "$mdir/data" --quiet \
+      --address "127.0.0.1:$port" --console-address "127.0.0.1:$console" \
+      </dev/null >>"$logf" 2>&1 &
+  pid=$!
+  echo "$pid" >"$mdir/minio.pid"
+  wait_for minio "$logf" "$pid" minio_ready "$port" \
+    || { show_log_tail "$logf"; die "minio did not start again"; }
+}
+
 minio_status() {
   local port
   port="$(state_get "$1" minio_port)"
   [ -n "$port" ] && minio_ready "$port" >/dev/null 2>&1
 }
 
+# --------------------------------------------------------------------------- toxiproxy
+
+TOXIPROXY_PORT=""
+
+toxiproxy_ready() { curl -fsS -o /dev/null --max-time 2 "http://127.0.0.1:$1/version"; }
+
+toxiproxy_start() {  # optional: only when its binary is there (install-deps.sh builds it)
+  local dir="$1" tdir="$1/toxiproxy" pid
+  if [ ! -x "$TOXIPROXY_BIN" ]; then
+    log "toxiproxy: $TOXIPROXY_BIN not found (run deploy/scripts/install-deps.sh); not started"
+    return 0
+  fi
+  mkdir -p "$tdir"
+  TOXIPROXY_PORT="$(free_ports 1)"
+  log "toxiproxy: starting on 127.0.0.1:$TOXIPROXY_PORT"
+  nohup "$TOXIPROXY_BIN" -host 127.0.0.1 -port "$TOXIPROXY_PORT" </dev/null \
+    >>"$tdir/toxiproxy.log" 2>&1 &
+  pid=$!
+  echo "$pid" >"$tdir/toxiproxy.pid"
+  if ! wait_for toxiproxy "$tdir/toxiproxy.log" "$pid" toxiproxy_ready "$TOXIPROXY_PORT"; then
+    show_log_tail "$tdir/toxiproxy.log"
+    return 1
+  fi
+  echo "toxiproxy_port=$TOXIPROXY_PORT" >>"$dir/state"
+}
+
+toxiproxy_stop() {
+  local pid
+  pid="$(cat "$1/toxiproxy/toxiproxy.pid" 2>/dev/null || true)"
+  if pid_alive_as "$pid" toxiproxy; then
+    log "toxiproxy: stopping"
+    kill "$pid" 2>/dev/null || true
+  fi
+}
+
 # ---------------------------------------------------------------------------- commands
 
 stop_all() {
   local dir="$1"
+  toxiproxy_stop "$dir"
   minio_stop "$dir"
   redis_stop "$dir"
   pg_stop "$dir"
@@ -431,6 +513,7 @@ cmd_start() {
   pg_start "$dir"
   redis_start "$dir"
   minio_start "$dir"
+  toxiproxy_start "$dir"
 
   local q_dir
   q_dir="$(printf '%q' "$dir")"
@@ -444,6 +527,8 @@ export DREAM_S3_BUCKET=dream
 export DREAM_S3_SECURE=false
 export DREAM_ENV=development
 export DREAM_SERVICES_DIR=$q_dir"
+  [ -z "$TOXIPROXY_PORT" ] || envtext="$envtext
+export DREAM_TOXIPROXY_URL=http://127.0.0.1:$TOXIPROXY_PORT"
   (umask 077 && printf '%s\n' "$envtext" >"$dir/env")
   trap - EXIT
   log "all up in $((SECONDS - t0))s; env in $dir/env; stop with: $0 stop $dir"
@@ -477,10 +562,26 @@ cmd_status() {
   return "$all"
 }
 
-[ $# -eq 2 ] || usage
-case "$1" in
-  start) cmd_start "$2" ;;
-  stop) cmd_stop "$2" ;;
-  status) cmd_status "$2" ;;
+cmd_one() {  # cmd_one stop|start DIR NAME
+  local dir
+  dir="$(abs_dir "$2")"
+  [ -f "$dir/$MARKER" ] || die "$dir was not made by services.sh start (no $MARKER)"
+  case "$1:$3" in
+    stop:postgres) pg_stop "$dir" ;;
+    stop:redis) redis_stop "$dir" ;;
+    stop:minio) minio_stop "$dir" ;;
+    start:postgres) pg_start_again "$dir" ;;
+    start:redis) redis_start_again "$dir" ;;
+    start:minio) minio_start_again "$dir" ;;
+    *) usage ;;
+  esac
+}
+
+case "${1:-}:$#" in
+  start:2) cmd_start "$2" ;;
+  stop:2) cmd_stop "$2" ;;
+  status:2) cmd_status "$2" ;;
+  stop-one:3) cmd_one stop "$2" "$3" ;;
+  start-one:3) cmd_one start "$2" "$3" ;;
   *) usage ;;
 esac

@@ -13,7 +13,13 @@ from services.store.objects import ObjectInfo, ObjectStore
 
 def staging_prefix(job_id: str, stage: str, shard: int, attempt: int) -> str:
     """Where attempt `attempt` of a shard writes: attempts/{job}/{stage}/{shard}/{attempt}/."""
-    return f"attempts/{job_id}/{stage}/{shard}/{attempt}/"
+    return f"{attempts_prefix(job_id, stage, shard)}{attempt}/"
+
+
+def attempts_prefix(job_id: str, stage: str, shard: int) -> str:
+    """Every attempt's staging of a shard: attempts/{job}/{stage}/{shard}/ (deleted once one
+    attempt's outputs are promoted: a killed attempt never deletes its own)."""
+    return f"attempts/{job_id}/{stage}/{shard}/"
 
 
 def shard_prefix(job_id: str, stage: str, shard: int) -> str:

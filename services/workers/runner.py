@@ -13,6 +13,7 @@ from datetime import datetime
 from functools import cached_property
 from pathlib import Path
 
+from sqlalchemy import event
 from sqlalchemy.exc import (
     DataError,
     DBAPIError,
@@ -34,11 +35,17 @@ from services.core.errors import (
 )
 from services.core.manifest import WorkspaceManifest
 from services.settings import Settings
-from services.store.db import session_scope
+from services.store.db import get_engine, session_scope
 from services.store.models import Job, StageRun, utcnow
 from services.store.objects import ObjectStore, object_store_from_settings
 from services.workers import orchestrator
-from services.workers.attempt_outputs import AttemptStore, promote, shard_prefix, staging_prefix
+from services.workers.attempt_outputs import (
+    AttemptStore,
+    attempts_prefix,
+    promote,
+    shard_prefix,
+    staging_prefix,
+)
 from services.workers.orchestrator import ShardRef
 from services.workers.registry import ShardContext, StageRegistry, load_stages, scratch_dir
 
@@ -63,12 +70,40 @@ class Runtime:
 
 
 def build_runtime(settings: Settings, *, worker_kind: str = "cpu") -> Runtime:
+    _bound_idle_transactions(settings)
     return Runtime(
         settings,
         object_store_from_settings(settings),
         load_stages(settings.extra_stage_modules),
         worker_kind,
     )
+
+
+# The floor of the idle-in-transaction bound below: a promotion copies objects while it holds
+# the shard's row lock, idle between statements.
+MIN_IDLE_IN_TRANSACTION_S = 30.0
+
+
+_bounded_urls: set[str] = set()
+
+
+def _bound_idle_transactions(settings: Settings) -> None:
+    """A worker stopped inside a transaction (SIGSTOP, a frozen VM, a partition) would hold
+    its row locks and the reconciler's advisory lock for as long as it is stopped: the
+    reconciler skips locked rows and no other worker could take its shards over. Postgres
+    ends a session idle in a transaction for max(lease_s, 30 s), which frees them."""
+    url = settings.database_url
+    if not url.startswith("postgresql") or url in _bounded_urls:
+        return
+    timeout_ms = int(max(settings.lease_s, MIN_IDLE_IN_TRANSACTION_S) * 1000)
+
+    def set_timeout(dbapi_conn, _record) -> None:
+        with dbapi_conn.cursor() as cur:
+            cur.execute(f"SET idle_in_transaction_session_timeout = {timeout_ms}")
+        dbapi_conn.commit()
+
+    event.listen(get_engine(url), "connect", set_timeout)
+    _bounded_urls.add(url)
 
 
 @dataclass
@@ -266,7 +301,15 @@ def execute_shard(
         error = exc
     wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
     costs = machine_costs(wall_s, cpu_s, rt.worker_kind)
-    shard = _Attempt(rt, stage_run_id, worker_id, claim.attempt, own, staging)
+    shard = _Attempt(
+        rt,
+        stage_run_id,
+        worker_id,
+        claim.attempt,
+        own,
+        staging,
+        attempts_prefix(ctx_args["job_id"], ctx_args["stage"], ctx_args["shard"]),
+    )
     try:
         if isinstance(error, ShardStopped):
             return shard.stopped(str(error), costs)
@@ -315,6 +358,8 @@ class _Attempt:
     attempt: int
     own: str
     staging: str
+    every_staging: str  # all attempts' staging of the shard
+    promoted: bool = False  # this attempt's completion (and promotion) is committed
 
     def stopped(self, reason: str, costs) -> ShardResult:
         log.warning("shard %s attempt %d stopped: %s", self.stage_run_id, self.attempt, reason)
@@ -328,18 +373,23 @@ class _Attempt:
         return ShardResult("stopped", message=reason)
 
     def discard_staging(self) -> None:
-        """The staged outputs are not needed any more (promoted, failed or refused)."""
+        """The staged outputs are not needed any more (promoted, failed or refused); once this
+        attempt's are promoted, neither are those of the attempts lost before it (killed
+        workers leave theirs behind)."""
         try:
-            self.rt.store.delete_prefix(self.staging)
+            self.rt.store.delete_prefix(self.every_staging if self.promoted else self.staging)
         except Exception as exc:  # leftovers only cost space
             log.warning("staged outputs %s not deleted: %s", self.staging, exc)
 
     def record(self, outcome, error, costs, wall_s: float, cpu_s: float) -> ShardResult:
         if error is None:
             try:
-                return self._complete(outcome, costs, wall_s, cpu_s)
+                result = self._complete(outcome, costs, wall_s, cpu_s)
             except DataError as exc:  # the database refuses a value: permanent, with its reason
                 error = StageError(f"its result cannot be recorded: {_db_reason(exc)}")
+            else:
+                self.promoted = result.outcome == "succeeded"
+                return result
         return _record_failure(
             self.rt, self.stage_run_id, self.attempt, error, costs, wall_s, cpu_s
         )

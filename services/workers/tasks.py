@@ -10,6 +10,8 @@ import os
 from collections.abc import Sequence
 from functools import lru_cache
 
+from sqlalchemy.exc import InterfaceError, OperationalError
+
 from services.settings import get_settings
 from services.workers.celery_app import RECONCILE_TASK, RUN_SHARD_TASK, enqueue, get_celery
 from services.workers.orchestrator import ShardRef, find_stalled_shards, take_reconciler_lead
@@ -39,10 +41,30 @@ def enqueue_all(refs) -> None:
             )
 
 
-@app.task(name=RUN_SHARD_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True)
-def run_shard(stage_run_id: int) -> str:
+# A database that cannot be reached while a message is handled (its claim, or recording past
+# the runner's retries): the message is sent again after a backoff instead of being dropped
+# (the shard's row decides what the next delivery does; the reconciler is the slower net).
+DB_UNREACHABLE_RETRIES = 8
+
+
+@app.task(
+    bind=True,
+    name=RUN_SHARD_TASK,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    ignore_result=True,
+    max_retries=DB_UNREACHABLE_RETRIES,
+)
+def run_shard(self, stage_run_id: int) -> str:
     rt = worker_runtime()
-    result = execute_shard(rt, int(stage_run_id))
+    try:
+        result = execute_shard(rt, int(stage_run_id))
+    except (OperationalError, InterfaceError) as exc:
+        countdown = min(2.0**self.request.retries, 30.0)
+        log.warning(
+            "shard %s: database unreachable, resent in %g s: %s", stage_run_id, countdown, exc
+        )
+        raise self.retry(exc=exc, countdown=countdown) from exc
     if result.outcome == "retry":
         for ref in result.ready:
             enqueue(ref, countdown=result.retry_in_s)
