@@ -28,6 +28,7 @@ from sqlalchemy import select, text
 
 from bench._machine import machine_info
 from bench._servers import ProcessGroup, Started, run_server_bench
+from services.core.dag import Queue
 from services.reconstruction.frames import probe_video
 from services.settings import Settings
 from services.store import repo
@@ -411,13 +412,46 @@ def _with_cpu(hammer, api: Started, *args) -> dict:
     return {**result, "cpu": cpu}
 
 
+# The job whose status is measured: this many debug_fanout shards (+ one debug_collect) on a
+# queue no benchmark worker consumes, so it stays queued with ~100 stage rows.
+STATUS_JOB_SHARDS = 100
+STATUS_JOB_QUEUE = Queue.RENDER
+
+
+def submit_status_job(rt: Runtime, tenant_id: str, video: Path, shards: int) -> str:
+    dag = [node("debug_fanout", shards=shards, queue=STATUS_JOB_QUEUE),
+           node("debug_collect", after=("debug_fanout",), queue=STATUS_JOB_QUEUE)]
+    return submit_dag(rt, tenant_id, video, dag)
+
+
+def direct_sql_read(rt: Runtime, job_id: str, repeats: int = 300) -> dict:
+    """The baseline: the job row and its stage rows read with one SQLAlchemy Core query each
+    from this process, one at a time (no HTTP, no report building)."""
+    latencies = []
+    engine = get_engine(rt.settings.database_url)
+    job_q = select(Job.__table__).where(Job.__table__.c.id == job_id)
+    stages = StageRun.__table__
+    rows_q = select(stages).where(stages.c.job_id == job_id).order_by(stages.c.id)
+    with engine.connect() as conn:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            conn.execute(job_q).all()
+            rows = conn.execute(rows_q).all()
+            latencies.append(time.perf_counter() - t0)
+            conn.rollback()
+    return {"requests": repeats, "concurrency": 1, "stage_rows": len(rows),
+            **_percentiles(latencies)}
+
+
 def measure_status_latency(api: Started, url: str, api_key: str, job_id: str, total: int,
-                           concurrency: int) -> dict:
+                           concurrency: int, rt: Runtime | None = None) -> dict:
     headers = {"Authorization": f"Bearer {api_key}"}
     job = httpx.get(f"{url}/v1/jobs/{job_id}", headers=headers, timeout=30)
     job.raise_for_status()
+    etag = job.headers.get("etag")
     out: dict = {"job_stage_rows": len(job.json()["stages"]),
                  "job_response_bytes": len(job.content),
+                 "etag": etag,
                  "client": "h11 over asyncio streams, one keep-alive connection per task"}
     for client, hammer in (("h11", _hammer_h11), ("httpx_shared_pool", _hammer_httpx)):
         healthz = _with_cpu(hammer, api, url + "/healthz", {}, total, concurrency)
@@ -427,9 +461,17 @@ def measure_status_latency(api: Started, url: str, api_key: str, job_id: str, to
                   "p50_ratio": round(status["p50_ms"] / healthz["p50_ms"], 2),
                   "p99_ratio": round(status["p99_ms"] / healthz["p99_ms"], 2)}
         if client == "h11":
+            result["job_list"] = _with_cpu(hammer, api, f"{url}/v1/jobs?limit=50", headers,
+                                           total, concurrency)
+            if etag:  # a watcher that revalidates: 304 while nothing changed
+                result["job_status_if_none_match"] = _with_cpu(
+                    hammer, api, f"{url}/v1/jobs/{job_id}", {**headers, "If-None-Match": etag},
+                    total, concurrency)
             out.update(result)
         else:
             out[client] = result
+    if rt is not None:
+        out["direct_sql"] = direct_sql_read(rt, job_id)
     serial = min(total, 300)  # unloaded: one request at a time
     out["serial_h11"] = {
         "healthz": _with_cpu(_hammer_h11, api, url + "/healthz", {}, serial, 1),
@@ -637,6 +679,7 @@ def run(config: BenchConfig) -> dict:
 
     results: dict = {
         "benchmark": "backbone",
+        "load_average": {"start": [round(x, 2) for x in os.getloadavg()]},
         "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": {**machine_info(WEB_STACK), "hostname": socket.gethostname(),
                     "memory_gib": round(psutil.virtual_memory().total / 1024**3, 1)},
@@ -659,6 +702,11 @@ def run(config: BenchConfig) -> dict:
             "Upload baseline: the same file put into MinIO with S3ObjectStore.put_file from "
             "the benchmark process (before and after the API upload); ratio = API MiB/s / "
             "direct MiB/s.",
+            "Status job: debug_fanout x 100 + debug_collect on a queue no bench worker "
+            "consumes (queued, ~100 stage rows); job_status_if_none_match sends the ETag of "
+            "its first GET (304 while unchanged); job_list is GET /v1/jobs?limit=50; "
+            "direct_sql reads the job row and its stage rows with SQLAlchemy Core from the "
+            "bench process one at a time (no HTTP, no report).",
             "Status latency: client and server share this machine's CPUs; /healthz through the "
             "same client at the same concurrency is the framework + client floor. The main "
             "client is h11 over asyncio streams (one keep-alive connection per task, ~0.1 ms "
@@ -710,9 +758,10 @@ def run(config: BenchConfig) -> dict:
         print("upload done", flush=True)
 
         api, url = kept
+        status_job = submit_status_job(rt, tenant_id, small, STATUS_JOB_SHARDS)
+        upload_jobs.append(status_job)  # cancelled at the end like the upload jobs
         results["status_latency"] = measure_status_latency(
-            api, url, api_key, main_result["job_id"], config.status_requests,
-            config.concurrency)
+            api, url, api_key, status_job, config.status_requests, config.concurrency, rt)
         group.stop(api)
         print("status latency done", flush=True)
 
@@ -725,6 +774,7 @@ def run(config: BenchConfig) -> dict:
         for path in group_dir.glob("*.mp4"):
             path.unlink(missing_ok=True)
     results["logs_dir"] = str(group_dir)
+    results["load_average"]["end"] = [round(x, 2) for x in os.getloadavg()]
     return results
 
 
@@ -754,7 +804,9 @@ def print_table(r: dict) -> None:
     ]
     for client, block in (("h11", lat), ("httpx pool", lat["httpx_shared_pool"]),
                           ("h11, 1 at a time", lat["serial_h11"])):
-        for name in ("healthz", "job_status"):
+        for name in ("healthz", "job_status", "job_status_if_none_match", "job_list"):
+            if name not in block:
+                continue
             x = block[name]
             rows.append((f"GET {name} ({client})",
                          f"p50 {x['p50_ms']:.1f}  p95 {x['p95_ms']:.1f}  p99 {x['p99_ms']:.1f}  "
@@ -764,6 +816,12 @@ def print_table(r: dict) -> None:
                          f"{x['cpu']['api_cpu_ms_per_request']} ms "
                          f"CPU/req, {x['cpu']['cpu_cores_by_role'].get('api', 0)} cores; "
                          f"others {x['cpu']['other_processes_cores']}"))
+    if "direct_sql" in lat:
+        x = lat["direct_sql"]
+        rows.append(("direct SQL read, 1 at a time", f"p50 {x['p50_ms']:.2f}  p99 "
+                     f"{x['p99_ms']:.2f} ms ({x['stage_rows']} stage rows)"))
+    rows.append(("load average", f"{r['load_average']['start']} -> "
+                                 f"{r['load_average']['end']}"))
     for n in (1, 2):
         x = orch[f"workers_{n}"]
         rows.append((f"orchestrator {n} worker", f"{x['tasks']} tasks in "

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
@@ -16,7 +17,7 @@ import typer
 from tqdm import tqdm
 
 from services.cli.app import _echo_invalid, _setup_logging, app
-from services.cli.client import _client, _fail_http, _print_job, _watch
+from services.cli.client import TERMINAL, _client, _fail_http, _print_job, _watch
 from services.core.errors import InvalidInput
 from services.core.manifest import parse_manifest
 from services.dataset.contact_sheet import write_contact_sheet
@@ -70,8 +71,70 @@ def submit(
         job = resp.json()
         _print_job(job)
         if watch:
-            job = _watch(client, job["id"])
+            job = watch_events(client, job["id"])
             raise typer.Exit(0 if job["status"] == "succeeded" else 1)
+
+
+# A dropped event stream is reopened this many times before the watch gives up on it.
+WATCH_RECONNECTS = 5
+
+
+def sse_events(lines: Iterable[str]) -> Iterator[tuple[str, str]]:
+    """(event, data) of a text/event-stream body given line by line; comments are skipped."""
+    event, data = "message", []
+    for line in lines:
+        if not line:
+            if data:
+                yield event, "\n".join(data)
+            event, data = "message", []
+        elif line.startswith(":"):
+            continue
+        else:
+            name, _, value = line.partition(":")
+            value = value.removeprefix(" ")
+            if name == "event":
+                event = value
+            elif name == "data":
+                data.append(value)
+
+
+def watch_events(client: httpx.Client, job_id: str) -> dict:
+    """Follows a job over `GET /v1/jobs/{id}/events` (Server-Sent Events: the server pushes a
+    summary when a stage's counts change; no polling), printing each; returns the final report.
+    Against a server without the stream it polls instead (`_watch`)."""
+    url = f"/v1/jobs/{job_id}/events"
+    for _ in range(WATCH_RECONNECTS):
+        try:
+            with client.stream("GET", url, timeout=httpx.Timeout(30, read=60)) as resp:
+                if resp.status_code in (404, 405) and not _job_missing(resp):
+                    return _watch(client, job_id)  # an older server: no event stream
+                if resp.status_code != 200:
+                    resp.read()
+                    _fail_http(resp)
+                for event, data in sse_events(resp.iter_lines()):
+                    if event == "job":
+                        _print_job(json.loads(data))
+                    elif event in ("done", "gone"):
+                        break
+        except httpx.TransportError:
+            time.sleep(1.0)  # the stream dropped (server restart, proxy): open it again
+            continue
+        final = client.get(f"/v1/jobs/{job_id}")
+        if final.status_code != 200:
+            _fail_http(final)
+        job = final.json()
+        if job["status"] in TERMINAL:
+            return job
+    return _watch(client, job_id)
+
+
+def _job_missing(resp: httpx.Response) -> bool:
+    """A 404 of the route itself says 'Not Found'; the job's own 404 names the job."""
+    resp.read()
+    try:
+        return "job " in str(resp.json().get("detail", ""))
+    except ValueError:
+        return False
 
 
 @app.command()
@@ -80,9 +143,18 @@ def status(
     api: str | None = None,
     key: str | None = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
+    watch: Annotated[
+        bool, typer.Option("--watch", help="follow the job over its event stream to its end")
+    ] = False,
 ) -> None:
-    """Show a job's state, stages and costs."""
+    """Show a job's state, stages and costs; with --watch, follow it until it finishes (exit
+    status 0 when it succeeded)."""
     with _client(api, key) as client:
+        if watch:
+            job = watch_events(client, job_id)
+            if as_json:
+                typer.echo(json.dumps(job, indent=2))
+            raise typer.Exit(0 if job["status"] == "succeeded" else 1)
         resp = client.get(f"/v1/jobs/{job_id}")
         if resp.status_code != 200:
             _fail_http(resp)

@@ -110,6 +110,7 @@ def run_render(
         inputs.cameras,
         size=(params.width, params.height),
         background_rgb=BACKGROUND_RGB,
+        static_background=True,  # the fixed camera's background rendered once per shard
     )
     total = sum(len(d) for d in inputs.episodes)
     done = 0

@@ -38,6 +38,10 @@ from services.robots.link_meshes import robot_link_meshes
 Array = npt.NDArray[np.float64]
 SH_C0 = 0.28209479177387814
 DEFAULT_LINK_RGB = (0.82, 0.82, 0.80)
+# Static-background compositing: the background goes in front of the robot and objects only
+# where its expected depth is nearer by more than this (a reconstructed support's Gaussians
+# spread a centimetre or so about its surface; whatever rests on it is in front of it).
+DEPTH_MARGIN_M = 0.03
 
 
 def recolor(g: GaussianSet, rgb: Sequence[float], *, multiply: bool = False) -> GaussianSet:
@@ -212,8 +216,16 @@ class FrameComposer:
         backend: str = "auto",
         background_rgb: Sequence[float] = (0.0, 0.0, 0.0),
         near_m: float = 0.02,
+        static_background: bool = False,
     ) -> None:
         self.splats, self.robot, self.backend = splats, robot, backend
+        # The fixed camera never moves and the background never changes: with
+        # static_background, it is rendered once (first frame) and each frame renders only
+        # the robot and objects over it (see `_front_over_background`).
+        self.static_background = static_background
+        self.depth_margin_m = DEPTH_MARGIN_M
+        self._front_layer: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._full: list[torch.Tensor] | None = None  # [background | robot + objects] rows
         self.kin = RobotKinematics(robot)
         self.background_rgb = tuple(background_rgb)
         self.near_m = near_m
@@ -269,24 +281,90 @@ class FrameComposer:
     ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
         """(front, wrist) uint8 (H, W, 3) images of one frame (wrist black when the
         manifest has no wrist camera)."""
-        g, links = self.compose(q, gripper_opening, object_poses)
-        front = self._image(g, self.front)
+        fg, links = self.compose(q, gripper_opening, object_poses, background=False)
         wrist_cam = self.wrist_camera(links)
+        g = (
+            self._with_background(fg)
+            if wrist_cam is not None or not self.static_background
+            else None
+        )
+        if self.static_background:
+            front = _to_uint8(self._front_over_background(fg))
+        else:
+            front = self._image(g, self.front)
         wrist = self._image(g, wrist_cam) if wrist_cam is not None else np.zeros_like(front)
         return front, wrist
 
-    def _image(self, g: GaussianSet, camera: Camera) -> npt.NDArray[np.uint8]:
-        out = self.render_view(g, camera)
-        return (out.rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+    def _with_background(self, fg: GaussianSet) -> GaussianSet:
+        """concat_gaussians([background, fg]) (the same values in the same order), written
+        into buffers that keep the background's rows from frame to frame: only the moving
+        rows are copied per frame. The set is valid until the next call."""
+        bg = self.splats.background
+        degree = max(bg.sh_degree, fg.sh_degree)
+        fg = fg if fg.sh_degree == degree else fg.with_sh_degree(degree)
+        n_bg, n = len(bg), len(bg) + len(fg)
+        if bg.dtype != fg.dtype or bg.device != fg.device:
+            return concat_gaussians([bg, fg])
+        if (
+            self._full is None
+            or self._full[0].shape[0] != n
+            or self._full[4].shape[1] != fg.sh.shape[1]
+        ):
+            bgp = bg if bg.sh_degree == degree else bg.with_sh_degree(degree)
+            self._full = [
+                torch.empty((n, *t.shape[1:]), dtype=t.dtype, device=t.device)
+                for t in bgp.tensors()
+            ]
+            for buf, t in zip(self._full, bgp.tensors(), strict=True):
+                buf[:n_bg] = t
+        for buf, t in zip(self._full, fg.tensors(), strict=True):
+            buf[n_bg:] = t
+        return GaussianSet(*self._full)
 
-    def render_view(self, g: GaussianSet, camera: Camera):
+    def _front_over_background(self, fg: GaussianSet) -> torch.Tensor:
+        """The fixed camera's (H, W, 3) rgb: the robot and objects rendered alone, blended
+        over the background rendered once. Per pixel, the moving Gaussians go in front of the
+        background unless the background's expected depth is nearer than theirs by more than
+        depth_margin_m (then behind it). Exact where every moving Gaussian of a pixel is in
+        front of every background Gaussian of it (or behind all of them), up to float
+        rounding and the transmittance cut-off; approximate where the two interleave in depth
+        -- where an object or the robot's base rests on the support, and background Gaussians
+        within the margin in front of the moving ones -- where one layer is put wholly in
+        front of the other (tests/unit/renderer/test_compose.py bounds the difference to the
+        full render)."""
+        if self._front_layer is None:
+            out = self.render_view(self.splats.background, self.front)
+            self._front_layer = (out.rgb.double(), 1.0 - out.alpha.double(), out.depth)
+        bg_rgb, bg_trans, bg_depth = self._front_layer
+        out = self.render_view(fg, self.front, background=(0.0, 0.0, 0.0))
+        fg_rgb, fg_trans = out.rgb.double(), 1.0 - out.alpha.double()
+        colour = torch.tensor(self.background_rgb, dtype=torch.float64)
+        fg_first = fg_rgb + fg_trans[..., None] * bg_rgb
+        bg_first = (bg_rgb - bg_trans[..., None] * colour) + bg_trans[..., None] * (
+            fg_rgb + fg_trans[..., None] * colour
+        )
+        in_front = (out.depth <= bg_depth + self.depth_margin_m) | (bg_trans >= 1.0)
+        return torch.where(in_front[..., None], fg_first, bg_first)
+
+    def _image(self, g: GaussianSet, camera: Camera) -> npt.NDArray[np.uint8]:
+        return _to_uint8(self.render_view(g, camera).rgb)
+
+    def render_view(
+        self, g: GaussianSet, camera: Camera, *, background: Sequence[float] | None = None
+    ):
         """Render g from camera, leaving out Gaussians nearer than near_m (a real wrist camera
-        sees nothing of the gripper parts touching its lens, nor does pybullet's)."""
+        sees nothing of the gripper parts touching its lens, nor does pybullet's);
+        background: the colour behind everything (default: the composer's)."""
         z = camera_depths(g, camera)
         if bool((z < self.near_m).any()):
             g = subset(g, z >= self.near_m)
+        colour = self.background_rgb if background is None else background
         with torch.no_grad():
-            return render(g, camera, backend=self.backend, background=self.background_rgb)
+            return render(g, camera, backend=self.backend, background=colour)
+
+
+def _to_uint8(rgb: torch.Tensor) -> npt.NDArray[np.uint8]:
+    return (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
 
 
 def camera_depths(g: GaussianSet, camera: Camera) -> torch.Tensor:

@@ -233,40 +233,83 @@ def advance_job(
     distinct succeeded shard ids in the database, under a lock on the job row, so a shard
     delivered twice can never release its successors twice. `available`=None skips the
     availability check (used at creation; the check happens when a stage becomes ready)."""
+    return _advance(session, job_id=job_id, available=available, max_inflight=max_inflight)[0]
+
+
+@dataclass(frozen=True)
+class _StageCounts:
+    """A job's shards by stage: in flight, failed, distinct succeeded shard ids, PENDING (and
+    of those, not yet ready): what advance_job decides from, in one grouped query."""
+
+    in_flight: int
+    failed: int
+    done: dict[str, int]
+    pending: dict[str, int]
+    unready: dict[str, int]
+
+
+def _stage_counts(session: Session, job_id: str) -> _StageCounts:
+    rows = session.execute(
+        select(
+            StageRun.stage,
+            StageRun.state,
+            StageRun.ready_at.is_(None),
+            func.count(),
+            func.count(func.distinct(StageRun.shard)),
+        )
+        .where(StageRun.job_id == job_id)
+        .group_by(StageRun.stage, StageRun.state, StageRun.ready_at.is_(None))
+    ).all()
+    in_flight = failed = 0
+    done: dict[str, int] = {}
+    pending: dict[str, int] = {}
+    unready: dict[str, int] = {}
+    for stage, state, not_ready, count, distinct_shards in rows:
+        if state in (StageState.QUEUED, StageState.RUNNING):
+            in_flight += count
+        elif state == StageState.FAILED:
+            failed += count
+        elif state == StageState.SUCCEEDED:
+            # distinct per (ready_at null/not null) group: a shard id succeeds in one row only
+            done[stage] = done.get(stage, 0) + distinct_shards
+        elif state == StageState.PENDING:
+            pending[stage] = pending.get(stage, 0) + count
+            if not_ready:
+                unready[stage] = unready.get(stage, 0) + count
+    return _StageCounts(in_flight, failed, done, pending, unready)
+
+
+def _advance(
+    session: Session,
+    *,
+    job_id: str,
+    available: set[str] | frozenset[str] | None,
+    max_inflight: int | None,
+) -> tuple[list[ShardRef], set[str]]:
+    """advance_job, and the queues whose held shards it released (a caller about to release
+    the same queue again need not: that would find no room)."""
     job = _lock_job(session, job_id)
     if job is None or job.status in TERMINAL_JOB_STATES:
-        return []
+        return [], set()
     now = utcnow()
     nodes = [DagNode.from_dict(d) for d in job.dag]
 
-    in_flight = session.scalar(
-        select(func.count())
-        .select_from(StageRun)
-        .where(
-            StageRun.job_id == job_id,
-            StageRun.state.in_([StageState.QUEUED, StageState.RUNNING]),
-        )
-    )
-    failed = session.scalars(
-        select(StageRun)
-        .where(StageRun.job_id == job_id, StageRun.state == StageState.FAILED)
-        .order_by(StageRun.id)
-        .limit(1)
-    ).first()
-    if failed is not None:
+    counts = _stage_counts(session, job_id)
+    in_flight = counts.in_flight
+    if counts.failed:
         # Nothing new starts; shards already queued or running finish (their outputs are kept
         # for a retry), then the job fails with the first failure's reason.
         if not in_flight:
+            failed = session.scalars(
+                select(StageRun)
+                .where(StageRun.job_id == job_id, StageRun.state == StageState.FAILED)
+                .order_by(StageRun.id)
+                .limit(1)
+            ).first()
             _fail_job(session, job, _failure_reason(failed), now)
-        return []
+        return [], set()
 
-    done_counts = dict(
-        session.execute(
-            select(StageRun.stage, func.count(func.distinct(StageRun.shard)))
-            .where(StageRun.job_id == job_id, StageRun.state == StageState.SUCCEEDED)
-            .group_by(StageRun.stage)
-        ).all()
-    )
+    done_counts = counts.done
     done = {n.stage for n in nodes if done_counts.get(n.stage, 0) >= n.shards}
     for node in nodes:
         if node.stage in ELASTIC_STAGES and node.stage in done:
@@ -274,21 +317,32 @@ def advance_job(
             if isinstance(verdict, str):
                 if not in_flight:
                     _fail_job(session, job, verdict, now)
-                return []
+                return [], set()
             if verdict:
                 done.discard(node.stage)  # its new PENDING shards are released below
+                counts.pending[node.stage] = counts.pending.get(node.stage, 0) + verdict
     if len(done) == len(nodes):
         job.status = JobState.SUCCEEDED
         job.finished_at = now
         job.error = None
         emit_job_finished(session, job=job)  # the outbox row commits with the terminal state
-        return []
+        return [], set()
 
     made_ready = 0
     queues: list[str] = []
     unavailable: StageRun | None = None
     for node in nodes:
         if node.stage in done or not all(dep in done for dep in node.after):
+            continue
+        if not counts.pending.get(node.stage):
+            continue
+        stage_available = available is None or node.stage in available
+        if stage_available and not counts.unready.get(node.stage):
+            # Every PENDING shard of it is ready already (held by the fairness cap): nothing to
+            # mark; its queue is released below like a newly ready one.
+            made_ready += counts.pending[node.stage]
+            if str(node.queue) not in queues:
+                queues.append(str(node.queue))
             continue
         pending = session.scalars(
             select(StageRun)
@@ -317,14 +371,14 @@ def advance_job(
             queues.append(str(node.queue))
     if unavailable is not None and not made_ready and not in_flight:
         _fail_job(session, job, _failure_reason(unavailable), now)
-        return []
+        return [], set()
     session.flush()
     ready: list[ShardRef] = []
     for queue in queues:
         ready += release_held_shards(
             session, tenant_id=job.tenant_id, queue=queue, max_inflight=max_inflight
         )
-    return ready
+    return ready, set(queues)
 
 
 def _extend_elastic(session: Session, job: Job, node: DagNode, now: datetime) -> int | str:
@@ -582,9 +636,11 @@ def _advance_and_release(
 ) -> list[ShardRef]:
     """After a shard left its queue: advance its job, then hand its slot in the queue to the
     tenant's oldest held shard (of any of its jobs)."""
-    refs = advance_job(session, job_id=row.job_id, available=available, max_inflight=max_inflight)
+    refs, released = _advance(
+        session, job_id=row.job_id, available=available, max_inflight=max_inflight
+    )
     job = session.get(Job, row.job_id)
-    if job is None:
+    if job is None or row.queue in released:
         return refs
     more = release_held_shards(
         session, tenant_id=job.tenant_id, queue=row.queue, max_inflight=max_inflight

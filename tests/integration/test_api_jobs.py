@@ -6,11 +6,13 @@ from __future__ import annotations
 import hashlib
 import json
 import subprocess
+import time
 
 import httpx
 import pytest
 from sqlalchemy import func, select
 
+from services.cli.jobs import sse_events
 from services.store.models import CostEntry, Job, StageRun
 from tests.factories.manifest import make_manifest
 from tests.factories.video import make_video, truncate_file
@@ -360,3 +362,83 @@ def test_deployment_stills_are_stored_with_the_job(api, make_tenant, runtime, sm
             timeout=60,
         )
     assert bad.status_code == 422 and "wrist_still is not a PNG or JPEG" in bad.text
+
+
+def test_job_status_etag_answers_304_and_a_change_shows_within_the_ttl(
+    api, make_tenant, small_video, runtime
+):
+    from services.api.job_status import STATUS_TTL_S
+    from services.workers import orchestrator
+
+    tenant = make_tenant()
+    job_id = _post(api, tenant, small_video, make_manifest(until="ingest")).json()["id"]
+    url = f"{api.url}/v1/jobs/{job_id}"
+    first = httpx.get(url, headers=tenant.headers)
+    etag = first.headers["etag"]
+    assert first.status_code == 200 and first.json()["status"] == "queued"
+    same = httpx.get(url, headers={**tenant.headers, "If-None-Match": etag})
+    assert same.status_code == 304 and same.content == b"" and same.headers["etag"] == etag
+    listed = httpx.get(f"{api.url}/v1/jobs", headers=tenant.headers)
+    assert listed.headers["etag"] and listed.json()["items"][0]["status"] == "queued"
+    # Another tenant's key never gets this tenant's cached report (the key holds the tenant).
+    assert httpx.get(url, headers=make_tenant("other").headers).status_code == 404
+
+    with runtime.session() as s:  # a change the API process does not see happen
+        orchestrator.cancel_job(s, job=s.get(Job, job_id))
+    deadline = time.monotonic() + STATUS_TTL_S + 0.05
+    fresh = httpx.get(url, headers={**tenant.headers, "If-None-Match": etag})
+    while fresh.status_code == 304 and time.monotonic() < deadline:
+        time.sleep(0.05)
+        fresh = httpx.get(url, headers={**tenant.headers, "If-None-Match": etag})
+    assert fresh.status_code == 200 and fresh.json()["status"] == "cancelled"
+    assert fresh.headers["etag"] != etag
+    relisted = httpx.get(f"{api.url}/v1/jobs", headers=tenant.headers).json()
+    assert relisted["items"][0]["status"] == "cancelled"  # the list's TTL has passed too
+
+
+def test_job_events_stream_pushes_the_change_then_done(api, make_tenant, small_video):
+    tenant = make_tenant()
+    job_id = _post(api, tenant, small_video, make_manifest(until="ingest")).json()["id"]
+    seen: list[tuple[str, dict]] = []
+    with httpx.Client(base_url=api.url, headers=tenant.headers, timeout=30) as client:
+        with client.stream("GET", f"/v1/jobs/{job_id}/events") as resp:
+            assert resp.status_code == 200
+            assert resp.headers["content-type"].startswith("text/event-stream")
+            for event, data in sse_events(resp.iter_lines()):
+                seen.append((event, json.loads(data)))
+                if event == "job" and len(seen) == 1:
+                    assert client.post(f"/v1/jobs/{job_id}/cancel").status_code == 200
+                if event == "done":
+                    break
+        missing = client.get("/v1/jobs/job_nosuch/events")
+    assert [e for e, _ in seen] == ["job", "job", "done"]
+    assert seen[0][1]["status"] == "queued" and seen[0][1]["id"] == job_id
+    assert {s["state"] for s in seen[0][1]["stage_summary"]} == {"queued"}
+    assert seen[1][1]["status"] == "cancelled" and seen[2][1] == {"status": "cancelled"}
+    assert "stages" not in seen[0][1]  # the summary, not the whole report
+    assert missing.status_code == 404
+
+
+def test_cli_status_watch_follows_the_stream_to_the_end(api, make_tenant, small_video, runtime):
+    import sys
+
+    from bench._servers import child_env
+    from services.workers import orchestrator
+
+    tenant = make_tenant()
+    job_id = _post(api, tenant, small_video, make_manifest(until="ingest")).json()["id"]
+    watcher = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "status", job_id, "--watch",
+         "--api", api.url, "--key", tenant.key],
+        env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        first = watcher.stdout.readline()  # the first event is printed: the stream is open
+        assert f"job {job_id}  queued" in first, first + watcher.stderr.read()
+        with runtime.session() as s:
+            orchestrator.cancel_job(s, job=s.get(Job, job_id))
+        out, err = watcher.communicate(timeout=60)
+    finally:
+        watcher.kill()
+    assert watcher.returncode == 1, err  # not succeeded
+    assert f"job {job_id}  cancelled" in out

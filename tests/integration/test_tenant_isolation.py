@@ -149,6 +149,7 @@ class Case:
 CASES: dict[tuple[str, str], Case] = {
     ("GET", "/v1/jobs/{job_id}"): Case("/v1/jobs/{o.job_id}"),
     ("GET", "/v1/jobs/{job_id}/artifacts"): Case("/v1/jobs/{o.job_id}/artifacts"),
+    ("GET", "/v1/jobs/{job_id}/events"): Case("/v1/jobs/{o.job_id}/events"),
     ("GET", "/v1/jobs/{job_id}/dataset"): Case("/v1/jobs/{o.job_id}/dataset", owner_status=409),
     ("GET", "/v1/jobs/{job_id}/costs"): Case("/v1/jobs/{o.job_id}/costs"),
     ("GET", "/v1/jobs/{job_id}/costs.svg"): Case("/v1/jobs/{o.job_id}/costs.svg"),
@@ -244,14 +245,15 @@ class _Client:
         self.csrf = re.search(r'name="csrf_token" value="([^"]+)"', page.text).group(1)
 
     def send(self, method: str, case: Case, path: str) -> httpx.Response:
+        client = self.ui if case.ui else self.api
+        if path.endswith("/events"):  # a stream: the status line is all this test needs
+            with client.stream("GET", path) as response:
+                response.read() if response.status_code != 200 else None
+                return response
         if not case.ui:
             return self.api.request(method, path)
         if method == "POST":
             return self.ui.post(path, data={"csrf_token": self.csrf})
-        if path.endswith("/events"):  # a stream: the status line is all this test needs
-            with self.ui.stream("GET", path) as response:
-                response.read() if response.status_code != 200 else None
-                return response
         return self.ui.get(path)
 
     def close(self) -> None:

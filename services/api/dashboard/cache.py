@@ -45,9 +45,10 @@ class TtlCache(Generic[K, V]):
             hit = self._fresh(key)  # computed by the thread we waited for
             if hit is not None:
                 return hit[1]
+            started = self._clock()  # a value is never served later than ttl_s after its read
             value = compute()
             with self._guard:
-                self._values[key] = (self._clock() + self.ttl_s, value)
+                self._values[key] = (started + self.ttl_s, value)
                 self._values.move_to_end(key)
                 while len(self._values) > self._max:
                     old, _ = self._values.popitem(last=False)
@@ -62,6 +63,12 @@ class TtlCache(Generic[K, V]):
     def invalidate(self, key: K) -> None:
         with self._guard:
             self._values.pop(key, None)
+
+    def invalidate_matching(self, predicate: Callable[[K], bool]) -> None:
+        """Drops every cached key for which `predicate` is true (O(entries))."""
+        with self._guard:
+            for key in [k for k in self._values if predicate(k)]:
+                del self._values[key]
 
     def _fresh(self, key: K) -> tuple[float, V] | None:
         with self._guard:

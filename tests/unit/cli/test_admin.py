@@ -4,12 +4,14 @@ API from the very next request."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
+from services.api import job_status
 from services.api.app import create_app
 from services.cli.main import app as dream
 from services.settings import get_settings
@@ -50,7 +52,9 @@ def test_a_revoked_key_is_refused_by_the_api_at_once(rt, by):
         result = revoke({"id": key_id, "prefix": prefix, "key": plaintext}[by])
         assert result.exit_code == 0, result.output
         assert f"key {key_id}" in result.output and "revoked" in result.output
-        # The same app, no restart: the next request with the key is refused.
+        # The same app, no restart: refused once the status routes' key cache (KEY_TTL_S,
+        # 0.5 s: services/api/job_status.py) has let the key's last answer go.
+        time.sleep(job_status.KEY_TTL_S)
         assert client.get("/v1/jobs", headers=headers).status_code == 401
         kept = {"Authorization": f"Bearer {other}"}
         assert client.get("/v1/jobs", headers=kept).status_code == 200

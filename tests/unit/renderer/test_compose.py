@@ -69,3 +69,47 @@ def test_frames_render_both_cameras_with_objects_at_their_poses():
     assert depth[0] > 0 and 0 <= u < SIZE[0] and 0 <= v < SIZE[1]
     pixel = front[v, u].astype(int)
     assert pixel[2] > pixel[0] + 60  # the blue block is drawn where it was put
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(((a.astype(np.float64) - b.astype(np.float64)) ** 2).mean()) / 255.0**2
+    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def test_static_background_compositing_matches_the_full_render():
+    """The fixed camera's background rendered once with the robot and objects composited
+    over it per frame stays within 40 dB PSNR of rendering everything per frame, on frames
+    where the block rests on the support (the two layers interleave there) or is carried;
+    the wrist camera, always rendered in full, is the same image bit for bit, and without
+    static_background the front image is the plain render of the composed set."""
+    _, scene, robot, comp = setup()
+    size = (320, 240)
+    full = FrameComposer(
+        comp.splats, robot, _manifest().cameras, size=size, background_rgb=(0.6,) * 3
+    )
+    fast = FrameComposer(
+        comp.splats, robot, _manifest().cameras, size=size, background_rgb=(0.6,) * 3,
+        static_background=True,
+    )  # fmt: skip
+    block = scene.object("blue_block")
+    rest = np.array([0.45, 0.05, block.size_m[2] / 2])
+    frames = [
+        (np.asarray(robot.home), 1.0, rest),
+        (np.asarray(robot.home) + 0.2, 0.5, rest + np.array([0.05, -0.1, 0.0])),
+        (np.asarray(robot.home) - 0.15, 0.0, rest + np.array([0.0, 0.0, 0.12])),
+    ]
+    for q, opening, position in frames:
+        poses = {"blue_block": (position, np.array([1.0, 0.0, 0.0, 0.0]))}
+        ref_front, ref_wrist = full.render_frame(q, opening, poses)
+        front, wrist = fast.render_frame(q, opening, poses)
+        assert _psnr(front, ref_front) >= 40.0
+        np.testing.assert_array_equal(wrist, ref_wrist)
+        g, _ = full.compose(q, opening, poses)
+        np.testing.assert_array_equal(ref_front, full._image(g, full.front))
+        background_only = (fast._front_layer[0].clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        assert (np.abs(front.astype(int) - background_only).max(-1) > 50).sum() > 500
+
+
+@cache
+def _manifest():
+    return parse_manifest((EXAMPLE / "manifest.json").read_text())
