@@ -53,6 +53,11 @@ class Settings(BaseSettings):
     probe_timeout_s: float = Field(default=30.0, gt=0)
     probe_memory_bytes: int = Field(default=1024**3, ge=256 * 1024**2)
     max_concurrent_uploads_per_tenant: int = Field(default=4, ge=1)
+    # Object meshes uploaded with a job (object_mesh.<name>): limits read before loading.
+    max_mesh_bytes: int = Field(default=64 * 1024**2, gt=0)
+    max_mesh_triangles: int = Field(default=500_000, gt=0)
+    max_mesh_vertices: int = Field(default=500_000, gt=0)
+    max_mesh_texture_pixels: int = Field(default=4096 * 4096, gt=0)
     presign_expiry_s: int = Field(default=3600, ge=60, le=7 * 24 * 3600)
     # Batches (POST /v1/batches): more lines is a 413 before any job is made; so is a bigger body.
     max_batch_lines: int = Field(default=1000, gt=0)
@@ -113,6 +118,10 @@ class Settings(BaseSettings):
     session_secret: SecretStr | None = None
     session_ttl_s: int = Field(default=8 * 3600, ge=60, le=30 * 24 * 3600)
 
+    # Encrypts secrets kept at rest (webhook signing secrets; services/core/secretbox.py). Required
+    # in production (>= 32 characters); unset elsewhere: a fixed development key, not a secret.
+    secrets_key: SecretStr | None = None
+
     @model_validator(mode="after")
     def _presign_key_is_a_pair(self):
         if bool(self.s3_presign_access_key) != bool(self.s3_presign_secret_key.get_secret_value()):
@@ -149,7 +158,8 @@ class Settings(BaseSettings):
 
     def _refuse_placeholder_credentials(self) -> None:
         """Production only: every credential is real (the broker's password, the S3 access
-        key, the LLM key when that translator is chosen), not just the secrets above."""
+        key, the secrets key, the LLM key when that translator is chosen), not just the secrets
+        above."""
         broker = make_url(self.broker_url) if "://" in self.broker_url else None
         if (
             broker is not None
@@ -159,6 +169,12 @@ class Settings(BaseSettings):
             raise ValueError("DREAM_BROKER_URL has no or a placeholder Redis password; set one")
         if self.s3_endpoint and self.s3_access_key.lower() in _PLACEHOLDER_SECRETS:
             raise ValueError("DREAM_S3_ACCESS_KEY is a placeholder; set a real access key")
+        secrets_key = self.secrets_key.get_secret_value() if self.secrets_key else ""
+        if secrets_key.lower() in _PLACEHOLDER_SECRETS or len(secrets_key) < 32:
+            raise ValueError(
+                "DREAM_SECRETS_KEY is unset, a placeholder or shorter than 32 characters; set a "
+                "random one (python -c 'import secrets; print(secrets.token_urlsafe(32))')"
+            )
         if self.taskspec_translator == "llm" and (
             self.llm_api_key is None
             or self.llm_api_key.get_secret_value().lower() in _PLACEHOLDER_SECRETS

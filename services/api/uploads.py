@@ -2,17 +2,19 @@
 it is counted, hashed and sniffed, so an oversized or non-video upload is refused before it is
 buffered in full (memory stays flat whatever the file size). Part headers are capped, unknown
 parts refused, every byte counted against one limit, and disk writes run off the event loop;
-stills are refused above a pixel limit read from their header; uploads per tenant are capped."""
+stills are refused above a pixel limit read from their header; uploads per tenant are capped
+across API processes (upload_slots.py).
+Object parts (`object_mesh.<name>`, `object_video.<name>`) stream to files of their own, their
+bytes counted with the video's against the upload limit, each sniffed."""
 
 from __future__ import annotations
 
 import hashlib
 import io
+import re
 import tempfile
-import threading
 import warnings
-from collections.abc import AsyncIterator, Iterator
-from contextlib import contextmanager
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +22,8 @@ from PIL import Image
 from python_multipart.multipart import MultipartParser, MultipartState, parse_options_header
 from starlette.concurrency import run_in_threadpool
 
+from services.api.upload_slots import TooManyUploads, UploadSlots  # noqa: F401 (re-exported)
+from services.assets.uploaded import sniff_mesh
 from services.core.errors import DreamError, InvalidInput, NotAVideoError
 from services.reconstruction.frames import (
     SNIFF_BYTES,
@@ -43,7 +47,10 @@ MAX_STILL_PIXELS = 50_000_000
 MAX_PART_HEADER_BYTES = 16 * 1024
 MAX_PART_HEADER_LINE = 4096
 MAX_PART_HEADERS = 8
-KNOWN_PARTS = ("video", "manifest", *STILL_PARTS)
+KNOWN_PARTS = ("video", "manifest", *STILL_PARTS, "object_mesh.<name>", "object_video.<name>")
+# A user's object: a mesh file or a short orbit video, named by objects[].asset "upload:<name>".
+OBJECT_PART = re.compile(r"^object_(mesh|video)\.([A-Za-z0-9_-]{1,64})$")
+MAX_OBJECT_PARTS = 16
 # Parsing (which writes and hashes the video) runs in a worker thread on batches this large.
 PARSE_BATCH_BYTES = 64 * 1024
 
@@ -58,14 +65,6 @@ def sniff_image(head: bytes) -> str | None:
 
 class UploadTooLarge(DreamError):
     """Maps to HTTP 413."""
-
-
-class TooManyUploads(InvalidInput):
-    """The tenant already has its limit of uploads in flight: HTTP 429 with Retry-After (the
-    app's InvalidInput handler reads status_code and retry_after_s)."""
-
-    status_code = 429
-    retry_after_s = 5
 
 
 def check_still_pixels(data: bytes, *, name: str, max_pixels: int = MAX_STILL_PIXELS) -> None:
@@ -114,46 +113,7 @@ def video_limits(settings: Settings) -> VideoLimits:
     )
 
 
-class UploadSlots:
-    """At most `limit` uploads in flight per tenant in this API process; beyond it
-    TooManyUploads. Thread-safe (routes run on the loop and in the thread pool)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._in_flight: dict[str, int] = {}
-
-    @contextmanager
-    def hold(self, tenant_id: str, limit: int) -> Iterator[None]:
-        with self._lock:
-            held = self._in_flight.get(tenant_id, 0)
-            if held >= limit:
-                message = (
-                    f"this tenant already has {held} uploads in flight, the limit "
-                    f"(DREAM_MAX_CONCURRENT_UPLOADS_PER_TENANT) is {limit}; retry shortly"
-                )
-                raise TooManyUploads(
-                    message,
-                    errors=[
-                        {
-                            "path": "body",
-                            "message": message,
-                            "limit": "DREAM_MAX_CONCURRENT_UPLOADS_PER_TENANT",
-                            "value": held + 1,
-                        }
-                    ],
-                )
-            self._in_flight[tenant_id] = held + 1
-        try:
-            yield
-        finally:
-            with self._lock:
-                left = self._in_flight[tenant_id] - 1
-                if left:
-                    self._in_flight[tenant_id] = left
-                else:
-                    del self._in_flight[tenant_id]
-
-
+# Shared by every API process through the broker's Redis (services/api/upload_slots.py).
 UPLOAD_SLOTS = UploadSlots()
 
 
@@ -165,6 +125,77 @@ class ParsedUpload:
     size: int
     sha256: str
     stills: dict[str, bytes] = field(default_factory=dict)
+    objects: dict[str, ObjectPart] = field(default_factory=dict)
+
+    def discard(self) -> None:
+        """Deletes the local files (the video and the object parts)."""
+        self.video_path.unlink(missing_ok=True)
+        for part in self.objects.values():
+            part.path.unlink(missing_ok=True)
+
+
+@dataclass
+class ObjectPart:
+    """An object part on local disk: `object_mesh.<name>` / `object_video.<name>`, its sniffed
+    format ("glb", "obj", ... for a mesh; "mp4", "matroska", ... for a video), size, sha256."""
+
+    part: str
+    path: Path
+    filename: str
+    size: int
+    sha256: str
+    format: str
+
+    @property
+    def kind(self) -> str:
+        return OBJECT_PART.match(self.part).group(1)
+
+    @property
+    def name(self) -> str:
+        return OBJECT_PART.match(self.part).group(2)
+
+
+class _ObjectSpool:
+    def __init__(self, tmp_dir: Path | None, part: str, filename: str) -> None:
+        self.part, self.filename = part, filename
+        self.tmp = tempfile.NamedTemporaryFile(prefix="dream-object-", dir=tmp_dir, delete=False)
+        self.path = Path(self.tmp.name)
+        self.size = 0
+        self.hash = hashlib.sha256()
+        self.head = b""
+        self.format: str | None = None
+
+    def write(self, chunk: bytes) -> None:
+        self.size += len(chunk)
+        self.hash.update(chunk)
+        if len(self.head) < 4096:
+            self.head += chunk[: 4096 - len(self.head)]
+        self.tmp.write(chunk)
+
+    def sniff(self) -> Exception | None:
+        """None when the bytes are what the part says, else the error naming the part."""
+        self.tmp.close()
+        found = describe_bytes(self.head[:SNIFF_BYTES])
+        if self.part.startswith("object_video."):
+            self.format = sniff_video_container(self.head[:SNIFF_BYTES])
+            if self.format is None:
+                return NotAVideoError(
+                    f"{self.part} is not a video: found {found}",
+                    errors=[{"path": f"body.{self.part}", "message": "not a video"}],
+                )
+            return None
+        self.format = sniff_mesh(self.head, self.filename)
+        if self.format is None:
+            return InvalidInput(
+                f"{self.part} is not a mesh (GLB, glTF, OBJ, PLY, STL): found {found}",
+                errors=[{"path": f"body.{self.part}", "message": "not a mesh"}],
+            )
+        return None
+
+    def done(self) -> ObjectPart:
+        return ObjectPart(
+            self.part, self.path, self.filename, self.size, self.hash.hexdigest(), self.format
+        )
 
 
 @dataclass
@@ -194,6 +225,9 @@ class _State:
         self.manifest = bytearray()
         self.manifest_seen = False
         self.stills: dict[str, bytearray] = {}
+        self.objects: dict[str, _ObjectSpool] = {}
+        self.object_bytes = 0
+        self.tmp_dir = tmp_dir
         self.error: Exception | None = None
 
     # --- parser callbacks (errors are stored, then raised after write() returns) -------------
@@ -236,6 +270,14 @@ class _State:
             if self.part.name in self.stills:
                 self.error = InvalidInput(f"more than one {self.part.name!r} part")
             self.stills[self.part.name] = bytearray()
+        elif OBJECT_PART.match(self.part.name):
+            if self.part.name in self.objects:
+                self.error = InvalidInput(f"more than one {self.part.name!r} part")
+            elif len(self.objects) >= MAX_OBJECT_PARTS:
+                self.error = InvalidInput(f"more than {MAX_OBJECT_PARTS} object parts")
+            else:
+                spool = _ObjectSpool(self.tmp_dir, self.part.name, self.part.filename)
+                self.objects[self.part.name] = spool
         elif self.error is None:
             self.error = InvalidInput(
                 f"unknown form part {self.part.name!r}: the parts are {', '.join(KNOWN_PARTS)}",
@@ -248,7 +290,7 @@ class _State:
         chunk = data[start:end]
         if self.part.name == "video":
             self.video_size += len(chunk)
-            if self.video_size > self.max_video:
+            if self.video_size + self.object_bytes > self.max_video:
                 self.error = UploadTooLarge(
                     f"video is larger than the limit of {self.max_video} bytes"
                 )
@@ -270,10 +312,21 @@ class _State:
                 self.error = UploadTooLarge(
                     f"{self.part.name} is larger than {MAX_STILL_BYTES} bytes"
                 )
+        elif self.part.name in self.objects:
+            self.object_bytes += len(chunk)
+            if self.video_size + self.object_bytes > self.max_video:
+                self.error = UploadTooLarge(
+                    f"the video and object parts are larger than the limit of {self.max_video} "
+                    "bytes together"
+                )
+                return
+            self.objects[self.part.name].write(chunk)
 
     def on_part_end(self) -> None:
         if self.part.name == "video" and not self.sniffed and self.error is None:
             self._sniff()
+        if self.part.name in self.objects and self.error is None:
+            self.error = self.objects[self.part.name].sniff()
         if self.part.name in STILL_PARTS and self.error is None:
             head = bytes(self.stills[self.part.name][:16])
             if sniff_image(head) is None:
@@ -313,6 +366,9 @@ class _State:
     def discard(self) -> None:
         self.tmp.close()
         self.path.unlink(missing_ok=True)
+        for spool in self.objects.values():
+            spool.tmp.close()
+            spool.path.unlink(missing_ok=True)
 
 
 async def parse_job_upload(
@@ -327,10 +383,12 @@ async def parse_job_upload(
 ) -> ParsedUpload:
     """Reads a multipart/form-data body with parts `video` (file) and `manifest` (JSON), and
     optionally `fixed_still` / `wrist_still` (PNG or JPEG of the deployment cameras at the
-    capture joints, at most max_still_pixels each). Any other part, part headers over
-    MAX_PART_HEADER_BYTES, or a body (every byte of every part, declared or streamed) over
-    the video, manifest and still limits plus FRAMING_ALLOWANCE are refused. Raises
-    UploadTooLarge, NotAVideoError or InvalidInput; the caller deletes video_path."""
+    capture joints, at most max_still_pixels each) and object parts `object_mesh.<name>` /
+    `object_video.<name>` (sniffed; their bytes and the video's share max_video_bytes). Any
+    other part, part headers over MAX_PART_HEADER_BYTES, or a body (every byte of every
+    part, declared or streamed) over the video, manifest and still limits plus
+    FRAMING_ALLOWANCE are refused. Raises UploadTooLarge, NotAVideoError or InvalidInput; the
+    caller deletes the files (ParsedUpload.discard)."""
     body_limit = (
         max_video_bytes
         + max_manifest_bytes
@@ -413,6 +471,7 @@ async def parse_job_upload(
             state.video_size,
             state.video_hash.hexdigest(),
             {name: bytes(data) for name, data in state.stills.items()},
+            {name: spool.done() for name, spool in state.objects.items()},
         )
     except BaseException as exc:
         state.discard()

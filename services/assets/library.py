@@ -65,10 +65,11 @@ class Asset:
 class AssetSpec:
     """How to build one asset, and what is known without building it (category, colour,
     native size, mass). kind: procedural (a builder in procedural.py), scan (a Google Scanned
-    Objects mesh), or mesh (a user's file, scaled to `size_m` when given)."""
+    Objects mesh), mesh (a user's file, scaled to `size_m` when given) or built (a directory
+    already in the built layout, e.g. an object capture's reconstruction)."""
 
     name: str
-    kind: Literal["procedural", "scan", "mesh"]
+    kind: Literal["procedural", "scan", "mesh", "built"]
     category: str
     default_color: str | None
     native_size_m: tuple[float, float, float] | None
@@ -78,6 +79,7 @@ class AssetSpec:
     texture_color: str | None = None
     mesh_path: Path | None = None
     decomposition: DecompositionParams = field(default_factory=DecompositionParams)
+    built_dir: Path | None = None
 
     def mass_for(self, size_m) -> float:
         """Mass (kg) of an instance of extent `size_m`: mass_kg scaled by the volume ratio to
@@ -99,6 +101,9 @@ class AssetSpec:
         elif self.kind == "scan":
             assert self.scan is not None
             inputs |= {"scan": self.scan.folder, "sha256": _file_digest(self.scan.visual_path())}
+        elif self.kind == "built":
+            assert self.built_dir is not None
+            inputs |= {"built": str(self.built_dir), "sha256": _file_digest(self.built_dir / _META)}
         else:
             assert self.mesh_path is not None
             inputs |= {"sha256": _file_digest(self.mesh_path), "size_m": self.native_size_m}
@@ -209,6 +214,31 @@ def register_asset_from_mesh(
     return get_asset(name)
 
 
+def register_built_asset(
+    name: str, directory: str | Path, category: str = "object", *, mass_kg: float = 0.1
+) -> Asset:
+    """Add an asset already in the built layout: `directory` holds asset.json (visual_mesh,
+    collision_meshes, native_size_m, textured), the visual mesh and the convex pieces, asset
+    frame (meters, origin at the bounding box centre). Replaces a user asset of that name."""
+    directory = Path(directory)
+    if name in _BUILTIN:
+        message = f"{name!r} is a built-in asset"
+        raise InvalidInput(message, errors=[{"path": "name", "message": message}])
+    meta = json.loads((directory / _META).read_text())
+    spec = AssetSpec(
+        name,
+        "built",
+        category,
+        None,
+        tuple(meta["native_size_m"]),
+        mass_kg,
+        meta.get("source", f"built {directory}"),
+        built_dir=directory,
+    )
+    _REGISTERED[name] = spec
+    return get_asset(name)
+
+
 def _mesh_spec(name, mesh_path, size, category, color, mass_kg) -> AssetSpec:
     return AssetSpec(
         name, "mesh", category, color, size, mass_kg, f"user mesh {mesh_path}", mesh_path=mesh_path
@@ -240,12 +270,17 @@ def _hash_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+_META = "asset.json"
+
+
 def _load_or_build(spec: AssetSpec, key: str) -> Asset:
     # Assets built from the same scan ("bowl", "red_bowl") share one directory.
     stem = spec.scan.folder if spec.scan is not None else Path(spec.name).name
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in stem)
     directory = cache_root() / f"{safe[:64]}-{key}"
-    if not (directory / "asset.json").is_file():
+    if spec.built_dir is not None:
+        directory = spec.built_dir
+    elif not (directory / "asset.json").is_file():
         directory.parent.mkdir(parents=True, exist_ok=True)
         scratch = Path(tempfile.mkdtemp(prefix=f".{safe[:32]}-", dir=directory.parent))
         try:
@@ -259,7 +294,7 @@ def _load_or_build(spec: AssetSpec, key: str) -> Asset:
             shutil.rmtree(scratch, ignore_errors=True)
     meta = json.loads((directory / "asset.json").read_text())
     texture_color = spec.texture_color
-    if spec.kind == "mesh" and meta.get("textured"):
+    if spec.kind in ("mesh", "built") and meta.get("textured"):
         texture_color = spec.default_color or "white"  # a user's texture is never tinted
     return Asset(
         name=spec.name,

@@ -9,6 +9,7 @@ from services.cli import (  # noqa: F401
     dataset,
     finetune,
     jobs,
+    objects,
     reconstruct,
     scene,
     servers,

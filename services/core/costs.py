@@ -74,7 +74,15 @@ def summarise_costs(entries: Iterable) -> dict:
 # first demonstration exists is fixed (paid once per workspace and task), the stages that turn
 # accepted trials into the dataset are marginal (paid per demonstration). A stage in neither
 # (a later fine-tune) is reported apart and priced in neither part.
-FIXED_STAGES: tuple[str, ...] = ("ingest", "reconstruct", "align", "decompose", "taskspec", "tamp")
+FIXED_STAGES: tuple[str, ...] = (
+    "object",
+    "ingest",
+    "reconstruct",
+    "align",
+    "decompose",
+    "taskspec",
+    "tamp",
+)
 MARGINAL_STAGES: tuple[str, ...] = ("augment", "render", "assemble", "publish")
 DEFAULT_TELEOP_S_PER_DEMO = 30.0
 BREAK_EVEN_FORMULA = "n* = ceil(fixed_s / (teleop_s_per_demo - marginal_s_per_demo))"

@@ -147,12 +147,22 @@ def _one(_: Generation) -> int:
     return 1
 
 
+# The `object` stage: one shard per uploaded object video (object_video.<name>), reconstructed
+# before `decompose` and `taskspec`; a job without object videos has no such node.
+OBJECT_STAGE = "object"
+
+
+def _object_videos(_: Generation) -> int:
+    return 0  # the count comes from the upload: plan_job_dag(object_videos=...)
+
+
 PIPELINE: tuple[PipelineStage, ...] = (
+    PipelineStage(OBJECT_STAGE, Queue.RECONSTRUCTION, (), _object_videos),
     PipelineStage("ingest", Queue.INGEST, (), _one),
     PipelineStage("reconstruct", Queue.RECONSTRUCTION, ("ingest",), _one),
     PipelineStage("align", Queue.RECONSTRUCTION, ("reconstruct",), _one),
-    PipelineStage("decompose", Queue.RECONSTRUCTION, ("align",), _one),
-    PipelineStage("taskspec", Queue.TASKSPEC, ("ingest",), _one),
+    PipelineStage("decompose", Queue.RECONSTRUCTION, ("align", OBJECT_STAGE), _one),
+    PipelineStage("taskspec", Queue.TASKSPEC, ("ingest", OBJECT_STAGE), _one),
     PipelineStage(
         "tamp",
         Queue.TAMP,
@@ -190,10 +200,28 @@ def validate_dag(nodes: Sequence[DagNode]) -> None:
 
 
 def plan_job_dag(
-    generation: Generation, pipeline: Iterable[PipelineStage] = PIPELINE
+    generation: Generation,
+    pipeline: Iterable[PipelineStage] = PIPELINE,
+    *,
+    object_videos: int = 0,
 ) -> list[DagNode]:
-    """The DAG of one job, in topological order, cut to the ancestors of `generation.until`."""
-    stages = list(pipeline)
+    """The DAG of one job, in topological order, cut to the ancestors of `generation.until`.
+    object_videos: shards of the `object` stage (one per uploaded object video); with none
+    the stage is left out and nothing waits for it."""
+    stages = [
+        PipelineStage(s.stage, s.queue, s.after, lambda _g, n=object_videos: n)
+        if s.stage == OBJECT_STAGE
+        else s
+        for s in pipeline
+        if s.stage != OBJECT_STAGE or object_videos > 0
+    ]
+    if object_videos <= 0:
+        stages = [
+            PipelineStage(
+                s.stage, s.queue, tuple(a for a in s.after if a != OBJECT_STAGE), s.shard_count
+            )
+            for s in stages
+        ]
     by_name = {s.stage: s for s in stages}
     keep = set(by_name)
     if generation.until is not None:

@@ -5,6 +5,7 @@ parameters). Poses are in the robot base frame, meters, quaternions wxyz."""
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
@@ -128,6 +129,10 @@ class Robot(_Model):
 _MESH_FILE_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".dae", ".off")
 
 
+# An object the user uploads with the job (part `object_mesh.<name>` or `object_video.<name>`).
+UPLOAD_ASSET_PATTERN = r"^upload:[A-Za-z0-9_-]{1,64}$"
+
+
 def _looks_like_path(asset: str) -> bool:
     """Whether an objects[].asset names a file (a separator or a mesh suffix) rather than a
     library asset."""
@@ -148,7 +153,7 @@ class ObjectSpec(_Model):
     def _library_asset(cls, asset: str, info: ValidationInfo):
         # Through the API only library names: a mesh path would be read on the worker.
         library = (info.context or {}).get("library_assets")
-        if library is None or asset in library:
+        if library is None or asset in library or re.match(UPLOAD_ASSET_PATTERN, asset):
             return asset
         known = ", ".join(sorted(library)) or "none"
         if _looks_like_path(asset):

@@ -27,7 +27,8 @@ def _sample_colours(mesh: trimesh.Trimesh, faces: np.ndarray, bary: np.ndarray) 
         base = getattr(material, "baseColorFactor", None)
         if base is not None:
             factor = np.asarray(base, dtype=np.float64) / 255.0
-        image = getattr(material, "image", None)
+        # A glTF (PBR) material keeps its texture as baseColorTexture, an OBJ one as image.
+        image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
         if uv is not None and image is not None:
             corner_uv = np.asarray(uv, dtype=np.float64)[mesh.faces[faces]]  # (n, 3, 2)
             sample_uv = np.einsum("nk,nkd->nd", bary, corner_uv)

@@ -3,6 +3,7 @@ needs it fails with that reason instead of pretending."""
 
 from __future__ import annotations
 
+import functools
 import importlib
 import logging
 import tempfile
@@ -24,6 +25,7 @@ log = logging.getLogger(__name__)
 # pybullet, pycolmap), and the API process, which needs only the names (to know what is
 # available), runs without them.
 BUILTIN_STAGES: dict[str, str] = {
+    "object": "services.workers.stages.objects",
     "ingest": "services.workers.stages.ingest",
     "reconstruct": "services.workers.stages.reconstruction",
     "align": "services.workers.stages.reconstruction",
@@ -35,6 +37,11 @@ BUILTIN_STAGES: dict[str, str] = {
     "assemble": "services.workers.stages.assemble",
     "publish": "services.workers.stages.publish",
 }
+
+
+# Stages that resolve the manifest's assets: before a shard of one runs, the job's uploaded
+# objects (objects[].asset "upload:<name>") are registered in this process's asset library.
+ASSET_STAGES = frozenset({"taskspec", "decompose", "tamp", "augment", "render", "assemble"})
 
 
 @dataclass
@@ -119,10 +126,23 @@ def register_stage(name: str, description: str = "") -> Callable[[StageFn], Stag
                 f"stage {name!r} is built in ({owner}); {fn.__module__} may not override it: "
                 "give the extra stage another name"
             )
-        _REGISTRY[name] = StageImpl(name, fn, description or (fn.__doc__ or "").strip())
+        run = _with_uploaded_objects(fn) if name in ASSET_STAGES else fn
+        _REGISTRY[name] = StageImpl(name, run, description or (fn.__doc__ or "").strip())
         return fn
 
     return wrap
+
+
+def _with_uploaded_objects(fn: StageFn) -> StageFn:
+    @functools.wraps(fn)
+    def run(ctx: ShardContext) -> ShardOutcome:
+        if any(o.asset.startswith("upload:") for o in ctx.manifest.objects):
+            from services.workers.job_objects import registered_objects  # trimesh, torch
+
+            registered_objects(ctx)
+        return fn(ctx)
+
+    return run
 
 
 class StageRegistry:

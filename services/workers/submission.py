@@ -1,7 +1,8 @@
 """Turning an upload into a job, shared by the API and the embedded executor: probe the video,
 store it, create the job's rows, enqueue its roots -- all or nothing. Also from a video already
 stored by POST /v1/uploads (a batch line), which is referenced, not copied; a job's stills are
-always its own (still_key)."""
+always its own (still_key). Object parts (object_mesh.<name> / object_video.<name>) are checked
+against the manifest and their limits, then stored with the job (object_part_key)."""
 
 from __future__ import annotations
 
@@ -18,9 +19,10 @@ from sqlalchemy import delete
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from services.assets.uploaded import MeshLimits, check_uploaded_mesh, upload_asset_name
 from services.core.costs import human_costs_at_submission
 from services.core.dag import DagNode, plan_job_dag
-from services.core.errors import InvalidInput, TransientError
+from services.core.errors import InvalidInput, NotAVideoError, TransientError
 from services.core.manifest import WorkspaceManifest
 from services.core.quotas import TenantLimits, check_job_size, check_tenant_usage
 from services.reconstruction.frames import VideoLimits, probe_video, probe_video_isolated
@@ -52,6 +54,27 @@ class UploadedVideo:
         """A local file as an upload (embedded mode, tests): size and hash read from disk."""
         path = Path(path)
         return cls(path, path.name, path.stat().st_size, sha256_of_file(path))
+
+
+@dataclass(frozen=True)
+class UploadedObject:
+    """An object part on local disk: `part` is "object_mesh.<name>" or "object_video.<name>",
+    `format` its sniffed format (a mesh: glb, gltf, obj, ply, stl; a video: its container)."""
+
+    part: str
+    path: Path
+    size: int
+    sha256: str
+    format: str
+    filename: str = ""
+
+    @property
+    def kind(self) -> str:
+        return self.part.split(".", 1)[0].removeprefix("object_")
+
+    @property
+    def name(self) -> str:
+        return self.part.split(".", 1)[1]
 
 
 @dataclass(frozen=True)
@@ -118,6 +141,65 @@ def sha256_of_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+def object_part_key(tenant_id: str, job_id: str, part: str, fmt: str) -> str:
+    """Where a job's object part lives: with the job's uploads, its format as the suffix."""
+    return f"{object_parts_prefix(tenant_id, job_id)}{part}.{fmt}"
+
+
+def object_parts_prefix(tenant_id: str, job_id: str) -> str:
+    return f"uploads/{tenant_id}/{job_id}/objects/"
+
+
+def check_object_parts(
+    manifest: WorkspaceManifest,
+    objects: Mapping[str, UploadedObject],
+    *,
+    mesh_limits: MeshLimits | None = None,
+    video_limits: VideoLimits | None = None,
+) -> None:
+    """Every objects[].asset "upload:<name>" has exactly one part object_mesh.<name> or
+    object_video.<name>, every part is named by an object, each mesh passes its limits and
+    loads with a volume (in a bounded child process) and each video probes. Raises
+    InvalidInput (422) naming the manifest path or the part."""
+    wanted: dict[str, str] = {}
+    errors = []
+    for i, obj in enumerate(manifest.objects):
+        name = upload_asset_name(obj.asset)
+        if name is None:
+            continue
+        wanted[name] = f"objects.{i}.asset"
+        given = [p for p in (f"object_mesh.{name}", f"object_video.{name}") if p in objects]
+        if not given:
+            message = f"{obj.asset!r} needs a part object_mesh.{name} or object_video.{name}"
+            errors.append({"path": f"objects.{i}.asset", "message": message})
+        elif len(given) > 1:
+            message = f"{obj.asset!r} has both {given[0]} and {given[1]}: send one"
+            errors.append({"path": f"objects.{i}.asset", "message": message})
+    for part, upload in sorted(objects.items()):
+        if upload.name not in wanted:
+            message = f'no objects[].asset is "upload:{upload.name}"'
+            errors.append({"path": f"body.{part}", "message": message})
+    if errors:
+        summary = "; ".join(f"{e['path']}: {e['message']}" for e in errors)
+        raise InvalidInput(f"object parts do not match the manifest: {summary}", errors=errors)
+    for part, upload in sorted(objects.items()):
+        if upload.kind == "mesh":
+            check_uploaded_mesh(
+                upload.path, part=part, filename=upload.filename, limits=mesh_limits or MeshLimits()
+            )
+        else:
+            try:
+                if video_limits is None:
+                    probe_video(upload.path)
+                else:
+                    probe_video_isolated(upload.path, video_limits)
+            except InvalidInput as exc:
+                raise NotAVideoError(
+                    f"{part}: {exc.message}",
+                    errors=[{"path": f"body.{part}", "message": exc.message}],
+                ) from None
+
+
 def submit_job(
     rt,
     *,
@@ -129,6 +211,7 @@ def submit_job(
     dag: list[DagNode] | None = None,
     stills: Mapping[str, bytes] | None = None,
     video_limits: VideoLimits | None = None,
+    objects: Mapping[str, UploadedObject] | None = None,
 ) -> SubmitResult:
     """Creates a job from a validated manifest and a local video file (and optional
     deployment-camera stills: "fixed_still" / "wrist_still" -> PNG or JPEG bytes, stored at
@@ -136,16 +219,20 @@ def submit_job(
     child process against them; without (embedded runs of local files), in this process with
     the default limits. Raises LimitExceeded (checked before the probe: nothing stored),
     NotAVideoError, IdempotencyConflict, StorageError or BrokerUnavailable; on any failure
-    nothing is kept."""
+    nothing is kept. `objects` (part -> UploadedObject, checked by check_object_parts) are
+    stored at object_part_key; each object video is one shard of the `object` stage."""
     # The stills' bytes are part of the request: the same key with other stills is a conflict.
     still_shas = {name: hashlib.sha256(data).hexdigest() for name, data in (stills or {}).items()}
+    objects = dict(objects or {})
+    still_shas |= {part: upload.sha256 for part, upload in objects.items()}
     fingerprint = request_fingerprint(manifest, video.sha256, still_shas)
     if idempotency_key:
         existing = _idempotent_job(rt, tenant_id, idempotency_key, fingerprint)
         if existing:
             return SubmitResult(existing, created=False)
 
-    nodes = dag if dag is not None else plan_job_dag(manifest.generation)
+    videos = sum(upload.kind == "video" for upload in objects.values())
+    nodes = dag if dag is not None else plan_job_dag(manifest.generation, object_videos=videos)
     with rt.session() as s:  # before the probe and any stored byte or row
         check_limits(s, rt.settings, tenant_id=tenant_id, manifest=manifest, nodes=nodes)
     probe = (
@@ -159,6 +246,8 @@ def submit_job(
     try:
         for name, data in (stills or {}).items():
             rt.store.put_bytes(still_key(job_id, name), data)
+        for part, upload in sorted(objects.items()):
+            rt.store.put_file(object_part_key(tenant_id, job_id, part, upload.format), upload.path)
     except BaseException:
         _discard_objects(rt, job_id, upload_key)
         raise
@@ -363,6 +452,9 @@ def _discard_objects(rt, job_id: str, upload_key: str | None) -> None:
     try:
         if upload_key is not None:
             rt.store.delete(upload_key)
+            folder = upload_key.rsplit("/", 1)[0]
+            if folder.endswith(f"/{job_id}"):  # the job's own uploads: its object parts too
+                rt.store.delete_prefix(f"{folder}/objects/")
         rt.store.delete_prefix(_stills_prefix(job_id))
     except Exception as exc:  # the orphan stays; logged so an operator can remove it
         log.error("could not delete orphaned objects of job %s: %s", job_id, exc)

@@ -10,9 +10,11 @@ from datetime import UTC, datetime, timedelta
 from typing import Annotated
 from urllib.parse import urlencode
 
-from fastapi import APIRouter, Header, HTTPException, Query, Request, Response, status
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
+from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
+from services.api import job_status
 from services.api.deps import RuntimeDep, TenantDep
 from services.api.metrics import JOBS_SUBMITTED, UPLOAD_BYTES
 from services.api.schemas import (
@@ -25,16 +27,23 @@ from services.api.schemas import (
 )
 from services.api.uploads import UPLOAD_SLOTS, parse_job_upload, video_limits
 from services.assets import list_assets
+from services.assets.uploaded import MeshLimits
 from services.core.dag import JobState
 from services.core.errors import ObjectNotFound
 from services.core.manifest import parse_manifest
 from services.dataset.assemble import COMPLETION_MANIFEST
 from services.store import repo
-from services.store.models import Job
+from services.store.models import Job, Tenant
 from services.workers import orchestrator
 from services.workers.celery_app import enqueue, ping_broker
 from services.workers.job_report import JobPublic, job_public, job_summary
-from services.workers.submission import BrokerUnavailable, UploadedVideo, submit_job
+from services.workers.submission import (
+    BrokerUnavailable,
+    UploadedObject,
+    UploadedVideo,
+    check_object_parts,
+    submit_job,
+)
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -68,6 +77,18 @@ _MULTIPART_BODY = {
                             "format": "binary",
                             "description": "optional PNG/JPEG from the wrist camera at the "
                             "capture joints",
+                        },
+                        "object_mesh.<name>": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "optional mesh of an object (GLB/glTF with its "
+                            'textures, OBJ, PLY, STL) named by objects[].asset "upload:<name>"',
+                        },
+                        "object_video.<name>": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "optional 10-30 s orbit video of an object alone on "
+                            'a flat surface, named by objects[].asset "upload:<name>"',
                         },
                     },
                 }
@@ -106,6 +127,15 @@ def _page(items: list, ids: list[int], cursor: int | None, limit: int) -> tuple[
     return items[start:end], ids[end - 1] if end < len(ids) else None
 
 
+async def _cached_tenant(request: Request, rt: RuntimeDep) -> Tenant:
+    # job_status is used at request time only: it and the dashboard import each other's
+    # packages, so either may be imported first.
+    return await job_status.cached_tenant(request, rt)
+
+
+CachedTenantDep = Annotated[Tenant, Depends(_cached_tenant)]
+
+
 def _enqueue_strict(refs) -> None:
     for ref in refs:
         enqueue(ref)
@@ -141,7 +171,9 @@ async def create_job(
     except Exception as exc:
         raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
     settings = rt.settings
-    with UPLOAD_SLOTS.hold(tenant.id, settings.max_concurrent_uploads_per_tenant):
+    async with UPLOAD_SLOTS.hold_async(
+        tenant.id, settings.max_concurrent_uploads_per_tenant, redis_url=settings.broker_url
+    ):
         upload = await parse_job_upload(
             request.headers.get("content-type", ""),
             request.headers.get("content-length"),
@@ -153,6 +185,17 @@ async def create_job(
         )
         try:
             manifest = parse_manifest(upload.manifest, library_assets=list_assets())
+            objects = {
+                part: UploadedObject(part, o.path, o.size, o.sha256, o.format, o.filename)
+                for part, o in upload.objects.items()
+            }
+            await run_in_threadpool(  # meshes load in a bounded child process
+                check_object_parts,
+                manifest,
+                objects,
+                mesh_limits=MeshLimits.from_settings(settings),
+                video_limits=video_limits(settings),
+            )
             result = await run_in_threadpool(
                 submit_job,
                 rt,
@@ -163,9 +206,11 @@ async def create_job(
                 enqueue=_enqueue_strict,
                 stills=upload.stills,
                 video_limits=video_limits(settings),
+                objects=objects,
             )
         finally:
-            upload.video_path.unlink(missing_ok=True)
+            upload.discard()
+    job_status.forget_job(tenant.id, result.job_id)  # the tenant's list pages show it at once
     if result.created:
         JOBS_SUBMITTED.inc()
         UPLOAD_BYTES.inc(upload.size)
@@ -182,9 +227,7 @@ def _load_public(rt, tenant_id: str, job_id: str, page: ReportPage = ReportPage(
         report = job_public(job, costs)
         stage_ids, cost_ids = [r.id for r in job.stages], [c.id for c in costs]
     stages, stages_next = _page(report.stages, stage_ids, page.stages_cursor, page.stages_limit)
-    entries, costs_next = _page(
-        report.costs.entries, cost_ids, page.costs_cursor, page.costs_limit
-    )
+    entries, costs_next = _page(report.costs.entries, cost_ids, page.costs_cursor, page.costs_limit)
     base = f"/v1/jobs/{job_id}?"
     fields = {name: getattr(report, name) for name in JobPublic.model_fields}
     return JobPagePublic.model_construct(
@@ -209,21 +252,18 @@ def _load_public(rt, tenant_id: str, job_id: str, page: ReportPage = ReportPage(
 # concurrency (bench/backbone.py measured 40 % 503s at 200 in flight before this).
 
 
-@router.get("", response_model=JobListPublic)
-def list_jobs(
-    tenant: TenantDep,
-    rt: RuntimeDep,
-    status_filter: Annotated[JobState | None, Query(alias="status")] = None,
-    limit: Annotated[int, Query(ge=1, le=200)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+# GET /v1/jobs and GET /v1/jobs/{id} answer from job_status's per-process cache: at most
+# job_status.STATUS_TTL_S (0.5 s) old, computed once per period however many callers ask, with an
+# ETag (If-None-Match -> 304). A hit never leaves the event loop (no thread, no database).
+_STATUS_RESPONSES = {304: {"description": "not modified (If-None-Match named the ETag)"}}
+
+
+def _list_page(
+    rt, tenant_id: str, status_value: str | None, limit: int, offset: int
 ) -> JobListPublic:
     with rt.session() as s:
         page = repo.list_jobs(
-            s,
-            tenant_id=tenant.id,
-            status=status_filter.value if status_filter else None,
-            limit=limit,
-            offset=offset,
+            s, tenant_id=tenant_id, status=status_value, limit=limit, offset=offset
         )
         items = [job_summary(j) for j in page.items]
     next_offset = offset + limit if offset + limit < page.total else None
@@ -232,26 +272,92 @@ def list_jobs(
     )
 
 
-@router.get("/{job_id}", response_model=JobPagePublic)
-def get_job(
+@router.get("", response_model=JobListPublic, responses=_STATUS_RESPONSES)
+async def list_jobs(
+    request: Request,
+    tenant: CachedTenantDep,
+    rt: RuntimeDep,
+    status_filter: Annotated[JobState | None, Query(alias="status")] = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> Response:
+    """The tenant's jobs, newest first (at most 0.5 s old; ETag / If-None-Match)."""
+    status_value = status_filter.value if status_filter else None
+    tenant_id = tenant.id
+    return await job_status.cached_response(
+        request,
+        job_status.list_key(tenant_id, status_value, limit, offset),
+        lambda: _list_page(rt, tenant_id, status_value, limit, offset),
+    )
+
+
+@router.get("/{job_id}", response_model=JobPagePublic, responses=_STATUS_RESPONSES)
+async def get_job(
+    request: Request,
     job_id: str,
-    tenant: TenantDep,
+    tenant: CachedTenantDep,
     rt: RuntimeDep,
     stages_limit: PageLimit = DEFAULT_PAGE,
     stages_cursor: RowCursor = None,
     costs_limit: PageLimit = DEFAULT_PAGE,
     costs_cursor: RowCursor = None,
-) -> JobPagePublic:
-    """The job report. Stage rows and cost entries come at most `*_limit` at a time; while
-    there are more, `stages_next` / `cost_entries_next` is the URL of the next page."""
+) -> Response:
+    """The job report (at most 0.5 s old; ETag / If-None-Match -> 304). Stage rows and cost
+    entries come at most `*_limit` at a time; while there are more, `stages_next` /
+    `cost_entries_next` is the URL of the next page."""
     page = ReportPage(stages_limit, stages_cursor, costs_limit, costs_cursor)
-    return _load_public(rt, tenant.id, job_id, page)
+    tenant_id = tenant.id
+    return await job_status.cached_response(
+        request,
+        job_status.job_key(tenant_id, job_id, page),
+        lambda: _load_public(rt, tenant_id, job_id, page),
+    )
+
+
+def _check_own_job(rt, tenant_id: str, job_id: str) -> None:
+    with rt.session() as s:
+        _own_job(s, tenant_id, job_id)
+
+
+def _watch_summary(rt, tenant_id: str, job_id: str) -> dict | None:
+    """What a watcher sees of a job: its summary fields and stage_summary; None once gone."""
+    with rt.session() as s:
+        job = repo.get_job(s, tenant_id=tenant_id, job_id=job_id)
+        report = job_public(job, []) if job is not None else None
+    if report is None:
+        return None
+    return report.model_dump(mode="json", exclude={"stages", "costs", "upload"})
+
+
+@router.get(
+    "/{job_id}/events",
+    responses={200: {"content": {"text/event-stream": {}}, "description": "the event stream"}},
+)
+async def job_events(request: Request, job_id: str, tenant: CachedTenantDep, rt: RuntimeDep):
+    """Server-Sent Events for watchers instead of polling: a `job` event (the job's summary:
+    status, error, stage_summary) at once and whenever its status, error or a stage's counts
+    change, `done` once it is finished, `gone` if it disappears. The server reads each watched
+    job once per 0.5 s for all its streams."""
+    tenant_id = tenant.id
+    await run_in_threadpool(_check_own_job, rt, tenant_id, job_id)  # 404 before streaming
+    stream = job_status.job_event_stream(
+        request,
+        tenant_id,
+        job_id,
+        lambda: job_status.watch_snapshot(_watch_summary(rt, tenant_id, job_id)),
+    )
+    return StreamingResponse(
+        stream,
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+    )
 
 
 @router.post("/{job_id}/cancel", response_model=JobPagePublic)
 def cancel_job(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> JobPagePublic:
     with rt.session() as s:
         orchestrator.cancel_job(s, job=_own_job(s, tenant.id, job_id))
+    job_status.forget_job(tenant.id, job_id)
     return _load_public(rt, tenant.id, job_id)
 
 
@@ -265,6 +371,7 @@ def retry_job(job_id: str, rt: RuntimeDep, tenant: TenantDep) -> JobPagePublic:
                 f"job is {job.status}; only failed or cancelled jobs can be retried",
             )
         ready = orchestrator.retry_job(s, job=job, available=rt.available)
+    job_status.forget_job(tenant.id, job_id)
     for ref in ready:  # QUEUED in the database already: a failed send is resent by the reconciler
         try:
             enqueue(ref)

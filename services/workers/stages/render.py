@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import replace
 
 import torch
 
@@ -18,6 +19,7 @@ from services.planner.tamp.demos import SourceDemo
 from services.reconstruction.decompose import load_decomposition
 from services.renderer.compose import SceneSplats, fallback_scene_splats
 from services.robots import get_robot
+from services.workers.job_objects import captured_object_splats
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
 from services.workers.stages.taskspec import load_scene_and_spec
 
@@ -87,10 +89,18 @@ def _scene_splats(
     ctx: ShardContext, scene: SceneDescription, robot: RobotConfig
 ) -> tuple[SceneSplats, str]:
     """The decomposed reconstruction (jobs/{job}/decompose/0/) when the job has one, else
-    splats from meshes (a DAG without reconstruction, e.g. in tests)."""
+    splats from meshes (a DAG without reconstruction, e.g. in tests); an object reconstructed
+    from its own video (the `object` stage) is drawn with that splat in either case."""
+    # First: it registers the job's uploaded objects, which the mesh fallback samples.
+    uploads = any(o.asset.startswith("upload:") for o in scene.objects)
+    captured = captured_object_splats(ctx, scene) if uploads else {}
     prefix = f"jobs/{ctx.job_id}/decompose/0/"
     if ctx.store.list(prefix):
         dest = ctx.workdir / "assets"
         ctx.download_prefix(prefix, dest)
-        return load_decomposition(dest), "reconstruction"
-    return fallback_scene_splats(scene, robot), "mesh fallback"
+        splats, source = load_decomposition(dest), "reconstruction"
+    else:
+        splats, source = fallback_scene_splats(scene, robot), "mesh fallback"
+    if captured:  # `source` stays a key of the dataset card's RENDERERS
+        splats = replace(splats, objects={**splats.objects, **captured})
+    return splats, source

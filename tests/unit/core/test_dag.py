@@ -29,9 +29,19 @@ def make_node(stage: str, *after: str, shards: int = 1, queue: Queue = Queue.TAM
 
 
 def test_full_plan_lists_every_pipeline_stage_in_order():
-    nodes = plan_job_dag(Generation())
+    nodes = plan_job_dag(Generation(), object_videos=1)
     assert [n.stage for n in nodes] == [s.stage for s in PIPELINE]
     assert [n.after for n in nodes] == [s.after for s in PIPELINE]
+
+
+def test_object_stage_fans_out_per_object_video_and_is_left_out_without_one():
+    nodes = {n.stage: n for n in plan_job_dag(Generation(), object_videos=3)}
+    assert nodes["object"].shards == 3 and nodes["object"].queue == Queue.RECONSTRUCTION
+    assert "object" in nodes["decompose"].after and "object" in nodes["taskspec"].after
+    plain = plan_job_dag(Generation())
+    assert "object" not in {n.stage for n in plain}
+    assert all("object" not in n.after for n in plain)
+    assert [n.stage for n in plain] == [s.stage for s in PIPELINE if s.stage != "object"]
 
 
 @pytest.mark.parametrize(

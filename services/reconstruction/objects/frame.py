@@ -1,0 +1,90 @@
+"""The object frame of a segmented object: z along the support normal with the support at
+z = 0 (the object resting face down), x along the footprint's major axis, origin at the
+footprint's bounding-box centre; and the metric scale from the size the user gave."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from services.reconstruction.objects.segment import SupportPlane
+
+
+@dataclass(frozen=True)
+class ObjectFrame:
+    """object_from_sfm: 4x4 rigid transform (SfM units); scale: SfM units -> meters (applied
+    after the rigid part, x_object = scale * (R x + t)); extent_m: measured (x, y, z) extent
+    of the object's points in meters."""
+
+    object_from_sfm: npt.NDArray[np.float64]
+    scale: float
+    extent_m: tuple[float, float, float]
+
+    def apply(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Points (N, 3) from the SfM frame into the object frame (meters)."""
+        r, t = self.object_from_sfm[:3, :3], self.object_from_sfm[:3, 3]
+        return self.scale * (points @ r.T + t)
+
+
+def object_frame(
+    points: npt.NDArray[np.float64],
+    plane: SupportPlane,
+    size_m: Sequence[float],
+    *,
+    percentile: float = 0.5,
+) -> ObjectFrame:
+    """The object frame of the object's points (N, 3, SfM frame) resting on `plane`, scaled so
+    the measured extents match `size_m` (meters): one value = the longest extent; three = the
+    least-squares single scale over the sorted extents (the proportions are left to the
+    extent gate). Extents are taken between the `percentile` and 100 - `percentile`
+    percentiles (stray Gaussians do not stretch them); z from the plane up."""
+    n = plane.normal
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    flat = np.stack([points @ e1, points @ e2], axis=1)
+    cov = np.cov((flat - flat.mean(0)).T)
+    _, vecs = np.linalg.eigh(cov)
+    major = vecs[:, -1]
+    x_axis = major[0] * e1 + major[1] * e2
+    y_axis = np.cross(n, x_axis)
+    rot = np.stack([x_axis, y_axis, n])  # rows: object axes in SfM coordinates
+    local = points @ rot.T
+    lo = np.percentile(local[:, :2], percentile, axis=0)
+    hi = np.percentile(local[:, :2], 100 - percentile, axis=0)
+    centre_xy = (lo + hi) / 2
+    # The plane n . x + d = 0 is z = -d in these coordinates.
+    t = np.array([-centre_xy[0], -centre_xy[1], plane.offset])
+    top = float(np.percentile(local[:, 2] + plane.offset, 100 - percentile))
+    extent = np.array([hi[0] - lo[0], hi[1] - lo[1], max(top, 1e-12)])
+    scale = metric_scale(extent, size_m)
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot, t
+    return ObjectFrame(pose, scale, tuple(float(v) for v in scale * extent))
+
+
+def metric_scale(extent: npt.NDArray[np.float64], size_m: Sequence[float]) -> float:
+    """SfM units -> meters from measured extents (3,) and the given size: one value is the
+    longest extent; three: argmin_s sum (s e_i - m_i)^2 over both sorted."""
+    size = np.asarray(size_m, dtype=np.float64)
+    if size.ndim != 1 or len(size) not in (1, 3) or not np.all(size > 0):
+        raise ValueError("size_m must be one or three positive lengths (meters)")
+    if len(size) == 1:
+        return float(size[0] / extent.max())
+    e, m = np.sort(extent), np.sort(size)
+    return float(e @ m / (e @ e))
+
+
+def extent_ratio_error(extent_m: Sequence[float], size_m: Sequence[float]) -> float | None:
+    """Largest relative deviation of the measured proportions (sorted extents over the
+    longest) from size_m's; None when only the longest extent was given."""
+    if len(size_m) != 3:
+        return None
+    e = np.sort(np.asarray(extent_m, dtype=np.float64))
+    m = np.sort(np.asarray(size_m, dtype=np.float64))
+    e, m = e / e[-1], m / m[-1]
+    return float(np.max(np.abs(e - m) / m))

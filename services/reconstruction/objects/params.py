@@ -1,0 +1,148 @@
+"""Object-capture reconstruction settings (ObjectParams: frame sampling, SfM, the small splat
+preset, segmentation, meshing and gate thresholds, validated) and its result (ObjectResult)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from services.core.manifest import FrameSamplingParams
+from services.reconstruction.align.gates import GateResult
+from services.reconstruction.sfm import SfmParams
+from services.reconstruction.splat import SplatTrainParams
+
+
+def object_splat_preset(**overrides: Any) -> SplatTrainParams:
+    """The small splat budget of an object capture: 1200 iterations at 320 px, up to 40k
+    Gaussians, SH degree 2 (an object fills a third of the frame; the table is only there
+    to be cut away)."""
+    base = {
+        "iterations": 1200,
+        "max_width": 320,
+        "max_gaussians": 40_000,
+        "sh_degree": 2,
+        "sh_degree_interval": 300,
+        "densify_from": 150,
+        "densify_until": 900,
+        "eval_every": 400,
+    }
+    return SplatTrainParams(**{**base, **overrides})
+
+
+@dataclass(frozen=True)
+class SegmentationParams:
+    """How the object is cut from the support; lengths are fractions of the median camera
+    distance to the orbit centre (SfM units are arbitrary, this is the capture's own scale).
+
+    min_opacity: Gaussians fainter than this take no part in the plane fit and clustering.
+    zone_radius: only Gaussians this far from the orbit centre are considered (the object is
+        what the user walked around).
+    plane_threshold: RANSAC inlier distance of the support plane.
+    seed_height / grow_height: a Gaussian seeds the object cluster when at least seed_height
+        above the plane, and joins it down to grow_height when within cluster_eps of it.
+    cluster_eps: DBSCAN neighbourhood; cluster_min_points: DBSCAN core size.
+    min_visible_views: multi-view consistency: a Gaussian must be unoccluded (its depth within
+        depth_tolerance of the rendered depth) in at least this many registered views.
+    """
+
+    min_opacity: float = 0.3
+    zone_radius: float = 0.5
+    plane_threshold: float = 0.006
+    seed_height: float = 0.02
+    grow_height: float = 0.004
+    cluster_eps: float = 0.03
+    cluster_min_points: int = 5
+    min_visible_views: int = 2
+    depth_tolerance: float = 0.02
+    ransac_iterations: int = 2000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("zone_radius", "plane_threshold", "seed_height", "cluster_eps",
+                     "depth_tolerance"):  # fmt: skip
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SegmentationParams.{name} must be positive")
+        if not 0 <= self.grow_height < self.seed_height:
+            raise ValueError("SegmentationParams.grow_height must be in [0, seed_height)")
+        if not 0 <= self.min_opacity < 1:
+            raise ValueError("SegmentationParams.min_opacity must be in [0, 1)")
+        if self.cluster_min_points < 1 or self.min_visible_views < 1:
+            raise ValueError("cluster_min_points and min_visible_views must be positive")
+
+
+@dataclass(frozen=True)
+class ObjectGates:
+    """Gate thresholds: registered fraction of the sampled frames, Gaussians in the object
+    cluster, and the largest relative deviation of the measured extent proportions (sorted,
+    over the longest) from size_m's. Watertightness of the visual mesh is always required."""
+
+    min_registered_fraction: float = 0.6
+    min_object_gaussians: int = 150
+    max_extent_ratio_error: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_registered_fraction <= 1:
+            raise ValueError("ObjectGates.min_registered_fraction must be in (0, 1]")
+        if self.min_object_gaussians < 1 or not self.max_extent_ratio_error > 0:
+            raise ValueError("ObjectGates thresholds must be positive")
+
+
+MeshMethod = Literal["poisson"]
+
+
+@dataclass(frozen=True)
+class ObjectParams:
+    """Everything reconstruct_object decides: frame sampling, SfM, the splat budget, the cut
+    from the support, the mesh (Poisson on the object's Gaussian centres, octree `mesh_depth`,
+    `mesh_max_faces` after decimation), collision (CoACD via services.assets.convex) and the
+    gates. Saved into report.json for provenance."""
+
+    frames: FrameSamplingParams = field(
+        default_factory=lambda: FrameSamplingParams(frame_count=40, max_side=480)
+    )
+    sfm: SfmParams = field(default_factory=SfmParams)
+    splat: SplatTrainParams = field(default_factory=object_splat_preset)
+    segmentation: SegmentationParams = field(default_factory=SegmentationParams)
+    gates: ObjectGates = field(default_factory=ObjectGates)
+    mesh_method: MeshMethod = "poisson"
+    mesh_depth: int = 7
+    mesh_max_faces: int = 2000
+    collision_timeout_s: float = 300.0
+
+    def __post_init__(self) -> None:
+        if self.mesh_method != "poisson":
+            raise ValueError("ObjectParams.mesh_method must be 'poisson'")
+        if not 4 <= self.mesh_depth <= 10:
+            raise ValueError("ObjectParams.mesh_depth must be in [4, 10]")
+        if self.mesh_max_faces < 100:
+            raise ValueError("ObjectParams.mesh_max_faces must be at least 100")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class ObjectResult:
+    """What reconstruct_object produced. passed only when every gate passed; reason names the
+    failed gates and what to film instead. Paths exist once the step that writes them ran
+    (splat.ply and visual.obj in the object frame: meters, centred in x/y, resting face down
+    on z = 0). extent_m: the measured (x, y, z) extent after scaling; scale: SfM units to
+    meters. metrics: ground-truth comparison when one was given."""
+
+    passed: bool
+    reason: str
+    gates: tuple[GateResult, ...]
+    out_dir: Path
+    splat_ply: Path | None = None
+    visual_mesh: Path | None = None
+    collision_meshes: tuple[Path, ...] = ()
+    extent_m: tuple[float, float, float] | None = None
+    scale: float | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def report_path(self) -> Path:
+        return self.out_dir / "report.json"

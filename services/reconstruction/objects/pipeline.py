@@ -1,0 +1,278 @@
+"""reconstruct_object: one object-capture video to a metric object splat, a watertight visual
+mesh and convex collision pieces in the object frame, with gates a user can act on (the
+`object` stage's code, also run by `dream object reconstruct` and bench/objects.py)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.core.errors import StageError
+from services.reconstruction.align.gates import GateResult, failure_message
+from services.reconstruction.frames import run_ingest
+from services.reconstruction.objects.collision import collision_pieces
+from services.reconstruction.objects.frame import ObjectFrame, extent_ratio_error, object_frame
+from services.reconstruction.objects.mesh import poisson_object_mesh, write_obj
+from services.reconstruction.objects.params import ObjectGates, ObjectParams, ObjectResult
+from services.reconstruction.objects.segment import Segmentation, segment_object
+from services.reconstruction.sfm import run_sfm
+from services.reconstruction.splat.colmap_data import colmap_training_data
+from services.reconstruction.splat.trainer import train_from_colmap
+from services.renderer import Camera, GaussianSet, render, subset, transform_gaussians, write_ply
+
+# progress(fraction of the work done in [0, 1], what it is doing)
+Progress = Callable[[float, str], None]
+NO_OBJECT = "no object separates from the support"
+FILM_HINT = (
+    "film the object alone in the middle of a flat, textured surface (a table, not a cloth), "
+    "walking all the way round it at about 2-3 object lengths, the object filling a third "
+    "of the frame"
+)
+
+
+def _quiet(fraction: float, message: str) -> None:
+    """The default progress: report nothing."""
+
+
+def registered_gate(gates: ObjectGates, registered: int, frames: int) -> GateResult:
+    value = registered / max(frames, 1)
+    passed = value >= gates.min_registered_fraction
+    message = (
+        f"registered frames {registered} of {frames} ({100 * value:.0f} %) "
+        f"{'>=' if passed else '<'} {100 * gates.min_registered_fraction:.0f} %"
+    )
+    if not passed:
+        message += (
+            ": SfM could not place most frames; film slower, with the textured surface in view"
+        )
+    return GateResult(
+        "registered_fraction", value, gates.min_registered_fraction, "min", passed, message
+    )
+
+
+def cluster_gate(gates: ObjectGates, count: int) -> GateResult:
+    passed = count >= gates.min_object_gaussians
+    message = (
+        f"object cluster {count} Gaussians {'>=' if passed else '<'} {gates.min_object_gaussians}"
+    )
+    if not passed:
+        message = f"{NO_OBJECT} ({message}): {FILM_HINT}"
+    return GateResult(
+        "object_cluster_size",
+        float(count),
+        float(gates.min_object_gaussians),
+        "min",
+        passed,
+        message,
+    )
+
+
+def watertight_gate(watertight: bool) -> GateResult:
+    message = (
+        "visual mesh is watertight"
+        if watertight
+        else (
+            "visual mesh is not watertight: the object's surface has holes (parts never filmed); "
+            "film it from higher and lower, all the way round"
+        )
+    )
+    return GateResult("mesh_watertight", float(watertight), 1.0, "min", watertight, message)
+
+
+def extent_gate(
+    gates: ObjectGates, extent_m: Sequence[float], size_m: Sequence[float]
+) -> GateResult:
+    error = extent_ratio_error(extent_m, size_m)
+    measured = " x ".join(f"{100 * v:.1f}" for v in extent_m)
+    if error is None:
+        return GateResult(
+            "extent_ratio_error", None, gates.max_extent_ratio_error, "max", True,
+            f"measured {measured} cm; only the longest extent given, proportions not checked",
+        )  # fmt: skip
+    passed = error <= gates.max_extent_ratio_error
+    given = " x ".join(f"{100 * v:.1f}" for v in size_m)
+    message = (
+        f"measured extent {measured} cm vs size_m {given} cm: proportions off by "
+        f"{100 * error:.0f} % {'<=' if passed else '>'} {100 * gates.max_extent_ratio_error:.0f} %"
+    )
+    if not passed:
+        message += (
+            ": the segmentation failed (it kept part of the support or of something else, or "
+            "lost part of the object); check size_m, then film the object alone on a plain "
+            "flat surface with nothing else near it"
+        )
+    return GateResult(
+        "extent_ratio_error", error, gates.max_extent_ratio_error, "max", passed, message
+    )
+
+
+def _scaled_camera(cam: Camera, width: int) -> Camera:
+    s = width / cam.width
+    height = max(1, round(cam.height * s))
+    return Camera(
+        cam.fx * s, cam.fy * s, (cam.cx + 0.5) * s - 0.5, (cam.cy + 0.5) * s - 0.5,
+        width, height, cam.world_from_camera,
+    )  # fmt: skip
+
+
+def rendered_depths(splat: GaussianSet, cameras: Sequence[Camera], width: int = 160) -> list:
+    """The full splat's expected depth (H, W, SfM units; 0 where empty) from each camera, at
+    `width` pixels (numba backend)."""
+    out = []
+    with torch.no_grad():
+        for cam in cameras:
+            small = _scaled_camera(cam, width)
+            result = render(splat, small, backend="numba")
+            depth = result.depth.cpu().numpy().astype(np.float64)
+            depth[result.alpha.cpu().numpy() < 0.5] = 0.0
+            out.append(depth)
+    return out
+
+
+def _opacity(splat: GaussianSet) -> np.ndarray:
+    return torch.sigmoid(splat.opacity_logits).detach().cpu().numpy().astype(np.float64)
+
+
+def object_splat(splat: GaussianSet, seg: Segmentation, frame: ObjectFrame, min_views: int):
+    """The object's Gaussians in the object frame (meters): the cluster less those seen
+    unoccluded in 1..min_views-1 views (floaters); never-seen ones are inside the object."""
+    visible = seg.visible_views
+    keep = seg.cluster[(visible >= min_views) | (visible == 0)]
+    part = subset(splat, torch.as_tensor(keep))
+    # ObjectFrame scales after the translation, transform_gaussians before it.
+    matrix = frame.object_from_sfm.copy()
+    matrix[:3, 3] *= frame.scale
+    return transform_gaussians(part, matrix, frame.scale)
+
+
+def _write_report(out_dir: Path, body: dict[str, Any]) -> Path:
+    path = out_dir / "report.json"
+    path.write_text(json.dumps(body, indent=2, default=str) + "\n", encoding="utf-8")
+    return path
+
+
+def reconstruct_object(
+    video: Path,
+    size_m: tuple[float, ...],
+    out_dir: Path,
+    params: ObjectParams | None = None,
+    *,
+    progress: Progress = _quiet,
+) -> ObjectResult:
+    """Reconstruct the object filmed in `video` (alone on a flat surface, filmed around it) at
+    size `size_m` (meters: its longest extent, or all three) into out_dir: splat.ply and
+    visual.obj (watertight) in the object frame (meters, centred in x/y, resting face down on
+    z = 0), collision/piece_NNN.obj (convex) and report.json (gates with measured values,
+    passed, reason; timings; params). Work files go under out_dir/work.
+
+    Returns passed False with the failed gates' reasons (registered frames, watertightness,
+    extent proportions). Raises StageError when no object separates from the support
+    (report.json written first), InvalidInput on an unreadable video, ValueError on a bad
+    size_m."""
+    params = params or ObjectParams()
+    size = tuple(float(v) for v in size_m)
+    if len(size) not in (1, 3) or not all(v > 0 for v in size):
+        raise ValueError("size_m must be one or three positive lengths (meters)")
+    out_dir = Path(out_dir)
+    work = out_dir / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    gates: list[GateResult] = []
+    report: dict[str, Any] = {"video": str(video), "size_m": list(size), "params": params.to_dict()}
+    started = time.perf_counter()
+
+    def finish(passed: bool, reason: str, **fields: Any) -> ObjectResult:
+        timings["total_s"] = time.perf_counter() - started
+        report.update(
+            passed=passed, reason=reason, gates=[g.to_dict() for g in gates], timings_s=timings
+        )
+        report.update({k: v for k, v in fields.items() if k in ("extent_m", "scale")})
+        _write_report(out_dir, report)
+        return ObjectResult(passed, reason, tuple(gates), out_dir, timings_s=timings, **fields)
+
+    t = time.perf_counter()
+    progress(0.02, "sampling frames")
+    ingest = run_ingest(video, work, params.frames)
+    frames_dir = work / "frames"
+    timings["ingest_s"] = time.perf_counter() - t
+    n_frames = len(ingest.report.frames)
+    t = time.perf_counter()
+    progress(0.08, f"SfM on {n_frames} frames")
+    sfm = run_sfm(frames_dir, work / "sfm", params=params.sfm)
+    timings["sfm_s"] = time.perf_counter() - t
+    registered = sfm.report.registered if sfm.success else 0
+    gates.append(registered_gate(params.gates, registered, n_frames))
+    report["sfm"] = sfm.report.to_dict()
+    if not gates[-1].passed:
+        return finish(False, f"object quality gate failed: {failure_message(gates)}")
+    model = sfm.load_model()
+    t = time.perf_counter()
+    progress(0.25, "training the splat")
+    trained = train_from_colmap(model, frames_dir, params.splat)
+    timings["splat_s"] = time.perf_counter() - t
+    report["splat"] = {k: v for k, v in trained.to_dict().items() if k not in ("history", "params")}
+    if not trained.success:
+        return finish(False, f"splat training failed: {trained.reason}")
+    splat = trained.gaussians
+    write_ply(splat, work / "scene_splat.ply")  # the whole capture, SfM frame: for debugging
+    t = time.perf_counter()
+    progress(0.8, "separating the object from the support")
+    cameras = colmap_training_data(model, frames_dir).cameras
+    means = splat.means.detach().cpu().numpy().astype(np.float64)
+    depths = rendered_depths(splat, cameras)
+    seg = segment_object(means, _opacity(splat), cameras, params.segmentation, depths)
+    timings["segment_s"] = time.perf_counter() - t
+    report["segmentation"] = {
+        "support_plane_inliers": None if seg.plane is None else seg.plane.inliers,
+        "cluster": len(seg.cluster),
+        "kept_after_consistency": len(seg.kept),
+        "scale_ref_sfm_units": seg.scale_ref,
+    }
+    gates.append(cluster_gate(params.gates, len(seg.kept)))
+    if seg.plane is None or not gates[-1].passed:
+        result = finish(
+            False,
+            gates[-1].message if seg.plane else f"{NO_OBJECT}: no support plane found: {FILM_HINT}",
+        )
+        raise StageError(result.reason)
+    frame = object_frame(means[seg.kept], seg.plane, size)
+    gates.append(extent_gate(params.gates, frame.extent_m, size))
+    obj_splat = object_splat(splat, seg, frame, params.segmentation.min_visible_views)
+    splat_ply = Path(write_ply(obj_splat, out_dir / "splat.ply"))
+    t = time.perf_counter()
+    progress(0.85, "meshing")
+    mesh = poisson_object_mesh(
+        frame.apply(means[seg.kept]), depth=params.mesh_depth, max_faces=params.mesh_max_faces
+    )
+    visual = out_dir / "visual.obj"
+    write_obj(visual, mesh.vertices, mesh.faces)
+    timings["mesh_s"] = time.perf_counter() - t
+    gates.append(watertight_gate(mesh.watertight))
+    report["mesh"] = {
+        "method": params.mesh_method,
+        "vertices": len(mesh.vertices),
+        "faces": len(mesh.faces),
+        "volume_m3": mesh.volume_m3,
+        "extent_m": [float(v) for v in np.ptp(mesh.vertices, axis=0)],
+    }
+    pieces: list[Path] = []
+    if mesh.watertight:
+        t = time.perf_counter()
+        progress(0.9, "convex decomposition")
+        pieces = collision_pieces(
+            visual, out_dir / "collision", timeout_s=params.collision_timeout_s
+        )
+        timings["collision_s"] = time.perf_counter() - t
+        report["collision_pieces"] = [p.name for p in pieces]
+    failed = [g for g in gates if not g.passed]
+    reason = f"object quality gate failed: {failure_message(gates)}" if failed else "reconstructed"
+    return finish(
+        not failed, reason, splat_ply=splat_ply, visual_mesh=visual, collision_meshes=tuple(pieces),
+        extent_m=frame.extent_m, scale=frame.scale,
+    )  # fmt: skip

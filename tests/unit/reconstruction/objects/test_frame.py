@@ -1,0 +1,47 @@
+"""object_frame and the metric scale: the support at z = 0, x along the long side, size_m."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.reconstruction.objects.frame import extent_ratio_error, metric_scale, object_frame
+from services.reconstruction.objects.segment import SupportPlane
+from tests.unit.reconstruction.objects.conftest import box_surface_points
+
+
+def _tilted(points, angle=0.4, shift=(0.3, -0.2, 1.0), scale=3.0):
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ np.array(
+        [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    )
+    return scale * points @ rot.T + shift, rot
+
+
+def test_a_box_in_an_arbitrary_sfm_frame_comes_back_resting_and_metric():
+    rng = np.random.default_rng(3)
+    box = box_surface_points((0.2, 0.06, 0.04), rng, 4000) + np.array([0.05, 0.02, 0.0])
+    sfm, rot = _tilted(box)
+    normal = rot @ [0.0, 0.0, 1.0]
+    plane = SupportPlane(normal, float(-normal @ [0.3, -0.2, 1.0]), 0)
+    frame = object_frame(sfm, plane, (0.2,))
+    np.testing.assert_allclose(frame.scale, 1 / 3, rtol=0.02)
+    local = frame.apply(sfm)
+    assert abs(local[:, 2].min()) < 1e-3  # resting on z = 0
+    np.testing.assert_allclose(frame.extent_m, (0.2, 0.06, 0.04), rtol=0.03)
+    np.testing.assert_allclose((local.min(0) + local.max(0))[:2] / 2, 0.0, atol=2e-3)
+
+
+def test_metric_scale_from_one_or_three_lengths():
+    extent = np.array([2.0, 1.0, 0.5])
+    assert metric_scale(extent, (0.4,)) == pytest.approx(0.2)
+    assert metric_scale(extent, (0.1, 0.2, 0.4)) == pytest.approx(0.2)
+    with pytest.raises(ValueError):
+        metric_scale(extent, (0.1, 0.2))
+
+
+def test_a_banana_measured_as_a_cube_is_off_in_proportion():
+    banana = (0.18, 0.05, 0.03)
+    assert extent_ratio_error((0.181, 0.049, 0.031), banana) < 0.1
+    assert extent_ratio_error((0.18, 0.17, 0.16), banana) > 1.0
+    assert extent_ratio_error((0.18, 0.17, 0.16), (0.18,)) is None
