@@ -75,18 +75,6 @@ def parse(body: Body | Iterable[bytes], tmp_dir: Path, *, content_type: str = CO
         max_manifest_bytes=max_manifest, tmp_dir=tmp_dir))
 
 
-@pytest.fixture
-def video_bytes(small_video: Path) -> bytes:
-    return small_video.read_bytes()
-
-
-@pytest.fixture
-def tmp_dir(tmp_path: Path) -> Path:
-    path = tmp_path / "uploads"
-    path.mkdir()
-    return path
-
-
 @pytest.mark.parametrize("chunk", [97, 64 * 1024], ids=["tiny-chunks", "64k-chunks"])
 def test_happy_path_streams_the_video_to_a_temp_file(video_bytes, tmp_dir, chunk):
     manifest = json.dumps(make_manifest()).encode()

@@ -5,7 +5,6 @@ with the video's against one limit, and a bad or repeated part is refused naming
 from __future__ import annotations
 
 import hashlib
-from pathlib import Path
 
 import pytest
 import trimesh
@@ -28,18 +27,6 @@ def job_with(video: bytes, *parts: bytes) -> bytes:
         field_part("manifest", b"{}"),
         *parts,
     )
-
-
-@pytest.fixture
-def video_bytes(small_video: Path) -> bytes:
-    return small_video.read_bytes()
-
-
-@pytest.fixture
-def tmp_dir(tmp_path: Path) -> Path:
-    path = tmp_path / "uploads"
-    path.mkdir()
-    return path
 
 
 @pytest.fixture
