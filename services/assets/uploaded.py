@@ -11,16 +11,14 @@ import io
 import json
 import os
 import re
-import resource
 import struct
-import subprocess
-import sys
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from services.core import child
+from services.core.child import ChildGaveNoAnswer, ChildTimedOut, run_json_child
 from services.core.errors import InvalidInput
 from services.core.manifest import UPLOAD_ASSET_PATTERN
 
@@ -29,7 +27,6 @@ MESH_FORMATS = ("glb", "gltf", "obj", "ply", "stl")
 FORMAT_SUFFIX = {fmt: f".{fmt}" for fmt in MESH_FORMATS}
 UPLOAD_ASSET = re.compile(UPLOAD_ASSET_PATTERN.replace("upload:", "upload:(", 1).replace("$", ")$"))
 _OBJ_KEYWORDS = {"v", "vt", "vn", "vp", "f", "l", "p", "o", "g", "s", "mtllib", "usemtl"}
-_PROJECT_ROOT = Path(__file__).resolve().parents[2]
 _GLB_MAGIC = b"glTF"
 
 
@@ -422,51 +419,39 @@ def _limits(limits: MeshLimits) -> dict[str, Any]:
 def _run_child(request: dict, *, timeout_s: float, memory_bytes: int | None = 0) -> dict:
     if memory_bytes == 0:
         memory_bytes = request["limits"]["load_memory_bytes"]
-    request = {**request, "memory_bytes": memory_bytes}
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_PROJECT_ROOT), env.get("PYTHONPATH")) if p)
     try:
-        done = subprocess.run(
-            [sys.executable, "-c", "from services.assets.uploaded import _child; _child()"],
-            input=json.dumps(request).encode(),
-            capture_output=True,
-            timeout=timeout_s,
-            env=env,
-            check=False,
-            cwd=tempfile.gettempdir(),
+        return run_json_child(
+            _MESH_CHILD, {**request, "memory_bytes": memory_bytes}, timeout_s=timeout_s
         )
-    except subprocess.TimeoutExpired:
+    except ChildTimedOut:
         return {"error": f"loading took longer than {timeout_s:g} s"}
-    try:
-        return json.loads(done.stdout.decode().strip().splitlines()[-1])
-    except (ValueError, IndexError):
-        tail = done.stderr.decode(errors="replace").strip().splitlines()[-1:]
+    except ChildGaveNoAnswer as exc:
         return {
-            "error": f"the loader exited with status {done.returncode} "
-            f"(out of memory at {memory_bytes} bytes?) {' '.join(tail)}".strip()
+            "error": f"the loader exited with status {exc.returncode} "
+            f"(out of memory at {memory_bytes} bytes?) {exc.stderr_tail}".strip()
         }
+
+
+_MESH_CHILD = "from services.assets.uploaded import _child; _child()"
 
 
 def _child() -> None:
     """The child side of check_uploaded_mesh / build_uploaded_asset: JSON in, one JSON line out."""
-    request = json.loads(sys.stdin.read())
+    request = child.read_request("memory_bytes")
     cap = request.get("memory_bytes")
-    if cap:
-        resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
     path, fmt = Path(request["path"]), request["format"]
     try:
         if request["do"] == "inspect":
             check = inspect_mesh(path, fmt, MeshLimits(**request["limits"]))
-            answer: dict[str, Any] = {"check": check.to_dict()}
+            reply: dict[str, Any] = {"check": check.to_dict()}
         else:
             _build_in_child(request["name"], path, fmt, tuple(request["size_m"]))
-            answer = {"built": request["name"]}
+            reply = {"built": request["name"]}
     except MemoryError:
-        answer = {"error": f"out of memory at {cap} bytes"}
+        reply = {"error": f"out of memory at {cap} bytes"}
     except Exception as exc:  # reported to the parent as data
-        answer = {"error": f"{type(exc).__name__}: {exc}"}
-    sys.stdout.write(json.dumps(answer) + "\n")
-    sys.stdout.flush()
+        reply = {"error": f"{type(exc).__name__}: {exc}"}
+    child.answer(reply)
 
 
 def _build_in_child(name: str, path: Path, fmt: str, size_m: tuple[float, float, float]) -> None:

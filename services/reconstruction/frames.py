@@ -9,11 +9,8 @@ import hashlib
 import json
 import math
 import os
-import resource
 import shutil
 import statistics
-import subprocess
-import sys
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +23,8 @@ import numpy as np
 import numpy.typing as npt
 from PIL import Image
 
+from services.core import child
+from services.core.child import ChildGaveNoAnswer, ChildTimedOut, run_json_child
 from services.core.errors import InvalidInput, NotAVideoError, StageError
 from services.core.manifest import FrameSamplingParams
 
@@ -358,7 +357,6 @@ def _check_timeline(timeline: _Timeline, limits: VideoLimits) -> None:
 
 
 _PROBE_CHILD = "from services.reconstruction.frames import _run_probe_child; _run_probe_child()"
-_PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 
 def probe_video_isolated(path: str | Path, limits: VideoLimits | None = None) -> VideoProbe:
@@ -367,29 +365,18 @@ def probe_video_isolated(path: str | Path, limits: VideoLimits | None = None) ->
     the caller. Raises as probe_video; a probe that runs out of time or memory is a
     NotAVideoError saying so."""
     limits = limits or VideoLimits()
-    request = json.dumps({"path": str(Path(path).resolve()), "limits": dataclasses.asdict(limits)})
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_PROJECT_ROOT), env.get("PYTHONPATH")) if p)
+    request = {"path": str(Path(path).resolve()), "limits": dataclasses.asdict(limits)}
     try:
-        done = subprocess.run(
-            [sys.executable, "-c", _PROBE_CHILD],
-            input=request.encode(),
-            capture_output=True,
-            timeout=limits.probe_timeout_s,
-            env=env,
-            check=False,
-        )
-    except subprocess.TimeoutExpired:
+        answer = run_json_child(_PROBE_CHILD, request, timeout_s=limits.probe_timeout_s)
+    except ChildTimedOut:
         raise NotAVideoError(
             f"could not probe the video within {limits.probe_timeout_s:g} s (DREAM_PROBE_TIMEOUT_S)"
         ) from None
-    try:
-        answer = json.loads(done.stdout.decode().strip().splitlines()[-1])
-    except (ValueError, IndexError):
+    except ChildGaveNoAnswer as exc:
         # Killed (the address-space cap makes allocations fail; a crash leaves no answer).
         raise NotAVideoError(
             f"could not probe the video within {limits.probe_memory_bytes} bytes of memory "
-            f"(DREAM_PROBE_MEMORY_BYTES; probe exited with status {done.returncode})"
+            f"(DREAM_PROBE_MEMORY_BYTES; probe exited with status {exc.returncode})"
         ) from None
     if "probe" in answer:
         return VideoProbe(**answer["probe"])
@@ -400,23 +387,22 @@ def probe_video_isolated(path: str | Path, limits: VideoLimits | None = None) ->
 
 def _run_probe_child() -> None:
     """The child side of probe_video_isolated: a JSON request on stdin, one JSON line out."""
-    request = json.loads(sys.stdin.read())
+    request = child.read_request()
     limits = VideoLimits(**request["limits"])
     cap = limits.probe_memory_bytes
-    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+    child.cap_address_space(cap)
     try:
-        answer: dict[str, Any] = {"probe": probe_video(request["path"], limits).to_dict()}
+        reply: dict[str, Any] = {"probe": probe_video(request["path"], limits).to_dict()}
     except VideoOverLimit as exc:
-        answer = {"message": exc.message, "limit": exc.limit, "value": exc.value}
+        reply = {"message": exc.message, "limit": exc.limit, "value": exc.value}
     except NotAVideoError as exc:
-        answer = {"message": exc.message}
+        reply = {"message": exc.message}
     except MemoryError:
-        answer = {
+        reply = {
             "message": f"could not probe the video within {cap} bytes of memory "
             "(DREAM_PROBE_MEMORY_BYTES)"
         }
-    sys.stdout.write(json.dumps(answer) + "\n")
-    sys.stdout.flush()
+    child.answer(reply)
 
 
 def _video_stream(container: av.container.InputContainer) -> av.VideoStream:
