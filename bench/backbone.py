@@ -679,7 +679,6 @@ def run(config: BenchConfig) -> dict:
 
     results: dict = {
         "benchmark": "backbone",
-        "load_average": {"start": [round(x, 2) for x in os.getloadavg()]},
         "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": {**machine_info(WEB_STACK), "hostname": socket.gethostname(),
                     "memory_gib": round(psutil.virtual_memory().total / 1024**3, 1)},
@@ -774,7 +773,7 @@ def run(config: BenchConfig) -> dict:
         for path in group_dir.glob("*.mp4"):
             path.unlink(missing_ok=True)
     results["logs_dir"] = str(group_dir)
-    results["load_average"]["end"] = [round(x, 2) for x in os.getloadavg()]
+    results["machine"]["load_average_at_end"] = os.getloadavg()
     return results
 
 
@@ -820,8 +819,9 @@ def print_table(r: dict) -> None:
         x = lat["direct_sql"]
         rows.append(("direct SQL read, 1 at a time", f"p50 {x['p50_ms']:.2f}  p99 "
                      f"{x['p99_ms']:.2f} ms ({x['stage_rows']} stage rows)"))
-    rows.append(("load average", f"{r['load_average']['start']} -> "
-                                 f"{r['load_average']['end']}"))
+    m = r["machine"]
+    rows.append(("load average", f"{[round(x, 2) for x in m['load_average_at_start']]} -> "
+                                 f"{[round(x, 2) for x in m['load_average_at_end']]}"))
     for n in (1, 2):
         x = orch[f"workers_{n}"]
         rows.append((f"orchestrator {n} worker", f"{x['tasks']} tasks in "
