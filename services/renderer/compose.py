@@ -224,7 +224,7 @@ class FrameComposer:
         # the robot and objects over it (see `_front_over_background`).
         self.static_background = static_background
         self.depth_margin_m = DEPTH_MARGIN_M
-        self._front_layer: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._front_layer: tuple[torch.Tensor, ...] | None = None
         self._full: list[torch.Tensor] | None = None  # [background | robot + objects] rows
         self.kin = RobotKinematics(robot)
         self.background_rgb = tuple(background_rgb)
@@ -334,15 +334,16 @@ class FrameComposer:
         full render)."""
         if self._front_layer is None:
             out = self.render_view(self.splats.background, self.front)
-            self._front_layer = (out.rgb.double(), 1.0 - out.alpha.double(), out.depth)
-        bg_rgb, bg_trans, bg_depth = self._front_layer
+            bg_rgb, bg_trans = out.rgb.double(), 1.0 - out.alpha.double()
+            colour = torch.tensor(self.background_rgb, dtype=torch.float64)
+            # The background's own light without the colour behind it: the same every frame.
+            bg_own = bg_rgb - bg_trans[..., None] * colour
+            self._front_layer = (bg_rgb, bg_trans, out.depth, bg_own, colour)
+        bg_rgb, bg_trans, bg_depth, bg_own, colour = self._front_layer
         out = self.render_view(fg, self.front, background=(0.0, 0.0, 0.0))
         fg_rgb, fg_trans = out.rgb.double(), 1.0 - out.alpha.double()
-        colour = torch.tensor(self.background_rgb, dtype=torch.float64)
         fg_first = fg_rgb + fg_trans[..., None] * bg_rgb
-        bg_first = (bg_rgb - bg_trans[..., None] * colour) + bg_trans[..., None] * (
-            fg_rgb + fg_trans[..., None] * colour
-        )
+        bg_first = bg_own + bg_trans[..., None] * (fg_rgb + fg_trans[..., None] * colour)
         in_front = (out.depth <= bg_depth + self.depth_margin_m) | (bg_trans >= 1.0)
         return torch.where(in_front[..., None], fg_first, bg_first)
 
