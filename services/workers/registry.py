@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.assets.uploaded import upload_asset_name
 from services.core.costs import CostItem
 from services.core.dag import stage_key
 from services.core.manifest import WorkspaceManifest
@@ -136,7 +137,7 @@ def register_stage(name: str, description: str = "") -> Callable[[StageFn], Stag
 def _with_uploaded_objects(fn: StageFn) -> StageFn:
     @functools.wraps(fn)
     def run(ctx: ShardContext) -> ShardOutcome:
-        if any(o.asset.startswith("upload:") for o in ctx.manifest.objects):
+        if any(upload_asset_name(o.asset) for o in ctx.manifest.objects):
             from services.workers.job_objects import registered_objects  # trimesh, torch
 
             registered_objects(ctx)
