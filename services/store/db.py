@@ -75,5 +75,12 @@ def session_scope(url: str) -> Iterator[Session]:
         session.close()
 
 
+def is_deadlock(exc: BaseException) -> bool:
+    """Postgres chose this transaction as a deadlock's victim (SQLSTATE 40P01): running it
+    again succeeds once the other transaction has committed."""
+    orig = getattr(exc, "orig", None)
+    return (getattr(orig, "sqlstate", None) or getattr(orig, "pgcode", None)) == "40P01"
+
+
 def is_postgres(session: Session) -> bool:
     return session.get_bind().dialect.name == "postgresql"

@@ -19,7 +19,12 @@ def staging_prefix(job_id: str, stage: str, shard: int, attempt: int) -> str:
 def attempts_prefix(job_id: str, stage: str, shard: int) -> str:
     """Every attempt's staging of a shard: attempts/{job}/{stage}/{shard}/ (deleted once one
     attempt's outputs are promoted: a killed attempt never deletes its own)."""
-    return f"attempts/{job_id}/{stage}/{shard}/"
+    return f"{attempts_root(job_id)}{stage}/{shard}/"
+
+
+def attempts_root(job_id: str) -> str:
+    """Every attempt's staging of every shard of a job: attempts/{job}/."""
+    return f"attempts/{job_id}/"
 
 
 def shard_prefix(job_id: str, stage: str, shard: int) -> str:

@@ -155,6 +155,58 @@ def test_tenants_see_only_their_own_jobs(api, make_tenant, small_video):
     assert all(s["state"] == "cancelled" for s in cancelled["stages"])
 
 
+def test_cancel_deletes_what_killed_attempts_staged(api, runtime, make_tenant, small_video):
+    tenant = make_tenant()
+    resp = _post(api, tenant, small_video, make_manifest(until="ingest"))
+    assert resp.status_code == 202, resp.text
+    job_id = resp.json()["id"]
+    # What a SIGKILLed attempt leaves behind: staged outputs nobody will promote.
+    leftover = f"attempts/{job_id}/ingest/0/1/frames.json"
+    runtime.store.put_bytes(leftover, b"{}")
+    other = f"attempts/{job_id}x/ingest/0/1/frames.json"  # another job's prefix stays
+    runtime.store.put_bytes(other, b"{}")
+    try:
+        done = httpx.post(f"{api.url}/v1/jobs/{job_id}/cancel", headers=tenant.headers)
+        assert done.status_code == 200 and done.json()["status"] == "cancelled"
+        assert not runtime.store.exists(leftover)
+        assert runtime.store.exists(other)
+    finally:
+        runtime.store.delete(other)
+
+
+def test_a_postgres_deadlock_is_recognised_as_one(runtime, make_tenant):
+    """The cancel route runs itself again only on SQLSTATE 40P01; this makes Postgres pick a
+    victim between two transactions locking two rows in opposite orders."""
+    import threading
+
+    from sqlalchemy.exc import OperationalError
+
+    from services.store.db import is_deadlock
+    from services.store.models import Tenant
+
+    a, b = make_tenant(), make_tenant()
+    barrier, errors = threading.Barrier(2, timeout=30), []
+
+    def lock(first: str, second: str) -> None:
+        try:
+            with runtime.session() as s:
+                s.execute(select(Tenant).where(Tenant.id == first).with_for_update()).one()
+                barrier.wait()
+                s.execute(select(Tenant).where(Tenant.id == second).with_for_update()).one()
+        except OperationalError as exc:
+            errors.append(exc)
+
+    threads = [
+        threading.Thread(target=lock, args=(a.tenant_id, b.tenant_id)),
+        threading.Thread(target=lock, args=(b.tenant_id, a.tenant_id)),
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert len(errors) == 1 and is_deadlock(errors[0]), errors
+
+
 def test_listing_paginates(api, make_tenant, small_video):
     tenant = make_tenant()
     ids = [

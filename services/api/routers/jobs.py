@@ -12,6 +12,7 @@ from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
+from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 
 from services.api import job_status
@@ -33,8 +34,10 @@ from services.core.errors import ObjectNotFound
 from services.core.manifest import parse_manifest
 from services.dataset.assemble import COMPLETION_MANIFEST
 from services.store import repo
+from services.store.db import is_deadlock
 from services.store.models import Job, Tenant
 from services.workers import orchestrator
+from services.workers.attempt_outputs import attempts_root
 from services.workers.celery_app import enqueue, ping_broker
 from services.workers.job_report import JobPublic, job_public, job_summary
 from services.workers.submission import (
@@ -355,10 +358,34 @@ async def job_events(request: Request, job_id: str, tenant: CachedTenantDep, rt:
 
 @router.post("/{job_id}/cancel", response_model=JobPagePublic)
 def cancel_job(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> JobPagePublic:
-    with rt.session() as s:
-        orchestrator.cancel_job(s, job=_own_job(s, tenant.id, job_id))
+    # The cancel locks the job, then its shards; a worker completing a shard locks its shard,
+    # then the job: Postgres may pick either as a deadlock's victim. The worker retries its
+    # recording; the cancel runs again here (a fresh transaction sees the worker's commit).
+    for attempt in range(1, _DEADLOCK_RETRIES + 1):
+        try:
+            with rt.session() as s:
+                orchestrator.cancel_job(s, job=_own_job(s, tenant.id, job_id))
+            break
+        except OperationalError as exc:
+            if not is_deadlock(exc) or attempt == _DEADLOCK_RETRIES:
+                raise
+            log.info("cancel of %s lost a deadlock to a worker, running it again", job_id)
     job_status.forget_job(tenant.id, job_id)
+    _discard_staged_attempts(rt, job_id)
     return _load_public(rt, tenant.id, job_id)
+
+
+_DEADLOCK_RETRIES = 5
+
+
+def _discard_staged_attempts(rt, job_id: str) -> None:
+    """A cancelled job's shards are fenced (their completions are refused) and each running
+    attempt deletes its own staging when it stops; what killed workers left behind under
+    attempts/{job}/ is deleted here (a retried job's attempts stage afresh)."""
+    try:
+        rt.store.delete_prefix(attempts_root(job_id))
+    except Exception as exc:  # leftovers only cost space
+        log.warning("staged attempts of cancelled job %s not deleted: %s", job_id, exc)
 
 
 @router.post("/{job_id}/retry", response_model=JobPagePublic)
