@@ -10,13 +10,14 @@ import os
 import sys
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
 from tqdm import tqdm
 
+from services.core.dag import DagNode
 from services.core.manifest import WorkspaceManifest
 from services.core.stdio import redirect_fd
 from services.settings import Settings
@@ -25,7 +26,12 @@ from services.store.migrate import upgrade_database
 from services.store.models import Job
 from services.workers.job_report import job_public
 from services.workers.runner import Runtime, build_runtime, execute_shard
-from services.workers.submission import UploadedVideo, submit_job
+from services.workers.submission import (
+    UploadedObject,
+    UploadedVideo,
+    check_object_parts,
+    submit_job,
+)
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +176,14 @@ def run_embedded(
     workdir: Path,
     show_progress: bool = True,
     stills: dict[str, bytes] | None = None,
+    objects: Mapping[str, UploadedObject] | None = None,
+    dag: list[DagNode] | None = None,
 ) -> EmbeddedRun:
+    """Submits `video` with `manifest` (and optional stills, object parts "object_mesh.<name>"
+    / "object_video.<name>" -> UploadedObject, a DAG other than the manifest's) to an embedded
+    runtime in `workdir` and runs the job to its end in this process. The object parts are
+    checked against the manifest and their limits first (InvalidInput naming the part)."""
+    check_object_parts(manifest, objects or {})
     rt = open_embedded(workdir)
     tenant_id = local_tenant_id(rt)
     ready: list = []
@@ -182,6 +195,8 @@ def run_embedded(
         video=UploadedVideo.from_path(video),
         enqueue=ready.extend,
         stills=stills,
+        objects=objects,
+        dag=dag,
     )
     log_dir = Path(workdir).resolve() / "logs"
     run_job_to_completion(rt, result.job_id, ready, show_progress=show_progress, log_dir=log_dir)

@@ -150,6 +150,35 @@ def object_parts_prefix(tenant_id: str, job_id: str) -> str:
     return f"uploads/{tenant_id}/{job_id}/objects/"
 
 
+def check_object_names(manifest: WorkspaceManifest, parts: Mapping[str, str]) -> None:
+    """Every objects[].asset "upload:<name>" has exactly one of the parts object_mesh.<name> /
+    object_video.<name>, and every part is named by an object. parts: part -> the path an
+    error about it names ("body.object_mesh.cube", or a batch line's field). Raises
+    InvalidInput (422) naming the manifest path or the part."""
+    wanted: dict[str, str] = {}
+    errors = []
+    for i, obj in enumerate(manifest.objects):
+        name = upload_asset_name(obj.asset)
+        if name is None:
+            continue
+        wanted[name] = f"objects.{i}.asset"
+        given = [p for p in (f"object_mesh.{name}", f"object_video.{name}") if p in parts]
+        if not given:
+            message = f"{obj.asset!r} needs a part object_mesh.{name} or object_video.{name}"
+            errors.append({"path": f"objects.{i}.asset", "message": message})
+        elif len(given) > 1:
+            message = f"{obj.asset!r} has both {given[0]} and {given[1]}: send one"
+            errors.append({"path": f"objects.{i}.asset", "message": message})
+    for part, path in sorted(parts.items()):
+        name = part.split(".", 1)[1] if "." in part else part
+        if name not in wanted:
+            message = f'no objects[].asset is "upload:{name}"'
+            errors.append({"path": path, "message": message})
+    if errors:
+        summary = "; ".join(f"{e['path']}: {e['message']}" for e in errors)
+        raise InvalidInput(f"object parts do not match the manifest: {summary}", errors=errors)
+
+
 def check_object_parts(
     manifest: WorkspaceManifest,
     objects: Mapping[str, UploadedObject],
@@ -161,27 +190,7 @@ def check_object_parts(
     object_video.<name>, every part is named by an object, each mesh passes its limits and
     loads with a volume (in a bounded child process) and each video probes. Raises
     InvalidInput (422) naming the manifest path or the part."""
-    wanted: dict[str, str] = {}
-    errors = []
-    for i, obj in enumerate(manifest.objects):
-        name = upload_asset_name(obj.asset)
-        if name is None:
-            continue
-        wanted[name] = f"objects.{i}.asset"
-        given = [p for p in (f"object_mesh.{name}", f"object_video.{name}") if p in objects]
-        if not given:
-            message = f"{obj.asset!r} needs a part object_mesh.{name} or object_video.{name}"
-            errors.append({"path": f"objects.{i}.asset", "message": message})
-        elif len(given) > 1:
-            message = f"{obj.asset!r} has both {given[0]} and {given[1]}: send one"
-            errors.append({"path": f"objects.{i}.asset", "message": message})
-    for part, upload in sorted(objects.items()):
-        if upload.name not in wanted:
-            message = f'no objects[].asset is "upload:{upload.name}"'
-            errors.append({"path": f"body.{part}", "message": message})
-    if errors:
-        summary = "; ".join(f"{e['path']}: {e['message']}" for e in errors)
-        raise InvalidInput(f"object parts do not match the manifest: {summary}", errors=errors)
+    check_object_names(manifest, {part: f"body.{part}" for part in objects})
     for part, upload in sorted(objects.items()):
         if upload.kind == "mesh":
             check_uploaded_mesh(
@@ -249,7 +258,7 @@ def submit_job(
         for part, upload in sorted(objects.items()):
             rt.store.put_file(object_part_key(tenant_id, job_id, part, upload.format), upload.path)
     except BaseException:
-        _discard_objects(rt, job_id, upload_key)
+        _discard_objects(rt, job_id, upload_key, tenant_id=tenant_id)
         raise
     return _record_and_enqueue(
         rt,
@@ -280,6 +289,7 @@ def submit_job_from_upload(
     enqueue: Callable[[list[ShardRef]], None],
     dag: list[DagNode] | None = None,
     on_created: Callable[[Session, str], None] | None = None,
+    objects: Mapping[str, StoredUpload] | None = None,
 ) -> SubmitResult:
     """Creates a job from a video stored by POST /v1/uploads, with deployment stills that are
     uploads too ("fixed_still" / "wrist_still" -> image upload). The video is not copied: the
@@ -287,23 +297,32 @@ def submit_job_from_upload(
     still_key(job_id, name), so jobs of one video can have different stills.
     `on_created(session, job_id)` runs inside the job's own transaction. Raises LimitExceeded
     (before anything is copied), IdempotencyConflict, StorageError or BrokerUnavailable; on
-    failure no job row and no copied still is kept (the uploads stay: they are shared)."""
+    failure no job row and no copied still is kept (the uploads stay: they are shared).
+    `objects` (part "object_mesh.<name>" / "object_video.<name>" -> a mesh / video upload,
+    checked by check_object_names; a mesh upload passed check_uploaded_mesh when stored) are
+    copied to object_part_key like the parts of a multipart job."""
     stills = dict(stills or {})
+    objects = dict(objects or {})
     shas = {name: still.sha256 for name, still in stills.items()}
+    shas |= {part: upload.sha256 for part, upload in objects.items()}
     fingerprint = request_fingerprint(manifest, video.sha256, shas)
     if idempotency_key:
         existing = _idempotent_job(rt, tenant_id, idempotency_key, fingerprint)
         if existing:
             return SubmitResult(existing, created=False)
-    nodes = dag if dag is not None else plan_job_dag(manifest.generation)
+    videos = sum(part.startswith("object_video.") for part in objects)
+    nodes = dag if dag is not None else plan_job_dag(manifest.generation, object_videos=videos)
     with rt.session() as s:  # before any still is copied or row written
         check_limits(s, rt.settings, tenant_id=tenant_id, manifest=manifest, nodes=nodes)
     job_id = new_id()
     try:
         for name, still in stills.items():  # a still is at most MAX_STILL_BYTES (20 MiB)
             rt.store.put_bytes(still_key(job_id, name), rt.store.get_bytes(still.key))
+        for part, upload in sorted(objects.items()):  # server-side copies: the job owns them
+            fmt = upload.probe.get("format") or upload.probe.get("container") or upload.kind
+            rt.store.copy(upload.key, object_part_key(tenant_id, job_id, part, fmt))
     except BaseException:
-        _discard_objects(rt, job_id, None)
+        _discard_objects(rt, job_id, None, tenant_id=tenant_id)
         raise
     return _record_and_enqueue(
         rt,
@@ -334,23 +353,23 @@ def _record_and_enqueue(
     """The job's rows (see _create_job_records), then its ready shards to the broker. On any
     failure the job's objects (its stills, and the video when this job owns it) and rows go;
     a concurrent request with the same idempotency key that won the race is returned."""
-    job_id = records["job_id"]
+    job_id, tenant_id = records["job_id"], records["tenant_id"]
     try:
         ready = _create_job_records(rt, **records)
     except IntegrityError:
-        _discard_objects(rt, job_id, owned_upload_key)
+        _discard_objects(rt, job_id, owned_upload_key, tenant_id=tenant_id)
         key = records.get("idempotency_key") or ""
         existing = _idempotent_job(rt, records["tenant_id"], key, records["fingerprint"])
         if existing:  # a concurrent request with the same key won the race
             return SubmitResult(existing, created=False)
         raise
     except BaseException:
-        _discard_objects(rt, job_id, owned_upload_key)
+        _discard_objects(rt, job_id, owned_upload_key, tenant_id=tenant_id)
         raise
     try:
         enqueue(ready)
     except Exception as exc:
-        _discard_job(rt, job_id, owned_upload_key)
+        _discard_job(rt, job_id, owned_upload_key, tenant_id=tenant_id)
         raise BrokerUnavailable(f"message broker unavailable: {exc}") from exc
     return SubmitResult(job_id, created=True)
 
@@ -446,10 +465,15 @@ def _stills_prefix(job_id: str) -> str:
     return f"jobs/{job_id}/stills/"
 
 
-def _discard_objects(rt, job_id: str, upload_key: str | None) -> None:
-    """Deletes what a job that was not kept stored: its stills and, when the job owns it (not
-    a shared upload), its video."""
+def _discard_objects(
+    rt, job_id: str, upload_key: str | None, *, tenant_id: str | None = None
+) -> None:
+    """Deletes what a job that was not kept stored: its stills, its object parts (with
+    `tenant_id`, or with an owned upload) and, when the job owns it (not a shared upload), its
+    video."""
     try:
+        if tenant_id is not None:
+            rt.store.delete_prefix(object_parts_prefix(tenant_id, job_id))
         if upload_key is not None:
             rt.store.delete(upload_key)
             folder = upload_key.rsplit("/", 1)[0]
@@ -460,7 +484,7 @@ def _discard_objects(rt, job_id: str, upload_key: str | None) -> None:
         log.error("could not delete orphaned objects of job %s: %s", job_id, exc)
 
 
-def _discard_job(rt, job_id: str, upload_key: str | None) -> None:
+def _discard_job(rt, job_id: str, upload_key: str | None, *, tenant_id: str | None = None) -> None:
     """Deletes a job that could not be enqueued, its stills, and its upload when the job owns
     it."""
     try:
@@ -468,4 +492,4 @@ def _discard_job(rt, job_id: str, upload_key: str | None) -> None:
             s.execute(delete(Job).where(Job.id == job_id))
     except Exception as exc:
         log.error("could not delete job %s after a broker failure: %s", job_id, exc)
-    _discard_objects(rt, job_id, upload_key)
+    _discard_objects(rt, job_id, upload_key, tenant_id=tenant_id)

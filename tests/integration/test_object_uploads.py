@@ -135,7 +135,7 @@ def test_an_uploaded_glb_is_planned_augmented_and_rendered_embedded(
     tmp_path, small_video, monkeypatch
 ):
     from services.assets import get_asset
-    from services.workers.executor import local_tenant_id, open_embedded, run_job_to_completion
+    from services.workers.executor import local_tenant_id, open_embedded, run_embedded
 
     glb = make_textured_glb(tmp_path / "cube.glb")
     manifest = parse_manifest(
@@ -145,31 +145,50 @@ def test_an_uploaded_glb_is_planned_augmented_and_rendered_embedded(
         )
     )  # fmt: skip
     monkeypatch.setenv("DREAM_CACHE_DIR", str(tmp_path / "cache"))
-    rt = open_embedded(tmp_path / "rt")
-    tenant_id = local_tenant_id(rt)
     obj = UploadedObject("object_mesh.cube", glb, glb.stat().st_size, "0" * 64, "glb", glb.name)
-    ready: list = []
-    result = submit_job(
-        rt,
-        tenant_id=tenant_id,
-        manifest=manifest,
-        video=UploadedVideo.from_path(small_video),
-        enqueue=ready.extend,
-        dag=PLANNING_DAG,
+    run = run_embedded(
+        small_video,
+        manifest,
+        workdir=tmp_path / "rt",
+        show_progress=False,
         objects={obj.part: obj},
+        dag=PLANNING_DAG,
     )
-    job = run_job_to_completion(rt, result.job_id, ready, show_progress=False)
-    assert (job.status, job.error) == ("succeeded", None)
-    assert rt.store.list(object_part_key(tenant_id, job.id, "object_mesh.cube", "glb"))
+    assert (run.status, run.error) == ("succeeded", None)
+    rt = open_embedded(run.workdir)
+    tenant_id = local_tenant_id(rt)
+    assert rt.store.list(object_part_key(tenant_id, run.job_id, "object_mesh.cube", "glb"))
     with rt.session() as s:
-        rows = {r.stage: r for r in s.scalars(select(StageRun).where(StageRun.job_id == job.id))}
+        rows = {
+            r.stage: r for r in s.scalars(select(StageRun).where(StageRun.job_id == run.job_id))
+        }
     assert rows["tamp"].metrics["demos"] == 1
     assert rows["render"].metrics["episodes"] == 1
     assert rows["render"].metrics["splats"] == "mesh fallback"
-    scene = json.loads(rt.store.get_bytes(f"jobs/{job.id}/taskspec/0/scene.json"))
+    scene = json.loads(rt.store.get_bytes(f"jobs/{run.job_id}/taskspec/0/scene.json"))
     assert scene["objects"][0]["asset"] == "upload:cube"
     asset = get_asset("upload:cube")  # registered in this process by the embedded shards
     assert np.allclose(asset.native_size_m, SIZE, atol=1e-6) and asset.collision_meshes
+
+
+def test_embedded_runs_refuse_object_parts_that_do_not_match_the_manifest(tmp_path, small_video):
+    """run_embedded checks the parts like the API does, before anything is stored."""
+    from services.core.errors import InvalidInput
+    from services.workers.executor import run_embedded
+
+    glb = make_textured_glb(tmp_path / "cube.glb")
+    obj = UploadedObject("object_mesh.mug", glb, glb.stat().st_size, "0" * 64, "glb", glb.name)
+    with pytest.raises(InvalidInput) as caught:
+        run_embedded(
+            small_video,
+            parse_manifest(object_manifest()),
+            workdir=tmp_path / "rt",
+            show_progress=False,
+            objects={obj.part: obj},
+        )
+    paths = {e["path"] for e in caught.value.errors}
+    assert paths == {"objects.0.asset", "body.object_mesh.mug"}, caught.value.errors
+    assert not (tmp_path / "rt").exists()
 
 
 @pytest.mark.e2e

@@ -1,5 +1,6 @@
-"""/v1/batches: many jobs in one JSON Lines request, one job per line from stored uploads, each
-line answered on its own and atomic on its own; GET aggregates the batch's jobs' states."""
+"""/v1/batches: many jobs in one JSON Lines request, one job per line from stored uploads (the
+video, stills and object meshes / videos by upload id), each line answered on its own and atomic
+on its own; GET aggregates the batch's jobs' states."""
 
 from __future__ import annotations
 
@@ -11,13 +12,13 @@ from datetime import datetime
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from starlette.concurrency import run_in_threadpool
 
 from services.api.deps import RuntimeDep, TenantDep
 from services.api.metrics import JOBS_SUBMITTED
 from services.api.problems import unavailable_reason
-from services.api.uploads import UploadTooLarge
+from services.api.uploads import MAX_OBJECT_PARTS, OBJECT_PART, UploadTooLarge
 from services.assets import list_assets
 from services.core.dag import TERMINAL_JOB_STATES
 from services.core.errors import InvalidInput, TransientError
@@ -30,6 +31,7 @@ from services.workers.submission import (
     BrokerUnavailable,
     IdempotencyConflict,
     StoredUpload,
+    check_object_names,
     submit_job_from_upload,
 )
 
@@ -49,7 +51,9 @@ _JSONL_BODY = {
                 "schema": {
                     "type": "string",
                     "description": 'one job per line: {"upload": ID, "manifest": {...}, '
-                    '"stills": {"fixed": ID|null, "wrist": ID|null}, "idempotency_key": "..."}',
+                    '"stills": {"fixed": ID|null, "wrist": ID|null}, "objects": '
+                    '{"object_mesh.<name>": ID, "object_video.<name>": ID}, '
+                    '"idempotency_key": "..."}',
                 }
             }
         },
@@ -68,15 +72,31 @@ class StillsIn(BaseModel):
 
 
 class BatchLineIn(BaseModel):
-    """One line of a batch: an uploaded video, a manifest, optional uploaded stills and an
-    optional idempotency key (shared with the Idempotency-Key header of POST /v1/jobs)."""
+    """One line of a batch: an uploaded video, a manifest, optional uploaded stills, optional
+    object uploads (part "object_mesh.<name>" -> a mesh upload id, "object_video.<name>" -> a
+    video upload id, as the parts of POST /v1/jobs) and an optional idempotency key (shared
+    with the Idempotency-Key header of POST /v1/jobs)."""
 
     model_config = ConfigDict(extra="forbid")
 
     upload: str = Field(min_length=1, max_length=64)
     manifest: dict[str, Any]
     stills: StillsIn = StillsIn()
+    objects: dict[str, str] = Field(default_factory=dict, max_length=MAX_OBJECT_PARTS)
     idempotency_key: str | None = Field(default=None, min_length=1, max_length=256)
+
+    @field_validator("objects")
+    @classmethod
+    def _object_parts(cls, value: dict[str, str]) -> dict[str, str]:
+        for part, upload_id in value.items():
+            if not OBJECT_PART.match(part):
+                raise ValueError(
+                    f"{part!r} is not object_mesh.<name> or object_video.<name> "
+                    "(name: letters, digits, _ and -, at most 64)"
+                )
+            if not 1 <= len(upload_id) <= 64:
+                raise ValueError(f"{part}: an upload id has 1 to 64 characters")
+        return value
 
 
 @dataclass(frozen=True)
@@ -228,13 +248,16 @@ def _enqueue_strict(refs) -> None:
 
 def _line_uploads(
     rt, tenant_id: str, line: BatchLineIn
-) -> tuple[StoredUpload, dict[str, StoredUpload]]:
-    """The line's video and stills uploads; InvalidInput naming each unknown or wrong one."""
+) -> tuple[StoredUpload, dict[str, StoredUpload], dict[str, StoredUpload]]:
+    """The line's video, stills and object uploads (of this tenant only: another tenant's id
+    is an unknown one); InvalidInput naming each unknown or wrong one."""
     wanted = {"upload": (line.upload, "video")}
     for field in _STILL_FIELDS:
         upload_id = getattr(line.stills, field)
         if upload_id:
             wanted[f"stills.{field}"] = (upload_id, "image")
+    for part, upload_id in line.objects.items():
+        wanted[f"objects.{part}"] = (upload_id, part.split(".", 1)[0].removeprefix("object_"))
     found: dict[str, StoredUpload] = {}
     errors = []
     with rt.session() as s:
@@ -255,7 +278,24 @@ def _line_uploads(
         for field, name in _STILL_FIELDS.items()
         if f"stills.{field}" in found
     }
-    return found["upload"], stills
+    objects = {part: found[f"objects.{part}"] for part in line.objects}
+    return found["upload"], stills, objects
+
+
+def _check_line_objects(parsed: ParsedLine) -> None:
+    """The line's objects match its manifest's "upload:<name>" assets (one object_mesh.<name>
+    or object_video.<name> each, none unnamed); InvalidInput with the manifest's paths
+    prefixed "manifest." like parse_batch_line's."""
+    parts = {part: f"objects.{part}" for part in parsed.line.objects}
+    try:
+        check_object_names(parsed.manifest, parts)
+    except InvalidInput as exc:
+        line_paths = set(parts.values())
+        errors = [
+            e if e["path"] in line_paths else {**e, "path": f"manifest.{e['path']}"}
+            for e in exc.errors
+        ]
+        raise InvalidInput(exc.message, errors=errors) from None
 
 
 def _submit_line(rt, tenant_id: str, batch_id: str, raw: RawLine) -> None:
@@ -264,13 +304,15 @@ def _submit_line(rt, tenant_id: str, batch_id: str, raw: RawLine) -> None:
     status_code, errors, job_id, replayed = 422, [], None, False
     try:
         parsed = parse_batch_line(raw)
-        video, stills = _line_uploads(rt, tenant_id, parsed.line)
+        _check_line_objects(parsed)
+        video, stills, objects = _line_uploads(rt, tenant_id, parsed.line)
         result = submit_job_from_upload(
             rt,
             tenant_id=tenant_id,
             manifest=parsed.manifest,
             video=video,
             stills=stills,
+            objects=objects,
             idempotency_key=parsed.line.idempotency_key,
             enqueue=_enqueue_strict,
             on_created=lambda s, new_job: repo.add_batch_line(

@@ -1,6 +1,7 @@
-"""/v1/uploads: a capture video or a deployment-camera still sent as the raw request body, checked
-like a job upload (size limit while streaming, sniffed, probed) and stored once per tenant under
-its sha256; batch lines (/v1/batches) name it by id."""
+"""/v1/uploads: a capture video, a deployment-camera still or an object mesh sent as the raw request
+body, checked like a job upload (size limit while streaming, sniffed, probed; a mesh like an
+object_mesh part) and stored once per tenant under its sha256; batch lines (/v1/batches) name it
+by id."""
 
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from services.api.uploads import (
     sniff_image,
     video_limits,
 )
+from services.assets.uploaded import MeshLimits, check_uploaded_mesh, sniff_mesh
 from services.core.errors import InvalidInput, NotAVideoError
 from services.reconstruction.frames import (
     SNIFF_BYTES,
@@ -49,8 +51,9 @@ _RAW_BODY = {
                 "schema": {
                     "type": "string",
                     "format": "binary",
-                    "description": "a capture video (mp4, mov, mkv, webm, avi) or a PNG/JPEG "
-                    "deployment-camera still, as the raw body (curl -T FILE)",
+                    "description": "a capture video (mp4, mov, mkv, webm, avi), a PNG/JPEG "
+                    "deployment-camera still or an object mesh (GLB, glTF with embedded data, "
+                    "OBJ, PLY, STL), as the raw body (curl -T FILE)",
                 }
             }
         },
@@ -62,7 +65,7 @@ class StoredUploadPublic(BaseModel):
     upload_id: str
     sha256: str
     size: int
-    kind: str  # video | image
+    kind: str  # video | image | mesh
     filename: str
     probe: dict[str, Any]
     created_at: datetime
@@ -82,8 +85,8 @@ def stored_upload_public(record: Upload) -> StoredUploadPublic:
 
 @dataclass
 class SpooledUpload:
-    """A request body on local disk: its size in bytes, sha256, kind ("video" | "image") and
-    the format sniffed from its first bytes ("mp4", "png", ...)."""
+    """A request body on local disk: its size in bytes, sha256, kind ("video" | "image" |
+    "mesh") and the format sniffed from its first bytes ("mp4", "png", "glb", ...)."""
 
     path: Path
     size: int
@@ -92,8 +95,9 @@ class SpooledUpload:
     format: str
 
 
-def sniff_upload(head: bytes) -> tuple[str, str]:
-    """("video", container) or ("image", "png" | "jpeg") from a file's first bytes; raises
+def sniff_upload(head: bytes, filename: str = "") -> tuple[str, str]:
+    """("video", container), ("image", "png" | "jpeg") or ("mesh", "glb" | "gltf" | "obj" |
+    "ply" | "stl") from a file's first bytes (a binary STL by its file name); raises
     NotAVideoError saying what was found otherwise."""
     container = sniff_video_container(head)
     if container is not None:
@@ -101,15 +105,27 @@ def sniff_upload(head: bytes) -> tuple[str, str]:
     image = sniff_image(head)
     if image is not None:
         return "image", image
-    raise NotAVideoError(f"not a video or a PNG/JPEG still: found {describe_bytes(head)}")
+    mesh = sniff_mesh(head, filename)
+    if mesh is not None:
+        return "mesh", mesh
+    raise NotAVideoError(
+        f"not a video, a PNG/JPEG still or a mesh (GLB, glTF, OBJ, PLY, STL): "
+        f"found {describe_bytes(head)}"
+    )
 
 
 async def spool_upload(
-    body: AsyncIterator[bytes], *, max_video_bytes: int, tmp_dir: Path | None = None
+    body: AsyncIterator[bytes],
+    *,
+    max_video_bytes: int,
+    tmp_dir: Path | None = None,
+    max_mesh_bytes: int | None = None,
+    filename: str = "",
 ) -> SpooledUpload:
     """Writes the body to a temporary file while counting, hashing and sniffing it, so an
-    oversized (UploadTooLarge; a still may have MAX_STILL_BYTES) or unrecognised
-    (NotAVideoError) body is refused before it is on disk in full. The caller deletes path."""
+    oversized (UploadTooLarge; a still may have MAX_STILL_BYTES, a mesh max_mesh_bytes) or
+    unrecognised (NotAVideoError) body is refused before it is on disk in full. The caller
+    deletes path."""
     tmp = tempfile.NamedTemporaryFile(prefix="dream-upload-", dir=tmp_dir, delete=False)
     path = Path(tmp.name)
     digest = hashlib.sha256()
@@ -122,16 +138,20 @@ async def spool_upload(
             if sniffed is None:
                 head += chunk[: SNIFF_BYTES - len(head)]
                 if len(head) >= SNIFF_BYTES:
-                    sniffed = sniff_upload(head)
+                    sniffed = sniff_upload(head, filename)
                     if sniffed[0] == "image":
                         limit = min(limit, MAX_STILL_BYTES)
+                    elif sniffed[0] == "mesh" and max_mesh_bytes is not None:
+                        limit = min(limit, max_mesh_bytes)
             if size > limit:
                 raise UploadTooLarge(f"upload is larger than the limit of {limit} bytes")
             await run_in_threadpool(_write_and_hash, tmp, digest, chunk)
         if size == 0:
             raise NotAVideoError("not a video: found empty file")
         if sniffed is None:
-            sniffed = sniff_upload(head)
+            sniffed = sniff_upload(head, filename)
+            if sniffed[0] == "mesh" and max_mesh_bytes is not None and size > max_mesh_bytes:
+                raise UploadTooLarge(f"upload is larger than the limit of {max_mesh_bytes} bytes")
         tmp.close()
         return SpooledUpload(path, size, digest.hexdigest(), *sniffed)
     except BaseException:
@@ -155,6 +175,14 @@ def _store_upload(rt, tenant_id: str, spooled: SpooledUpload, filename: str) -> 
         return existing, False
     if spooled.kind == "video":  # in a bounded child process: a hostile file never costs the API
         probe = probe_video_isolated(spooled.path, video_limits(rt.settings)).to_dict()
+    elif spooled.kind == "mesh":  # counted from its headers, then loaded in a bounded child
+        _counts, check = check_uploaded_mesh(
+            spooled.path,
+            part="upload",
+            filename=filename,
+            limits=MeshLimits.from_settings(rt.settings),
+        )
+        probe = {"format": spooled.format, "size_bytes": spooled.size, **check.to_dict()}
     else:
         check_still_pixels(
             spooled.path.read_bytes(), name="upload", max_pixels=rt.settings.max_still_pixels
@@ -211,7 +239,7 @@ def _forget_object(rt, tenant_id: str, sha256: str, key: str) -> None:
         200: {"description": "the tenant already had these bytes: the same upload"},
         413: {"description": "upload too large"},
         415: {"description": "multipart body (send the file itself)"},
-        422: {"description": "not a video or a PNG/JPEG still, or over a video/still limit"},
+        422: {"description": "not a video, a PNG/JPEG still or a mesh, or over a limit"},
         429: {"description": "too many uploads in flight for this tenant (Retry-After)"},
         503: {"description": "database or store unavailable"},
     },
@@ -246,6 +274,8 @@ async def create_upload(
             request.stream(),
             max_video_bytes=settings.max_upload_bytes,
             tmp_dir=settings.upload_tmp_dir,
+            max_mesh_bytes=settings.max_mesh_bytes,
+            filename=filename or "",
         )
         try:
             record, created = await run_in_threadpool(
