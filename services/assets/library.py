@@ -35,7 +35,8 @@ class Asset:
     to their size (`scale_for`). `collision_meshes` are convex OBJ pieces; `mass_kg` is the
     mass at native size; `texture_color` names the colour of a textured visual mesh (None
     when it is coloured per vertex), so renderers can tint it for an object of another
-    colour (the "red_bowl" scan is a white bowl)."""
+    colour (the "red_bowl" scan is a white bowl). A user's own texture (`user_texture`) is
+    shown as it is, whatever colour the object's name says ("blue_block")."""
 
     name: str
     category: str
@@ -46,6 +47,7 @@ class Asset:
     mass_kg: float = 0.1
     source: str = "procedural"
     texture_color: str | None = None
+    user_texture: bool = False
 
     def scale_for(self, size_m) -> npt.NDArray[np.float64]:
         """Per-axis scale (3,) that makes the asset `size_m` (meters, object frame) large."""
@@ -294,8 +296,9 @@ def _load_or_build(spec: AssetSpec, key: str) -> Asset:
             shutil.rmtree(scratch, ignore_errors=True)
     meta = json.loads((directory / "asset.json").read_text())
     texture_color = spec.texture_color
-    if spec.kind in ("mesh", "built") and meta.get("textured"):
-        texture_color = spec.default_color or "white"  # a user's texture is never tinted
+    user_texture = spec.kind in ("mesh", "built") and bool(meta.get("textured"))
+    if user_texture:
+        texture_color = spec.default_color or "white"
     return Asset(
         name=spec.name,
         category=spec.category,
@@ -306,6 +309,7 @@ def _load_or_build(spec: AssetSpec, key: str) -> Asset:
         mass_kg=spec.mass_kg,
         source=spec.source,
         texture_color=texture_color,
+        user_texture=user_texture,
     )
 
 

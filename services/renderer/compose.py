@@ -157,13 +157,15 @@ def robot_rig_from_meshes(
 def object_gaussians(obj: SceneObject, *, spacing_m: float = 0.004, seed: int = 0) -> GaussianSet:
     """An object's Gaussians in its own frame at its metric size, coloured as the simulator
     shows it (an untextured asset takes the object's colour; a textured scan of another
-    colour is tinted)."""
+    colour is tinted; a user's own texture never is)."""
     asset = get_asset(obj.asset)
     mesh = trimesh.load(asset.visual_mesh, force="mesh")
     mesh.apply_scale(asset.scale_for(obj.size_m))
     g = mesh_to_gaussians(mesh, spacing_m=spacing_m, seed=seed)
     wanted = obj.color or asset.default_color
     textured = getattr(mesh.visual, "kind", None) == "texture"
+    if textured and asset.user_texture:
+        return g
     if asset.texture_color is None and not textured:
         return recolor(g, rgba(wanted)[:3])
     if wanted not in (None, asset.texture_color):

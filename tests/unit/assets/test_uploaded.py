@@ -160,3 +160,7 @@ def test_a_textured_glb_becomes_a_scaled_asset_with_its_texture_in_the_splat(tmp
     left, right = rgb[x < -0.02].mean(axis=0), rgb[x > 0.02].mean(axis=0)
     assert left[0] > 0.6 and left[2] < 0.3, left  # the red half of the texture
     assert right[2] > 0.6 and right[0] < 0.3, right  # the blue half
+    # An object whose name says a colour ("green_crate") still shows the user's texture.
+    named = obj.model_copy(update={"name": "green_crate", "color": "green"})
+    rgb_named = (object_gaussians(named, spacing_m=0.004).sh[:, 0] * SH_C0 + 0.5).numpy()
+    assert np.allclose(rgb_named, rgb)
