@@ -8,6 +8,7 @@ import json
 import pytest
 
 from services.core.dag import (
+    OBJECT_STAGE,
     PIPELINE,
     STAGE_TRANSITIONS,
     DagNode,
@@ -180,3 +181,14 @@ def test_from_dict_rejects_unknown_queue():
 )
 def test_stage_key_format(args, expected):
     assert stage_key(*args) == expected
+
+
+def test_until_names_every_pipeline_stage_a_job_can_stop_after():
+    """`generation.until` (the manifest's StageName) and the DAG list the same stages; the
+    per-object `object` stage is not a place to stop."""
+    from typing import get_args
+
+    from services.core.manifest import StageName
+
+    stages = [s.stage for s in PIPELINE if s.stage != OBJECT_STAGE]
+    assert list(get_args(StageName)) == stages
