@@ -8,6 +8,7 @@ import secrets
 from collections.abc import Iterable
 from dataclasses import dataclass
 from datetime import datetime, timedelta
+from functools import lru_cache
 from typing import Any
 
 from sqlalchemy import func, select, update
@@ -248,10 +249,51 @@ def save_idempotency_key(
     )
 
 
+@lru_cache(maxsize=1)
+def _artifact_upsert():
+    """INSERT INTO artifacts ... ON CONFLICT (key) DO UPDATE (Postgres), built once: executed
+    with one parameter set per object."""
+    from sqlalchemy.dialects.postgresql import insert as pg_insert
+
+    stmt = pg_insert(Artifact.__table__)
+    return stmt.on_conflict_do_update(
+        index_elements=["key"],
+        set_={
+            "size": stmt.excluded.size,
+            "sha256": stmt.excluded.sha256,
+            "created_at": stmt.excluded.created_at,
+        },
+    )
+
+
 def record_artifacts(
     session: Session, *, job_id: str, stage: str, shard: int, objects: Iterable
 ) -> None:
-    """Upserts one artifact row per object (a re-run overwrites the same keys)."""
+    """Upserts one artifact row per object (a re-run overwrites the same keys); on Postgres in
+    one INSERT ... ON CONFLICT (key) DO UPDATE."""
+    objects = list({obj.key: obj for obj in objects}.values())  # the last one per key wins
+    if objects and is_postgres(session):
+        now = utcnow()
+        session.execute(
+            _artifact_upsert(),
+            [
+                {
+                    "job_id": job_id,
+                    "stage": stage,
+                    "shard": shard,
+                    "key": obj.key,
+                    "size": obj.size,
+                    "sha256": obj.sha256,
+                    "created_at": now,
+                }
+                for obj in objects
+            ],
+        )
+        keys = {obj.key for obj in objects}
+        for cached in list(session.identity_map.values()):  # now older than the database
+            if isinstance(cached, Artifact) and cached.key in keys:
+                session.expire(cached)
+        return
     for obj in objects:
         existing = session.scalar(select(Artifact).where(Artifact.key == obj.key))
         if existing is None:

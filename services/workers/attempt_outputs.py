@@ -102,12 +102,23 @@ class AttemptStore:
         self.inner.ensure_ready()
 
 
-def promote(store: ObjectStore, staging: str, own_prefix: str) -> int:
+def promote(
+    store: ObjectStore,
+    staging: str,
+    own_prefix: str,
+    *,
+    staged: list[str] | None = None,
+    first_attempt: bool = False,
+) -> int:
     """Makes the staged outputs the shard's outputs: the shard prefix is emptied, then every
     staged object is copied to it (server-side on S3). Idempotent: a promotion interrupted by a
-    store outage is simply run again. Returns how many objects were promoted."""
-    staged = store.list(staging)
-    store.delete_prefix(own_prefix)
+    store outage is simply run again. Returns how many objects were promoted. `staged`: the
+    keys under `staging`, when the caller listed them already. `first_attempt`: the shard's
+    attempt 1 is promoting, so only an earlier try of this same promotion (the same keys) can
+    have written the shard prefix, and emptying it is skipped (one listing less)."""
+    staged = store.list(staging) if staged is None else staged
+    if not first_attempt:
+        store.delete_prefix(own_prefix)
     for key in staged:
         store.copy(key, own_prefix + key[len(staging) :])
     return len(staged)

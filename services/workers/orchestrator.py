@@ -185,13 +185,37 @@ def release_held_shards(
         .order_by(StageRun.ready_at, StageRun.id)
         .limit(room)
     )
-    if is_postgres(session):
-        query = query.with_for_update(skip_locked=True, of=StageRun)
     now = utcnow()
+    if is_postgres(session):
+        return _release_picked(session, query.with_for_update(skip_locked=True, of=StageRun), now)
     rows = session.scalars(query).all()
     for row in rows:
         row.state, row.enqueued_at = StageState.QUEUED, now
     return [_ref(r) for r in rows]
+
+
+def _release_picked(session: Session, query, now: datetime) -> list[ShardRef]:
+    """release_held_shards on Postgres: the rows `query` picks (locked, SKIP LOCKED) become
+    QUEUED in the same statement (UPDATE ... FROM the picked rows RETURNING), in ready order."""
+    stages = StageRun.__table__
+    picked = query.with_only_columns(StageRun.id).cte("picked")
+    got = session.execute(
+        update(stages)
+        .where(stages.c.id == picked.c.id)
+        .values(state=StageState.QUEUED, enqueued_at=now)
+        .returning(
+            stages.c.id,
+            stages.c.job_id,
+            stages.c.stage,
+            stages.c.shard,
+            stages.c.queue,
+            stages.c.ready_at,
+        )
+    ).all()
+    got.sort(key=lambda r: (r.ready_at, r.id))
+    for r in got:
+        _expire_cached(session, StageRun, r.id)
+    return [ShardRef(r.id, r.job_id, r.stage, r.shard, r.queue) for r in got]
 
 
 def _lock_job(session: Session, job_id: str) -> Job | None:
@@ -285,12 +309,12 @@ def _advance(
     job_id: str,
     available: set[str] | frozenset[str] | None,
     max_inflight: int | None,
-) -> tuple[list[ShardRef], set[str]]:
-    """advance_job, and the queues whose held shards it released (a caller about to release
-    the same queue again need not: that would find no room)."""
+) -> tuple[list[ShardRef], set[str], Job | None]:
+    """advance_job, the queues whose held shards it released (a caller about to release
+    the same queue again need not: that would find no room) and the job row it locked."""
     job = _lock_job(session, job_id)
     if job is None or job.status in TERMINAL_JOB_STATES:
-        return [], set()
+        return [], set(), job
     now = utcnow()
     nodes = [DagNode.from_dict(d) for d in job.dag]
 
@@ -307,7 +331,7 @@ def _advance(
                 .limit(1)
             ).first()
             _fail_job(session, job, _failure_reason(failed), now)
-        return [], set()
+        return [], set(), job
 
     done_counts = counts.done
     done = {n.stage for n in nodes if done_counts.get(n.stage, 0) >= n.shards}
@@ -317,7 +341,7 @@ def _advance(
             if isinstance(verdict, str):
                 if not in_flight:
                     _fail_job(session, job, verdict, now)
-                return [], set()
+                return [], set(), job
             if verdict:
                 done.discard(node.stage)  # its new PENDING shards are released below
                 counts.pending[node.stage] = counts.pending.get(node.stage, 0) + verdict
@@ -326,7 +350,7 @@ def _advance(
         job.finished_at = now
         job.error = None
         emit_job_finished(session, job=job)  # the outbox row commits with the terminal state
-        return [], set()
+        return [], set(), job
 
     made_ready = 0
     queues: list[str] = []
@@ -371,14 +395,14 @@ def _advance(
             queues.append(str(node.queue))
     if unavailable is not None and not made_ready and not in_flight:
         _fail_job(session, job, _failure_reason(unavailable), now)
-        return [], set()
+        return [], set(), job
     session.flush()
     ready: list[ShardRef] = []
     for queue in queues:
         ready += release_held_shards(
             session, tenant_id=job.tenant_id, queue=queue, max_inflight=max_inflight
         )
-    return ready, set(queues)
+    return ready, set(queues), job
 
 
 def _extend_elastic(session: Session, job: Job, node: DagNode, now: datetime) -> int | str:
@@ -442,13 +466,28 @@ class Claim:
     reason: str
     row_id: int
     attempt: int = 0
+    # What running the shard needs from its row and its job (job_id, tenant_id, stage, shard,
+    # dag, manifest, upload_key), when the claim read it already (claim_queued_shard).
+    context: dict | None = None
 
 
 def claim_shard(
     session: Session, *, stage_run_id: int, worker_id: str, lease_s: float, max_deliveries: int
 ) -> Claim:
     """Takes a shard for running. Duplicate deliveries of finished or live shards are skipped;
-    a shard whose previous holders were lost `max_deliveries` times is FAILED."""
+    a shard whose previous holders were lost `max_deliveries` times is FAILED. On Postgres the
+    common case (a QUEUED shard of a live job) is one UPDATE ... RETURNING
+    (claim_queued_shard); every other case takes the row lock and decides below."""
+    if is_postgres(session):
+        fast = claim_queued_shard(
+            session,
+            stage_run_id=stage_run_id,
+            worker_id=worker_id,
+            lease_s=lease_s,
+            max_deliveries=max_deliveries,
+        )
+        if fast is not None:
+            return fast
     query = select(StageRun).where(StageRun.id == stage_run_id)
     if is_postgres(session):
         query = query.with_for_update(key_share=True)
@@ -489,6 +528,80 @@ def claim_shard(
     if job.status == JobState.QUEUED:
         job.status = JobState.RUNNING
     return Claim("run", "claimed", row.id, row.attempts)
+
+
+def _expire_cached(session: Session, model, key) -> None:
+    """A Core UPDATE changed this row behind the session: reload it on its next access."""
+    cached = session.identity_map.get(session.identity_key(model, key))
+    if cached is not None:
+        session.expire(cached)
+
+
+def claim_queued_shard(
+    session: Session, *, stage_run_id: int, worker_id: str, lease_s: float, max_deliveries: int
+) -> Claim | None:
+    """claim_shard's common case in one statement (Postgres): a QUEUED shard of a job that is
+    not finished, lost fewer than `max_deliveries` times, becomes RUNNING for `worker_id` with
+    a new attempt and lease, and its job's fields come back with it. The row lock the UPDATE
+    takes serialises it with a concurrent claim, completion or cancel exactly like the
+    FOR NO KEY UPDATE of the general path: a second delivery waits, then finds the row RUNNING
+    and matches nothing. None when the row is not such a shard (claim_shard decides then)."""
+    stages, jobs = StageRun.__table__, Job.__table__
+    now = utcnow()
+    stmt = (
+        update(stages)
+        .where(
+            stages.c.id == stage_run_id,
+            stages.c.state == StageState.QUEUED,
+            stages.c.deliveries - stages.c.transient_retries < max_deliveries,
+            jobs.c.id == stages.c.job_id,
+            jobs.c.status.not_in([str(s) for s in TERMINAL_JOB_STATES]),
+        )
+        .values(
+            deliveries=stages.c.deliveries + 1,
+            attempts=stages.c.attempts + 1,
+            state=StageState.RUNNING,
+            worker_id=worker_id,
+            started_at=now,
+            lease_expires_at=now + timedelta(seconds=lease_s),
+            error=None,
+            progress=None,
+            progress_message=None,
+            progress_at=None,
+        )
+        .returning(
+            stages.c.attempts,
+            stages.c.job_id,
+            stages.c.stage,
+            stages.c.shard,
+            jobs.c.status,
+            jobs.c.tenant_id,
+            jobs.c.dag,
+            jobs.c.manifest,
+            jobs.c.upload_key,
+        )
+    )
+    got = session.execute(stmt).one_or_none()
+    if got is None:
+        return None
+    _expire_cached(session, StageRun, stage_run_id)
+    if got.status == JobState.QUEUED:
+        session.execute(
+            update(jobs)
+            .where(jobs.c.id == got.job_id, jobs.c.status == JobState.QUEUED)
+            .values(status=JobState.RUNNING, updated_at=now)
+        )
+        _expire_cached(session, Job, got.job_id)
+    context = {
+        "job_id": got.job_id,
+        "tenant_id": got.tenant_id,
+        "stage": got.stage,
+        "shard": got.shard,
+        "dag": got.dag,
+        "manifest": got.manifest,
+        "upload_key": got.upload_key,
+    }
+    return Claim("run", "claimed", stage_run_id, got.attempts, context)
 
 
 def _held_by(stage_run_id: int, worker_id: str, attempt: int | None):
@@ -575,10 +688,19 @@ def hold_attempt(
     """Locks the shard's row until commit (Postgres: FOR UPDATE, so no claim can take it over
     meanwhile) and says why (worker_id, attempt) may not complete it, or None when it may: the
     runner promotes the attempt's outputs under this lock, then completes the shard."""
+    return lock_attempt(session, stage_run_id=stage_run_id, worker_id=worker_id, attempt=attempt)[1]
+
+
+def lock_attempt(
+    session: Session, *, stage_run_id: int, worker_id: str, attempt: int
+) -> tuple[StageRun | None, str | None]:
+    """hold_attempt, and the locked row: a caller that keeps it referenced until it completes
+    the shard saves complete_shard reading it again (the session only holds rows weakly)."""
     query = select(StageRun).where(StageRun.id == stage_run_id)
     if is_postgres(session):
         query = query.with_for_update()
-    return _refusal(session.scalar(query), worker_id, attempt)
+    row = session.scalar(query)
+    return row, _refusal(row, worker_id, attempt)
 
 
 def attempt_refusal(
@@ -636,10 +758,9 @@ def _advance_and_release(
 ) -> list[ShardRef]:
     """After a shard left its queue: advance its job, then hand its slot in the queue to the
     tenant's oldest held shard (of any of its jobs)."""
-    refs, released = _advance(
+    refs, released, job = _advance(
         session, job_id=row.job_id, available=available, max_inflight=max_inflight
     )
-    job = session.get(Job, row.job_id)
     if job is None or row.queue in released:
         return refs
     more = release_held_shards(

@@ -258,20 +258,18 @@ def execute_shard(
             return ShardResult("failed", ready, message=claim.reason)
         if claim.outcome == "skip":
             return ShardResult("skipped", message=claim.reason)
-        row = s.get(StageRun, stage_run_id)
-        job = s.get(Job, row.job_id)
-        stage_shards = {n["stage"]: int(n["shards"]) for n in job.dag}
-        shards = stage_shards[row.stage]
-        ctx_args = {
-            "job_id": job.id,
-            "tenant_id": job.tenant_id,
-            "stage": row.stage,
-            "shard": row.shard,
-            "shards": shards,
-            "attempt": claim.attempt,
-            "upload_key": job.upload_key,
-        }
-        manifest_data = job.manifest
+        context = claim.context or _claim_context(s, stage_run_id)
+    stage_shards = {n["stage"]: int(n["shards"]) for n in context["dag"]}
+    ctx_args = {
+        "job_id": context["job_id"],
+        "tenant_id": context["tenant_id"],
+        "stage": context["stage"],
+        "shard": context["shard"],
+        "shards": stage_shards[context["stage"]],
+        "attempt": claim.attempt,
+        "upload_key": context["upload_key"],
+    }
+    manifest_data = context["manifest"]
 
     own = shard_prefix(ctx_args["job_id"], ctx_args["stage"], ctx_args["shard"])
     staging = staging_prefix(
@@ -337,6 +335,21 @@ def execute_shard(
         shard.discard_staging()
 
 
+def _claim_context(session, stage_run_id: int) -> dict:
+    """What running a claimed shard needs from its row and job (Claim.context's keys)."""
+    row = session.get(StageRun, stage_run_id)
+    job = session.get(Job, row.job_id)
+    return {
+        "job_id": job.id,
+        "tenant_id": job.tenant_id,
+        "stage": row.stage,
+        "shard": row.shard,
+        "dag": job.dag,
+        "manifest": job.manifest,
+        "upload_key": job.upload_key,
+    }
+
+
 def _recording_may_succeed_later(exc: BaseException) -> bool:
     """A dropped connection, a deadlock, a database or object store that is down: yes. A
     DataError (a value the database refuses) or a bug: no."""
@@ -360,6 +373,7 @@ class _Attempt:
     staging: str
     every_staging: str  # all attempts' staging of the shard
     promoted: bool = False  # this attempt's completion (and promotion) is committed
+    staged: list[str] | None = None  # the keys this attempt staged, as promoted
 
     def stopped(self, reason: str, costs) -> ShardResult:
         log.warning("shard %s attempt %d stopped: %s", self.stage_run_id, self.attempt, reason)
@@ -377,6 +391,14 @@ class _Attempt:
         attempt's are promoted, neither are those of the attempts lost before it (killed
         workers leave theirs behind)."""
         try:
+            if self.promoted and self.attempt == 1 and self.staged is not None:
+                # Attempt 1 won, so no other attempt ever staged anything: what is left is
+                # exactly the keys it promoted (one object: one DELETE, no listing).
+                if len(self.staged) == 1:
+                    self.rt.store.delete(self.staged[0])
+                elif self.staged:
+                    self.rt.store.delete_prefix(self.staging)
+                return
             self.rt.store.delete_prefix(self.every_staging if self.promoted else self.staging)
         except Exception as exc:  # leftovers only cost space
             log.warning("staged outputs %s not deleted: %s", self.staging, exc)
@@ -397,7 +419,8 @@ class _Attempt:
     def _complete(self, outcome, costs, wall_s: float, cpu_s: float) -> ShardResult:
         settings = self.rt.settings
         with self.rt.session() as s:
-            refusal = orchestrator.hold_attempt(
+            # `held` stays referenced until the completion: complete_shard reuses the row.
+            held, refusal = orchestrator.lock_attempt(
                 s, stage_run_id=self.stage_run_id, worker_id=self.worker_id, attempt=self.attempt
             )
             if refusal is not None:
@@ -411,7 +434,14 @@ class _Attempt:
                     refusal,
                 )
                 return ShardResult("refused", message=refusal)
-            promote(self.rt.store, self.staging, self.own)
+            self.staged = self.rt.store.list(self.staging)
+            promote(
+                self.rt.store,
+                self.staging,
+                self.own,
+                staged=self.staged,
+                first_attempt=self.attempt == 1,
+            )
             ready = orchestrator.complete_shard(
                 s,
                 stage_run_id=self.stage_run_id,
@@ -425,6 +455,7 @@ class _Attempt:
                 available=self.rt.available,
                 max_inflight=settings.max_inflight_shards,
             )
+            del held
             return ShardResult("succeeded", ready)
 
 
