@@ -2,7 +2,8 @@
 options (shadows, highlights, white-balance drift, sensor noise, phone bitrates, rolling
 shutter, brick walls and tiled tables) x {textured, plain} robot x {xArm7, Panda} x seeds,
 each through ingest sampling, pycolmap SfM (with the mis-registration filter) and alignment
-with both stills and with none. Reports SfM registration, frames dropped as mis-registered,
+with both stills and with none (and, with --weak-wrist, with the fixed still and a featureless
+wrist still). Reports SfM registration, frames dropped as mis-registered,
 the robust ground-truth fit (frames it left out) and every estimate's SIM(3) error beside its
 per-frame camera errors. Baseline in the same run: the `classic` look (default options) of
 each robot, skin and seed. Writes JSON; never asserts."""
@@ -20,11 +21,13 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import numpy as np
+from PIL import Image, ImageFilter
 
 from bench._machine import machine_info
 from services.core.geometry import sim3_error
 from services.core.manifest import FrameSamplingParams, parse_manifest
 from services.reconstruction.align import align_scene_to_robot
+from services.reconstruction.align.gates import cross_check_uncertainty
 from services.reconstruction.align.surface import PosedRobotSurface
 from services.reconstruction.evaluation import (
     camera_pairs,
@@ -99,13 +102,17 @@ def outcome(success: bool, error: dict | None, bound) -> str:
     return "within" if within(error, bound) else "outside"
 
 
-def disagreement(result) -> dict | None:
-    """Robot appearance vs anchoring (the cross-check the disagreement gates judge) and the
-    robot estimate's bootstrap spread, as the gates saw them."""
+def disagreement(result, reach_m: float) -> dict | None:
+    """Robot appearance vs anchoring (the cross-check the disagreement gates judge), the
+    robot estimate's bootstrap spread and the uncertainty the gates judged it by
+    (cross_check_uncertainty over the posed robot's reach)."""
     if result.disagreement is None:
         return None
+    spread = None if result.robot is None else result.robot.spread
     return result.disagreement.to_dict() | {
-        "robot_spread": None if result.robot is None else result.robot.spread
+        "robot_spread": spread,
+        "robot_uncertainty": cross_check_uncertainty(spread, reach_m),
+        "robot_reach_m": reach_m,
     }
 
 
@@ -143,7 +150,8 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
     fit = fit_truth_robustly(pairs)
     truth = fit.robot_base_from_sfm
     out["truth_fit"] = {k: v for k, v in fit.to_dict().items() if k != "robot_base_from_sfm"}
-    points = PosedRobotSurface.from_manifest(manifest).sample(2000, np.random.default_rng(0))
+    surface = PosedRobotSurface.from_manifest(manifest)
+    points = surface.sample(2000, np.random.default_rng(0))
     t0 = time.perf_counter()
     both = align_scene_to_robot(
         sfm, manifest, {"fixed": capture.fixed_image, "wrist": capture.wrist_image}
@@ -152,6 +160,16 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
     t0 = time.perf_counter()
     none = align_scene_to_robot(sfm, manifest, {})
     out["align_none_s"] = round(time.perf_counter() - t0, 2)
+    weak = None
+    if args.weak_wrist:
+        # Issue 16's acceptance: a good fixed still and a featureless wrist still (the wrist
+        # camera's view blurred away, as bench/align.py does): within the bound (fixed still +
+        # robot model) or refused with the wrist still's own reason.
+        blurred = work / "wrist_featureless.png"
+        Image.open(capture.wrist_image).filter(ImageFilter.GaussianBlur(12)).save(blurred)
+        t0 = time.perf_counter()
+        weak = align_scene_to_robot(sfm, manifest, {"fixed": capture.fixed_image, "wrist": blurred})
+        out["align_weak_wrist_s"] = round(time.perf_counter() - t0, 2)
     bound = TEXTURED_BOUND if textured else PLAIN_BOUND
     robot_no_stills = estimate_errors(none.robot_base_from_sfm, truth, pairs, points)
     final = estimate_errors(both.robot_base_from_sfm, truth, pairs, points)
@@ -168,13 +186,24 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
             both.anchor.robot_base_from_sfm if both.anchor else None, truth, pairs, points
         ),
         "robot_appearance": robot_both,
-        "disagreement": disagreement(both),
+        "disagreement": disagreement(both, surface.reach_m),
         "no_stills_failed_gates": [g.name for g in none.failed_gates],
         "no_stills_status": none.status,
         "no_stills_reason": none.reason,
         "robot_appearance_no_stills": robot_no_stills,
         "robot_points": both.robot.robot_points if both.robot else None,
     }
+    if weak is not None:
+        out["alignment"]["weak_wrist"] = {
+            "status": weak.status,
+            "method": weak.method,
+            "reason": weak.reason,
+            "failed_gates": [g.name for g in weak.failed_gates],
+            "initial_source": weak.robot.initial_source if weak.robot else None,
+            "error": estimate_errors(weak.robot_base_from_sfm, truth, pairs, points),
+            # A refusal must carry the wrist still's own reason ("wrist still: only ...").
+            "names_the_wrist_still": "wrist still" in weak.reason,
+        }
     # None: refused (a gate failed or no estimate), the other acceptable outcome.
     out["no_stills_within_bound"] = within(robot_no_stills, bound) if none.success else None
     # Each estimate against its class's bound: the anchored (final) one, robot appearance
@@ -187,6 +216,10 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
         else ("within" if within(robot_both, bound) else "outside"),
         "no_stills": outcome(none.success, robot_no_stills, bound),
     }
+    if weak is not None:
+        out["outcomes"]["weak_wrist"] = outcome(
+            weak.success, out["alignment"]["weak_wrist"]["error"], FINAL_BOUND
+        )
     out["case_s"] = round(time.perf_counter() - started, 1)
     return out
 
@@ -223,8 +256,8 @@ def markdown(cases: list[dict]) -> str:
     (with the stills) and no-stills estimates (mm / deg / % scale) and their outcomes."""
     lines = [
         "| robot | skin | variant | seed | SfM reg. / dropped | anchored (final) | "
-        "robot appearance | no stills | no-stills job |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "robot appearance | no stills | no-stills job | fixed + featureless wrist |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cases:
         r = c["result"]
@@ -238,10 +271,29 @@ def markdown(cases: list[dict]) -> str:
             f"| {c['robot']} | {'textured' if c['textured'] else 'plain'} | {c['variant']} | "
             f"{c['seed']} | {r['sfm']['registered']}/{r['sfm']['frames']} / "
             f"{r['sfm']['misregistered']} | {triple(a.get('final'))} ({o.get('final', '-')}) | "
-            f"{triple(a.get('robot_appearance'))} ({o.get('robot_appearance', '-')}) | "
-            f"{triple(a.get('robot_appearance_no_stills'))} | {job} |"
+            f"{triple(a.get('robot_appearance'))} ({cross_check_cell(c, o)}) | "
+            f"{triple(a.get('robot_appearance_no_stills'))} | {job} | {weak_cell(a, o)} |"
         )
     return "\n".join(lines)
+
+
+def cross_check_cell(case: dict, outcomes: dict) -> str:
+    """The robot-appearance estimate beside the stills: on a plain arm only the cross-check
+    (the issue bounds it only without stills; the JSON keeps its outcome against the bound)."""
+    outcome = outcomes.get("robot_appearance", "-")
+    return outcome if case["textured"] else f"cross-check, {outcome}"
+
+
+def weak_cell(align: dict, outcomes: dict) -> str:
+    """The fixed still + featureless wrist still alignment (--weak-wrist): its error and
+    outcome, the failed gates when refused; '-' when not run."""
+    weak = align.get("weak_wrist")
+    if weak is None:
+        return "-"
+    cell = f"{triple(weak['error'])} ({outcomes.get('weak_wrist', '-')}"
+    if weak["failed_gates"]:
+        cell += f": {', '.join(weak['failed_gates'])}"
+    return cell + ")"
 
 
 def write(args, machine: dict, cases: list[dict]) -> dict:
@@ -298,6 +350,11 @@ def main() -> None:
     parser.add_argument("--sampled", type=int, default=48, help="frames ingest keeps")
     parser.add_argument("--width", type=int, default=480)
     parser.add_argument("--height", type=int, default=360)
+    parser.add_argument(
+        "--weak-wrist",
+        action="store_true",
+        help="also align with the fixed still and a featureless (blurred) wrist still",
+    )
     parser.add_argument(
         "--merge", nargs="+", type=Path, help="combine these shards' JSON into --out instead"
     )

@@ -237,6 +237,40 @@ def test_the_fixed_still_alone_is_not_enough_for_a_plain_robot(white: Case):
         assert {g.name for g in result.failed_gates} & {"robot_spread_mm", "robot_spread_deg"}
 
 
+def test_a_plain_robot_with_a_featureless_wrist_still_uses_the_fixed_one(
+    white: Case, tmp_path: Path
+):
+    # Issue 16's acceptance: a good fixed still beside a wrist still that sees no texture (its
+    # view blurred away, as bench/align.py and bench/fidelity.py --weak-wrist make it): the
+    # fixed still and the robot model align it within 5 mm / 0.5 deg / 0.5 %, or it is refused
+    # with the wrist still's own reason, never a generic one.
+    from PIL import Image, ImageFilter
+
+    featureless = tmp_path / "wrist_featureless.png"
+    wrist = Image.open(white.capture / "wrist_camera.png")
+    wrist.filter(ImageFilter.GaussianBlur(12)).save(featureless)
+    result = align_scene_to_robot(
+        white.sfm,
+        white.manifest,
+        {"fixed": white.capture / "fixed_camera.png", "wrist": featureless},
+    )
+    error = None
+    if result.robot_base_from_sfm is not None:
+        error = sim3_error(result.robot_base_from_sfm, white.truth)
+    print(f"\nplain robot, featureless wrist still: {result.reason}; {error and error.to_dict()}")
+    wrist_still = next(s for s in result.anchor.stills if s.name == "wrist")
+    assert not wrist_still.success and wrist_still.reason.startswith("wrist still: only")
+    assert "wrist still: only" in result.reason, result.reason
+    assert "upload both" not in result.reason, result.reason
+    if result.success:
+        assert result.method == "robot_appearance"
+        assert result.robot.initial_source == "one_still"
+        assert "the fixed still fixed the pose" in result.reason
+        assert_within(error, PLAIN_ONE_STILL_MAX, "plain, fixed still + featureless wrist")
+    else:
+        assert result.status == "gate_failed", result.reason
+
+
 def test_the_aligned_model_lives_in_the_robot_base_frame(textured: Case, tmp_path: Path):
     final = textured.alignment.robot_base_from_sfm
     out = write_aligned_model(textured.sfm.model_path, final, tmp_path / "aligned")

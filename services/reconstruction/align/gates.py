@@ -32,10 +32,21 @@ class QualityGates:
     max_disagreement_mm / _deg / _scale_percent: between the anchoring and robot-appearance
         estimates, measured in the robot base frame (see services.core.geometry.sim3_error).
     disagreement_sigmas: each disagreement threshold grows to this many times the
-        robot-appearance estimate's bootstrap spread when that is larger. A plain white arm
-        gives so few, noisy SfM points that its estimate is 10-25 mm / 2-3 deg off
-        (measured, spread 8-10 mm / 1.1-1.4 deg) while anchoring stays near 2 mm; a still
-        registered into the wrong place moves the estimates apart by decimetres or degrees.
+        robot-appearance estimate's uncertainty (cross_check_uncertainty: its bootstrap
+        spread, the scale no tighter than its translation spread over the robot's reach)
+        when that is larger. A plain white arm gives so few, noisy SfM points that its
+        estimate is 4-15 mm / 0.5-1.5 deg / 0.3-1.7 % off (measured, spread 6.5-10.8 mm /
+        1.2-1.3 deg) while anchoring stays near 2 mm; a still registered into the wrong
+        place moves the estimates apart by decimetres or degrees. Measured disagreement /
+        uncertainty: up to 2.7 by the bootstrap alone, 1.57 as judged (README "Alignment
+        cross-check gates").
+    few_point_robot_points / few_point_uncertainty_mm / _deg / _percent: a cross-check built on
+        fewer robot points than this (textured arms gave 900-930 in the sweep, plain ones
+        240-330) is no more certain than these, whatever its bootstrap says: the plain arms'
+        cross-checks stood 4.6-15.7 mm / 0.53-1.54 deg / 0.34-1.74 % from a good anchor, up
+        to 2.7x their bootstrap spread; with these floors the worst measured disagreement is
+        1.57 uncertainties (a 1.9x margin at 3), and 30 mm / 3 deg / 3 % still refuse a still
+        registered decimetres off.
     min_robot_points: reconstructed points found on the robot (0: not checked). A textured
         arm gave about 1,400 in a 48-frame capture, a plain white one 170-420; a capture
         that missed the robot none, or a few of clutter.
@@ -67,6 +78,10 @@ class QualityGates:
     max_disagreement_deg: float = 1.5
     max_disagreement_scale_percent: float = 1.5
     disagreement_sigmas: float = 3.0
+    few_point_robot_points: int = 600
+    few_point_uncertainty_mm: float = 10.0
+    few_point_uncertainty_deg: float = 1.0
+    few_point_uncertainty_percent: float = 1.0
     min_robot_points: int = 30
     require_cross_check: bool = False
     max_robot_spread_mm: float = 5.0
@@ -97,6 +112,8 @@ class QualityGates:
             raise ValueError("max_background_near_robot_fraction must be in [0, 1]")
         if self.min_robot_points < 0:
             raise ValueError("min_robot_points must be >= 0")
+        if self.few_point_robot_points < 0:
+            raise ValueError("few_point_robot_points must be >= 0")
         for name in (
             "max_reprojection_error_px",
             "max_alignment_residual_mm",
@@ -105,6 +122,9 @@ class QualityGates:
             "max_disagreement_deg",
             "max_disagreement_scale_percent",
             "disagreement_sigmas",
+            "few_point_uncertainty_mm",
+            "few_point_uncertainty_deg",
+            "few_point_uncertainty_percent",
             "max_robot_spread_mm",
             "max_robot_spread_deg",
             "min_splat_psnr_db",
@@ -168,6 +188,7 @@ def check_reconstruction_gates(
     robot_is_final: bool = False,
     robot_points_seen: int | None = None,
     robot_visibility: RobotVisibility | None = None,
+    robot_reach_m: float | None = None,
 ) -> list[GateResult]:
     """Every applicable gate, in pipeline order: SfM (when `sfm` is given), an alignment
     exists, the robot is in view (robot_points_seen: reconstructed points on the posed robot
@@ -177,7 +198,8 @@ def check_reconstruction_gates(
     the two estimates (when both exist; `disagreement` = sim3_error(robot, anchor)).
     robot_visibility (the posed robot under the best estimate there is, projected into the
     frames) lets the robot-points gate say whether the robot is out of view or in view with
-    too few features."""
+    too few features; robot_reach_m (PosedRobotSurface.reach_m) bounds the cross-check's scale
+    uncertainty by its translation spread (cross_check_uncertainty)."""
     out: list[GateResult] = []
     if sfm is not None:
         out.extend(sfm_gates(gates, sfm))
@@ -197,7 +219,9 @@ def check_reconstruction_gates(
     both = anchor is not None and anchor.success and robot is not None and robot.success
     if both and disagreement is None:
         raise ValueError("both estimates exist: pass their disagreement")
-    out.extend(_disagreement_gates(gates, robot, disagreement if both else None, both))
+    out.extend(
+        _disagreement_gates(gates, robot, disagreement if both else None, both, robot_reach_m)
+    )
     return out
 
 
@@ -420,15 +444,61 @@ def _mask_agreement_gate(gates: QualityGates, robot: RobotAlignResult) -> GateRe
     )
 
 
+def cross_check_uncertainty(
+    spread: dict[str, float] | None,
+    reach_m: float | None = None,
+    floor: dict[str, float] | None = None,
+) -> dict[str, float]:
+    """How uncertain the robot-appearance estimate is, per component (translation_mm,
+    rotation_deg, scale_percent), from its bootstrap `spread`: translation and rotation as the
+    spread says; the scale no tighter than the translation spread over the robot's reach
+    (reach_m: a scale error s moves the arm's far end by s x reach), whatever the bootstrap
+    says. Why: the bootstrap resamples the same points with replacement, so every refit keeps
+    the same lever arm and the same systematic offsets (a plain arm's 120-280 points sit on a
+    few edges and links, a median 3.4 mm off its surface); the scale, which only the points'
+    extent along the arm pins, then reads far too certain. Measured on the plain Panda:
+    spread 10.8 mm / 1.32 deg / 0.39 % against an actual error of 14.9 mm / 1.51 deg /
+    1.69 %; 10.8 mm over its 0.84 m reach is 1.29 %. `floor` (per key): the least uncertainty
+    of the estimate's appearance class (few_point_floor). Empty without a spread."""
+    if not spread:
+        return {}
+    out = dict(spread)
+    translation = spread.get("translation_mm")
+    if reach_m is not None and reach_m > 0 and translation is not None:
+        # mm over m: (t / 1000) / reach x 100 percent.
+        lever = translation / (10.0 * reach_m)
+        out["scale_percent"] = max(spread.get("scale_percent", 0.0), lever)
+    for key, least in (floor or {}).items():
+        out[key] = max(out.get(key, 0.0), least)
+    return out
+
+
+def few_point_floor(gates: QualityGates, robot: RobotAlignResult | None) -> dict[str, float]:
+    """The least uncertainty of a cross-check built on fewer than few_point_robot_points robot
+    points (a plain arm's: its bootstrap spread measured up to 2.7x below its actual error);
+    empty for one built on more."""
+    if robot is None or robot.robot_points >= gates.few_point_robot_points:
+        return {}
+    return {
+        "translation_mm": gates.few_point_uncertainty_mm,
+        "rotation_deg": gates.few_point_uncertainty_deg,
+        "scale_percent": gates.few_point_uncertainty_percent,
+    }
+
+
 def _disagreement_gates(
     gates: QualityGates,
     robot: RobotAlignResult | None,
     disagreement: Sim3Error | None,
     both: bool,
+    reach_m: float | None = None,
 ) -> list[GateResult]:
     """Anchoring vs robot appearance (`both`: each succeeded; then `disagreement` is theirs),
-    each threshold widened to disagreement_sigmas x the robot estimate's spread when that is
-    larger; not measured (passing unless require_cross_check) with only one estimate."""
+    each threshold widened to disagreement_sigmas x the robot estimate's uncertainty
+    (cross_check_uncertainty) when that is larger; not measured (passing unless
+    require_cross_check) with only one estimate. The anchored estimate's own error is in the
+    floor (measured 0.8-2.3 mm / 0.04-0.10 deg / 0.03-0.06 %); its camera residuals do not
+    widen the check, or a still registered into the wrong place would excuse itself."""
     out: list[GateResult] = []
     missing = "not measured: only one alignment estimate exists"
     values = (
@@ -441,6 +511,9 @@ def _disagreement_gates(
         )
     )
     spread = robot.spread if both and robot is not None and robot.spread else {}
+    class_floor = few_point_floor(gates, robot) if spread else {}
+    uncertainty = cross_check_uncertainty(spread, reach_m, class_floor)
+    lever = cross_check_uncertainty(spread, reach_m)
     for name, label, value, floor, unit, fmt, key in (
         ("disagreement_mm", "alignment disagreement", values[0], gates.max_disagreement_mm,
          " mm", ".1f", "translation_mm"),
@@ -451,12 +524,24 @@ def _disagreement_gates(
     ):  # fmt: skip
         hint = "the anchoring and robot-appearance estimates disagree; one of them is wrong"
         threshold = floor
-        sigma = spread.get(key)
+        sigma = uncertainty.get(key)
+        measured = spread.get(key)
+        what = "bootstrap spread"
+        if sigma is not None and measured is not None and sigma > lever.get(key, sigma):
+            what = (
+                f"least uncertainty with {robot.robot_points} robot points (fewer than "
+                f"{gates.few_point_robot_points}; bootstrap {measured:{fmt}}{unit})"
+            )
+        elif sigma is not None and measured is not None and sigma > measured:
+            what = (
+                f"translation spread over the robot's {reach_m:.2f} m reach (bootstrap "
+                f"{measured:{fmt}}{unit})"
+            )
         if sigma is not None and gates.disagreement_sigmas * sigma > floor:
             # The robot estimate itself is this uncertain: a tighter check would only flag
             # its noise. Say so, so a reader knows the cross-check was weak.
             threshold = gates.disagreement_sigmas * sigma
-            hint += f" (threshold widened from {floor:{fmt}}{unit} by the robot estimate's spread)"
+            hint += f" (threshold widened from {floor:{fmt}}{unit} by the robot estimate's {what})"
         gate = _gate(
             name,
             label,
@@ -474,7 +559,7 @@ def _disagreement_gates(
                 gate,
                 message=gate.message
                 + f" (widened from {floor:{fmt}}{unit}: {gates.disagreement_sigmas:g} x the "
-                f"robot estimate's bootstrap spread {sigma:{fmt}}{unit}; a weak cross-check)",
+                f"robot estimate's {what} {sigma:{fmt}}{unit}; a weak cross-check)",
             )
         out.append(gate)
     return out

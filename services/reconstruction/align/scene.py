@@ -237,6 +237,7 @@ def align_scene_to_robot(
             robot_is_final=method == "robot_appearance",
             robot_points_seen=check.robot_points_seen,
             robot_visibility=visibility,
+            robot_reach_m=surface.reach_m,
         )
     )
     timings["total_s"] = time.perf_counter() - started
@@ -456,10 +457,15 @@ def alignment_status(
     """(status, reason): no estimate, a failed gate (their messages), or ok with how the
     estimate was found and how well the two methods agree."""
     failed = [g for g in checked if not g.passed]
-    if final is None:
-        return "no_estimate", "; ".join(g.message for g in failed)
-    if failed:
-        return "gate_failed", "; ".join(g.message for g in failed)
+    if final is None or failed:
+        # Uploaded stills that did not register say why in their own words (issue 16 item 4),
+        # whichever gate refused the estimate that stood in for them.
+        reason = "; ".join(g.message for g in failed)
+        stills = [s.reason for s in anchor.stills if not s.success] if anchor is not None else []
+        missing = [r for r in stills if r not in reason]
+        if missing:
+            reason += " (" + "; ".join(missing) + ")"
+        return ("no_estimate" if final is None else "gate_failed"), reason
     reason = f"aligned by {method.replace('_', ' ')}"
     if robot_result.initial_source == "one_still" and method == "robot_appearance":
         reason += f": the {start.info['still']} still fixed the pose, the robot the scale"

@@ -83,6 +83,12 @@ class PosedRobotSurface:
             self._scene = scene
         return self._scene
 
+    @property
+    def reach_m(self) -> float:
+        """The farthest surface point from the robot base origin (meters, robot frame): the
+        lever arm over which a scale error shows (see gates.cross_check_uncertainty)."""
+        return float(np.linalg.norm(self.vertices, axis=1).max())
+
     def closest_points(
         self, points: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:

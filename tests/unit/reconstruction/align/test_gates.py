@@ -162,7 +162,9 @@ def test_disagreeing_estimates_fail_the_cross_check(field, value, gate):
 def test_an_uncertain_robot_estimate_widens_the_cross_check_and_says_so():
     # A plain white arm: the robot estimate's bootstrap spread is 8 mm / 1.2 deg / 0.9 %.
     spread = {"translation_mm": 8.0, "rotation_deg": 1.2, "scale_percent": 0.9}
-    robot = make_robot(spread=spread)
+    # Built on as many points as a textured arm's: only the spread widens the check (a plain
+    # arm's few points add their class's floor, see test_cross_check_gates.py).
+    robot = dataclasses.replace(make_robot(spread=spread), robot_points=900)
     near = Sim3Error(translation_m=0.02, rotation_deg=3.0, scale_error=0.02)
     gates = by_name(
         check_reconstruction_gates(
@@ -184,6 +186,7 @@ def test_an_uncertain_robot_estimate_widens_the_cross_check_and_says_so():
     assert gates["disagreement_mm"].message.startswith("alignment disagreement 30.0 mm > 24.0 mm")
     # A tight spread keeps the floor.
     tight = make_robot(spread={"translation_mm": 1.0, "rotation_deg": 0.1, "scale_percent": 0.1})
+    tight = dataclasses.replace(tight, robot_points=900)
     gates = by_name(
         check_reconstruction_gates(
             QualityGates(), anchor=make_anchor(), robot=tight, disagreement=far
