@@ -139,7 +139,7 @@ def print_table(report: dict) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench" / "splat_train.json")
-    parser.add_argument("--preset", default="demo", choices=("demo", "default", "quality"))
+    parser.add_argument("--preset", default="demo", choices=("smoke", "demo", "default", "quality"))
     parser.add_argument("--iterations", type=int, help="override the preset's iterations")
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--seed", type=int, default=11)

@@ -233,9 +233,10 @@ class Generation(_Model):
         description="dataset video codec (libsvtav1 is LeRobot's default; h264 encoded "
         "faster and smaller on rendered frames here)",
     )
-    splat_preset: Literal["demo", "default", "quality"] = Field(
+    splat_preset: Literal["smoke", "demo", "default", "quality"] = Field(
         default="default",
-        description="Gaussian-splat training budget (demo: minutes on a laptop CPU)",
+        description="Gaussian-splat training budget (smoke: tests and quick looks; demo: "
+        "minutes on a laptop CPU)",
     )
     environment_state: bool = Field(
         default=True,

@@ -74,7 +74,7 @@ def test_the_whole_dag_runs_on_celery_and_the_dataset_loads_in_lerobot(
             "target_demos": TARGET_DEMOS,
             "width": 160,
             "height": 120,
-            "splat_preset": "demo",
+            "splat_preset": "smoke",
             "seed": 3,
         }
     )

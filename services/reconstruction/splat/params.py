@@ -154,7 +154,9 @@ class SplatTrainParams:
     def preset(cls, name: str, **overrides: Any) -> SplatTrainParams:
         """A named budget, optionally with fields overridden.
 
-        demo: 1500 iterations, 320 px wide, up to 50k Gaussians. default: 3000 iterations,
+        smoke: 400 iterations, 320 px wide, up to 20k Gaussians: the suite's whole-DAG runs and
+        quick looks (the splat reaches ~22 dB held-out, above the 18 dB gate, not a twin to
+        train policies on). demo: 1500 iterations, 320 px wide, up to 50k Gaussians. default: 3000 iterations,
         320 px, up to 100k (the issue's CPU budget). quality: 7000 iterations, 640 px, up to
         300k (meant for gsplat on CUDA; hours on the CPU).
         demo and default never reset opacities: measured on a 60-frame synthetic capture of
@@ -164,6 +166,16 @@ class SplatTrainParams:
         resets once, at 3000, leaving 4000 iterations to recover (not measured here).
         """
         presets: dict[str, dict[str, Any]] = {
+            "smoke": {
+                "iterations": 400,
+                "max_width": 320,
+                "max_gaussians": 20_000,
+                "sh_degree_interval": 100,
+                "densify_from": 100,
+                "densify_until": 300,
+                "opacity_reset_interval": 0,
+                "eval_every": 200,
+            },
             "demo": {
                 "iterations": 1500,
                 "max_width": 320,

@@ -31,8 +31,10 @@ def test_params_validation(overrides, match):
 
 
 def test_presets():
-    demo, default, quality = (SplatTrainParams.preset(n) for n in ("demo", "default", "quality"))
-    assert demo.iterations < default.iterations < quality.iterations
+    names = ("smoke", "demo", "default", "quality")
+    smoke, demo, default, quality = (SplatTrainParams.preset(n) for n in names)
+    assert smoke.iterations < demo.iterations < default.iterations < quality.iterations
+    assert smoke.densify_until < smoke.iterations
     assert default.max_gaussians == 100_000 and default.max_width == 320
     assert quality.max_width == 640
     assert SplatTrainParams.preset("demo", seed=3).seed == 3
