@@ -1,6 +1,7 @@
-"""The watertight visual mesh of a segmented object: screened Poisson (open3d) on the object's
-Gaussian centres in the object frame, closed at the bottom by the footprint projected onto
-the support, then clipped to z >= 0, its largest piece kept and decimated."""
+"""The watertight visual mesh of a segmented object. Default: space carving of the object
+splat by what every camera sees of it (silhouette and depth), closed by marching cubes
+(carve_occupancy, occupancy_mesh). Kept for comparison: screened Poisson (open3d) on the
+Gaussian centres, closed at the bottom by the footprint projected onto the support."""
 
 from __future__ import annotations
 
@@ -78,3 +79,154 @@ def write_obj(path, vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int
     lines += [f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces]
     with open(path, "w") as fh:
         fh.writelines(lines)
+
+
+def _close_and_decimate(mesh, max_faces: int) -> ObjectMesh:
+    """trimesh check of an open3d mesh; quadric decimation to max_faces only when the result
+    stays watertight (it can pinch thin parts into non-manifold edges)."""
+    import trimesh
+
+    def as_trimesh(m):
+        m.remove_duplicated_vertices()
+        m.remove_degenerate_triangles()
+        m.remove_unreferenced_vertices()
+        tm = trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.triangles), process=True)
+        trimesh.repair.fix_normals(tm)
+        return tm
+
+    full = as_trimesh(mesh)
+    best = full
+    if len(full.faces) > max_faces:
+        small = as_trimesh(mesh.simplify_quadric_decimation(max_faces))
+        if small.is_watertight or not full.is_watertight:
+            best = small
+    watertight = bool(best.is_watertight)
+    volume = float(abs(best.volume)) if watertight else None
+    return ObjectMesh(np.asarray(best.vertices), np.asarray(best.faces), watertight, volume)
+
+
+def carve_occupancy(
+    splat,
+    cameras,
+    bounds_m: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]],
+    *,
+    resolution: int = 96,
+    width: int = 160,
+    min_free_views: int = 1,
+    alpha: float = 0.8,
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64], float]:
+    """Space carving of the object splat (object frame, meters, support at z = 0) by what the
+    cameras (object frame) see of it: a voxel of the cube grid over bounds_m (lo, hi) is free
+    when, in at least min_free_views views, it projects outside the splat's silhouette
+    (accumulated opacity < alpha) or in front of its rendered depth by more than two voxels.
+    Voxels never seen free stay solid: the unseen underside and inside close the volume.
+    Returns (occupancy (R, R, R) bool, x/y/z index order; grid origin (3,); voxel size m)."""
+    import torch
+
+    from services.renderer import render
+
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds_m)
+    side = float((hi - lo).max())
+    voxel = side / resolution
+    origin = np.array([(lo[0] + hi[0] - side) / 2, (lo[1] + hi[1] - side) / 2, 0.0])
+    c = (np.arange(resolution) + 0.5) * voxel
+    grid = np.stack(np.meshgrid(c, c, c, indexing="ij"), axis=-1).reshape(-1, 3) + origin
+    free = np.zeros(len(grid), dtype=np.int32)
+    with torch.no_grad():
+        for cam in cameras:
+            s = width / cam.width
+            small = type(cam)(
+                cam.fx * s, cam.fy * s, (cam.cx + 0.5) * s - 0.5, (cam.cy + 0.5) * s - 0.5,
+                width, max(1, round(cam.height * s)), cam.world_from_camera,
+            )  # fmt: skip
+            out = render(splat, small, backend="numba")
+            a = out.alpha.cpu().numpy().reshape(small.height, small.width)
+            d = out.depth.cpu().numpy().reshape(small.height, small.width).astype(np.float64)
+            pose = np.asarray(cam.world_from_camera)
+            local = (grid - pose[:3, 3]) @ pose[:3, :3]
+            z = local[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = np.rint(small.fx * local[:, 0] / z + small.cx)
+                v = np.rint(small.fy * local[:, 1] / z + small.cy)
+            inside = (z > 0) & (u >= 0) & (u < small.width) & (v >= 0) & (v < small.height)
+            ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
+            solid = a[vi, ui] >= alpha
+            ahead = z[inside] < d[vi, ui] - 2 * voxel
+            free[np.flatnonzero(inside)] += ~solid | ahead
+    occupied = (free < min_free_views).reshape(resolution, resolution, resolution)
+    return occupied, origin, voxel
+
+
+def carved_object_mesh(
+    splat,
+    cameras,
+    bounds_m: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]],
+    *,
+    resolution: int = 96,
+    max_faces: int = 2000,
+    smoothing_voxels: float = 1.0,
+) -> ObjectMesh:
+    """The watertight visual mesh of an object splat (object frame, meters, support at z = 0)
+    seen by `cameras` (object frame): carve_occupancy, its largest connected part, smoothed
+    (Gaussian, smoothing_voxels) and closed by marching cubes (open3d), bottom on z = 0."""
+    occupied, origin, voxel = carve_occupancy(splat, cameras, bounds_m, resolution=resolution)
+    return occupancy_mesh(
+        occupied, origin, voxel, max_faces=max_faces, smoothing_voxels=smoothing_voxels
+    )
+
+
+def inside_occupancy(
+    points: npt.NDArray[np.float64],
+    occupied: npt.NDArray[np.bool_],
+    origin: npt.NDArray[np.float64],
+    voxel: float,
+    *,
+    dilation: int = 1,
+) -> npt.NDArray[np.bool_]:
+    """Per point (N, 3, the grid's frame), whether it falls in the occupied grid grown by
+    `dilation` voxels (carve_occupancy's grid; outside the grid is outside)."""
+    from scipy import ndimage
+
+    grown = ndimage.binary_dilation(occupied, iterations=dilation) if dilation else occupied
+    idx = np.floor((np.asarray(points) - origin) / voxel).astype(np.int64)
+    ok = np.all((idx >= 0) & (idx < np.array(occupied.shape)), axis=1)
+    out = np.zeros(len(idx), dtype=bool)
+    out[ok] = grown[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+    return out
+
+
+def occupancy_mesh(
+    occupied: npt.NDArray[np.bool_],
+    origin: npt.NDArray[np.float64],
+    voxel: float,
+    *,
+    max_faces: int = 2000,
+    smoothing_voxels: float = 1.0,
+) -> ObjectMesh:
+    """carve_occupancy's grid to a watertight mesh: its largest connected part, smoothed
+    (Gaussian, smoothing_voxels) and closed by marching cubes (open3d), bottom on z = 0."""
+    import open3d as o3d
+    from scipy import ndimage
+
+    labels, count = ndimage.label(occupied)
+    if count == 0:
+        return ObjectMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), False, None)
+    sizes = np.bincount(labels.ravel())[1:]
+    solid = labels == 1 + int(np.argmax(sizes))
+    # Two empty layers round the grid (below z = 0 too) so marching cubes closes the surface.
+    pad = 2
+    field = np.pad(solid.astype(np.float64), pad)
+    field = ndimage.gaussian_filter(field, smoothing_voxels) if smoothing_voxels > 0 else field
+    field[:, :, :pad] = 0.0
+    n = field.shape[0]
+    volume = o3d.pipelines.integration.UniformTSDFVolume(
+        n * voxel, n, 4 * voxel, o3d.pipelines.integration.TSDFVolumeColorType.NoColor,
+        (origin - pad * voxel).reshape(3, 1),
+    )  # fmt: skip
+    tsdf = np.clip(2.0 * (0.5 - field), -1.0, 1.0).ravel()
+    volume.inject_volume_tsdf(o3d.utility.Vector2dVector(np.stack([tsdf, np.ones_like(tsdf)], 1)))
+    mesh = volume.extract_triangle_mesh()
+    vertices = np.asarray(mesh.vertices)
+    vertices[:, 2] = np.maximum(vertices[:, 2], 0.0)
+    mesh.vertices = o3d.utility.Vector3dVector(vertices)
+    return _close_and_decimate(mesh, max_faces)

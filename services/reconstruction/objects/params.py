@@ -45,6 +45,10 @@ class SegmentationParams:
     cluster_eps: DBSCAN neighbourhood; cluster_min_points: DBSCAN core size.
     min_visible_views: multi-view consistency: a Gaussian must be unoccluded (its depth within
         depth_tolerance of the rendered depth) in at least this many registered views.
+    support_flat_height / support_flat_cos: a cluster Gaussian in the lowest
+        support_flat_height of the object's height lying flat (its thinnest axis within
+        acos(support_flat_cos) of the support normal) is the table or the object's shadow
+        and is dropped (fractions; measured on banana: silhouette IoU 0.833 -> 0.864).
     """
 
     min_opacity: float = 0.3
@@ -56,6 +60,8 @@ class SegmentationParams:
     cluster_min_points: int = 5
     min_visible_views: int = 2
     depth_tolerance: float = 0.02
+    support_flat_height: float = 0.25
+    support_flat_cos: float = 0.8
     ransac_iterations: int = 2000
     seed: int = 0
 
@@ -66,6 +72,8 @@ class SegmentationParams:
                 raise ValueError(f"SegmentationParams.{name} must be positive")
         if not 0 <= self.grow_height < self.seed_height:
             raise ValueError("SegmentationParams.grow_height must be in [0, seed_height)")
+        if not (0 <= self.support_flat_height <= 1 and 0 < self.support_flat_cos <= 1):
+            raise ValueError("support_flat_height must be in [0, 1], support_flat_cos in (0, 1]")
         if not 0 <= self.min_opacity < 1:
             raise ValueError("SegmentationParams.min_opacity must be in [0, 1)")
         if self.cluster_min_points < 1 or self.min_visible_views < 1:
@@ -89,15 +97,18 @@ class ObjectGates:
             raise ValueError("ObjectGates thresholds must be positive")
 
 
-MeshMethod = Literal["poisson"]
+MeshMethod = Literal["carve", "poisson"]
 
 
 @dataclass(frozen=True)
 class ObjectParams:
     """Everything reconstruct_object decides: frame sampling, SfM, the splat budget, the cut
-    from the support, the mesh (Poisson on the object's Gaussian centres, octree `mesh_depth`,
-    `mesh_max_faces` after decimation), collision (CoACD via services.assets.convex) and the
-    gates. Saved into report.json for provenance."""
+    from the support, the mesh (mesh_method "carve": space carving of the object splat on
+    a `mesh_resolution`^3 grid closed by marching cubes, watertight by construction;
+    "poisson": Poisson on the Gaussian centres at octree `mesh_depth`, measured on banana:
+    not watertight, Chamfer 1.7 %, volume 1.18; both decimated to `mesh_max_faces` while
+    they stay watertight), collision (CoACD via services.assets.convex) and the gates.
+    Saved into report.json for provenance."""
 
     frames: FrameSamplingParams = field(
         default_factory=lambda: FrameSamplingParams(frame_count=40, max_side=480)
@@ -106,14 +117,17 @@ class ObjectParams:
     splat: SplatTrainParams = field(default_factory=object_splat_preset)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     gates: ObjectGates = field(default_factory=ObjectGates)
-    mesh_method: MeshMethod = "poisson"
+    mesh_method: MeshMethod = "carve"
+    mesh_resolution: int = 96
     mesh_depth: int = 7
     mesh_max_faces: int = 2000
     collision_timeout_s: float = 300.0
 
     def __post_init__(self) -> None:
-        if self.mesh_method != "poisson":
-            raise ValueError("ObjectParams.mesh_method must be 'poisson'")
+        if self.mesh_method not in ("carve", "poisson"):
+            raise ValueError("ObjectParams.mesh_method must be 'carve' or 'poisson'")
+        if not 16 <= self.mesh_resolution <= 256:
+            raise ValueError("ObjectParams.mesh_resolution must be in [16, 256]")
         if not 4 <= self.mesh_depth <= 10:
             raise ValueError("ObjectParams.mesh_depth must be in [4, 10]")
         if self.mesh_max_faces < 100:

@@ -18,7 +18,13 @@ from services.reconstruction.align.gates import GateResult, failure_message
 from services.reconstruction.frames import run_ingest
 from services.reconstruction.objects.collision import collision_pieces
 from services.reconstruction.objects.frame import ObjectFrame, extent_ratio_error, object_frame
-from services.reconstruction.objects.mesh import poisson_object_mesh, write_obj
+from services.reconstruction.objects.mesh import (
+    carve_occupancy,
+    inside_occupancy,
+    occupancy_mesh,
+    poisson_object_mesh,
+    write_obj,
+)
 from services.reconstruction.objects.params import ObjectGates, ObjectParams, ObjectResult
 from services.reconstruction.objects.segment import Segmentation, segment_object
 from services.reconstruction.sfm import run_sfm
@@ -139,16 +145,62 @@ def _opacity(splat: GaussianSet) -> np.ndarray:
     return torch.sigmoid(splat.opacity_logits).detach().cpu().numpy().astype(np.float64)
 
 
-def object_splat(splat: GaussianSet, seg: Segmentation, frame: ObjectFrame, min_views: int):
+def object_splat(
+    splat: GaussianSet,
+    seg: Segmentation,
+    frame: ObjectFrame,
+    min_views: int,
+    *,
+    max_height: float = 0.25,
+    min_cos: float = 0.8,
+):
     """The object's Gaussians in the object frame (meters): the cluster less those seen
-    unoccluded in 1..min_views-1 views (floaters); never-seen ones are inside the object."""
+    unoccluded in 1..min_views-1 views (floaters) and the support_like ones (max_height,
+    min_cos); never-seen ones are inside the object."""
     visible = seg.visible_views
     keep = seg.cluster[(visible >= min_views) | (visible == 0)]
     part = subset(splat, torch.as_tensor(keep))
     # ObjectFrame scales after the translation, transform_gaussians before it.
     matrix = frame.object_from_sfm.copy()
     matrix[:3, 3] *= frame.scale
-    return transform_gaussians(part, matrix, frame.scale)
+    moved = transform_gaussians(part, matrix, frame.scale)
+    lying = support_like(moved, frame.extent_m[2], max_height=max_height, min_cos=min_cos)
+    return subset(moved, torch.as_tensor(np.flatnonzero(~lying)))
+
+
+def support_like(
+    splat: GaussianSet, height_m: float, *, max_height: float = 0.25, min_cos: float = 0.8
+) -> np.ndarray:
+    """Per Gaussian (object frame, meters), whether it is a piece of the support grown into
+    the cluster: centred in the lowest `max_height` of the object's height and lying flat
+    (its thinnest axis within acos(min_cos) of the vertical). Such discs are the table's
+    texture and the object's shadow; the object's own Gaussians there stand on its sides."""
+    q = torch.nn.functional.normalize(splat.rotations.detach().double(), dim=1)
+    w, x, y, z = q.unbind(1)
+    # Third row of the rotation matrix of each wxyz quaternion: the z of each local axis.
+    z_of_axes = torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], 1)
+    thinnest = splat.log_scales.detach().argmin(dim=1)
+    vertical = z_of_axes.gather(1, thinnest[:, None])[:, 0].abs().cpu().numpy()
+    low = splat.means.detach()[:, 2].cpu().numpy() < max_height * height_m
+    return low & (vertical >= min_cos)
+
+
+def object_camera(cam: Camera, frame: ObjectFrame) -> Camera:
+    """An SfM-frame camera moved into the object frame (meters)."""
+    r, t = frame.object_from_sfm[:3, :3], frame.object_from_sfm[:3, 3]
+    pose = np.asarray(cam.world_from_camera, dtype=np.float64)
+    moved = np.eye(4)
+    moved[:3, :3] = r @ pose[:3, :3]
+    moved[:3, 3] = frame.scale * (r @ pose[:3, 3] + t)
+    return Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, moved)
+
+
+def _carving_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box the object is carved in (object frame, meters): its Gaussians' 0.5-99.5
+    percentile box grown by 8 % of the longest extent (z from the support)."""
+    lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
+    margin = 0.08 * float((hi - lo).max())
+    return np.array([lo[0] - margin, lo[1] - margin, 0.0]), hi + margin
 
 
 def _write_report(out_dir: Path, body: dict[str, Any]) -> Path:
@@ -243,13 +295,30 @@ def reconstruct_object(
         raise StageError(result.reason)
     frame = object_frame(means[seg.kept], seg.plane, size)
     gates.append(extent_gate(params.gates, frame.extent_m, size))
-    obj_splat = object_splat(splat, seg, frame, params.segmentation.min_visible_views)
-    splat_ply = Path(write_ply(obj_splat, out_dir / "splat.ply"))
+    obj_splat = object_splat(
+        splat, seg, frame, params.segmentation.min_visible_views,
+        max_height=params.segmentation.support_flat_height,
+        min_cos=params.segmentation.support_flat_cos,
+    )  # fmt: skip
     t = time.perf_counter()
     progress(0.85, "meshing")
-    mesh = poisson_object_mesh(
-        frame.apply(means[seg.kept]), depth=params.mesh_depth, max_faces=params.mesh_max_faces
-    )
+    if params.mesh_method == "carve":
+        occupied, origin, voxel = carve_occupancy(
+            obj_splat,
+            [object_camera(cam, frame) for cam in cameras],
+            _carving_bounds(frame.apply(means[seg.kept])),
+            resolution=params.mesh_resolution,
+        )
+        mesh = occupancy_mesh(occupied, origin, voxel, max_faces=params.mesh_max_faces)
+        # Gaussians centred where every view agrees there is nothing are floaters.
+        inside = inside_occupancy(obj_splat.means.detach().cpu().numpy(), occupied, origin, voxel)
+        report["floaters_cropped"] = int((~inside).sum())
+        obj_splat = subset(obj_splat, torch.as_tensor(np.flatnonzero(inside)))
+    else:
+        mesh = poisson_object_mesh(
+            frame.apply(means[seg.kept]), depth=params.mesh_depth, max_faces=params.mesh_max_faces
+        )
+    splat_ply = Path(write_ply(obj_splat, out_dir / "splat.ply"))
     visual = out_dir / "visual.obj"
     write_obj(visual, mesh.vertices, mesh.faces)
     timings["mesh_s"] = time.perf_counter() - t

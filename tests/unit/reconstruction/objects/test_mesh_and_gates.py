@@ -11,7 +11,12 @@ from services.core.errors import StageError
 from services.reconstruction.objects.collision import collision_pieces
 from services.reconstruction.objects.mesh import poisson_object_mesh, write_obj
 from services.reconstruction.objects.params import ObjectGates
-from services.reconstruction.objects.pipeline import cluster_gate, extent_gate, registered_gate
+from services.reconstruction.objects.pipeline import (
+    cluster_gate,
+    extent_gate,
+    registered_gate,
+    watertight_gate,
+)
 from tests.unit.reconstruction.objects.conftest import box_surface_points
 
 
@@ -61,3 +66,17 @@ def test_gates_say_what_failed_and_what_to_film():
     cube = extent_gate(gates, (0.18, 0.17, 0.16), (0.18, 0.05, 0.03))
     assert not cube.passed and "segmentation failed" in cube.message
     assert extent_gate(gates, (0.18, 0.05, 0.031), (0.18, 0.05, 0.03)).passed
+
+
+def test_the_watertight_gate_names_the_holes_and_how_to_film_them():
+    assert watertight_gate(True).passed
+    holes = watertight_gate(False)
+    assert not holes.passed and holes.value == 0.0
+    assert "not watertight" in holes.message and "film it from higher and lower" in holes.message
+
+
+def test_a_banana_measured_as_a_cube_says_the_segmentation_failed():
+    # size_m is a banana's, the measurement a cube's: the message says what went wrong.
+    gate = extent_gate(ObjectGates(), (0.18, 0.18, 0.17), (0.18, 0.05, 0.04))
+    assert not gate.passed and gate.value > 0.3
+    assert "segmentation failed" in gate.message and "size_m 18.0 x 5.0 x 4.0 cm" in gate.message

@@ -1,0 +1,100 @@
+"""The carved visual mesh (a splat seen from a ring of cameras becomes one watertight mesh
+resting on z = 0 whose size follows the object's; the unseen underside is closed), the cut of
+support-like Gaussians and floaters, and cameras moved into the object frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from services.core.camera import look_at
+from services.reconstruction.objects.frame import object_frame
+from services.reconstruction.objects.mesh import (
+    carve_occupancy,
+    carved_object_mesh,
+    inside_occupancy,
+)
+from services.reconstruction.objects.pipeline import object_camera, support_like
+from services.reconstruction.objects.segment import SupportPlane
+from services.renderer import Camera, GaussianSet, mesh_to_gaussians
+from tests.unit.reconstruction.objects.conftest import make_ring_cameras
+
+SIZE = (0.12, 0.06, 0.05)
+
+
+@pytest.fixture(scope="module")
+def box_splat_and_cameras():
+    box = trimesh.creation.box(SIZE)
+    box.apply_translation([0.0, 0.0, SIZE[2] / 2])
+    splat = mesh_to_gaussians(box, count=8000, seed=0)
+    cams = make_ring_cameras(24, distance=0.4, elevation_deg=35, size=(160, 120))
+    cams += make_ring_cameras(4, distance=0.4, elevation_deg=65, size=(160, 120))
+    return splat, cams
+
+
+BOUNDS = (np.array([-0.08, -0.05, 0.0]), np.array([0.08, 0.05, 0.07]))
+
+
+def test_the_carved_box_is_watertight_and_of_its_size(box_splat_and_cameras):
+    splat, cams = box_splat_and_cameras
+    mesh = carved_object_mesh(splat, cams, BOUNDS, resolution=48, max_faces=1500)
+    assert mesh.watertight
+    assert len(mesh.faces) <= 1500
+    assert mesh.vertices[:, 2].min() >= 0.0
+    np.testing.assert_allclose(np.ptp(mesh.vertices, axis=0), SIZE, rtol=0.15)
+    assert mesh.volume_m3 == pytest.approx(np.prod(SIZE), rel=0.3)
+
+
+def test_a_camera_looking_away_carves_nothing(box_splat_and_cameras):
+    splat, cams = box_splat_and_cameras
+    up = look_at(np.array([0.0, 0.0, 0.5]), (0.0, 0.0, 1.0), up=(0.0, 1.0, 0.0))
+    away = [Camera(cams[0].fx, cams[0].fy, cams[0].cx, cams[0].cy, 120, 90, up)]
+    occupied, _, _ = carve_occupancy(splat, away, BOUNDS, resolution=16, min_free_views=1)
+    assert occupied.all()
+    occupied, _, voxel = carve_occupancy(splat, cams, BOUNDS, resolution=16, min_free_views=1)
+    assert occupied.sum() * voxel**3 == pytest.approx(np.prod(SIZE), rel=0.6)
+
+
+def test_flat_low_gaussians_are_the_support_and_standing_ones_the_object():
+    # A disc flat on the table, the same disc standing on its edge, the flat one up high.
+    quarter_turn_about_x = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]  # thin axis -> y
+    splat = GaussianSet(
+        means=torch.tensor([[0.0, 0.0, 0.002], [0.0, 0.0, 0.002], [0.0, 0.0, 0.03]]),
+        log_scales=torch.log(torch.tensor([[0.004, 0.004, 0.0002]] * 3)),
+        rotations=torch.tensor(
+            [[1.0, 0.0, 0.0, 0.0], quarter_turn_about_x, [1.0, 0.0, 0.0, 0.0]], dtype=torch.float32
+        ),
+        opacity_logits=torch.zeros(3),
+        sh=torch.zeros(3, 1, 3),
+    )
+    assert support_like(splat, 0.04).tolist() == [True, False, False]
+
+
+def test_inside_occupancy_grows_by_the_dilation():
+    occupied = np.zeros((8, 8, 8), dtype=bool)
+    occupied[3:5, 3:5, 0:2] = True
+    points = np.array([[3.5, 3.5, 0.5], [5.5, 3.5, 0.5], [6.5, 3.5, 0.5], [-1.0, 0.0, 0.0]])
+    assert inside_occupancy(points, occupied, np.zeros(3), 1.0, dilation=0).tolist() == [
+        True, False, False, False,
+    ]  # fmt: skip
+    assert inside_occupancy(points, occupied, np.zeros(3), 1.0, dilation=1).tolist() == [
+        True, True, False, False,
+    ]  # fmt: skip
+
+
+def test_an_object_camera_sees_a_point_where_the_sfm_camera_does():
+    plane = SupportPlane(np.array([0.0, 0.6, 0.8]), -0.1, 100)
+    rng = np.random.default_rng(3)
+    points = rng.normal(0.0, 0.2, (50, 3))
+    frame = object_frame(points, plane, (0.3,))
+    cam = make_ring_cameras(1, distance=2.0)[0]
+    moved = object_camera(cam, frame)
+
+    def project(c, p):
+        pose = np.asarray(c.world_from_camera)
+        local = (p - pose[:3, 3]) @ pose[:3, :3]
+        return np.column_stack([local[:, 0] / local[:, 2], local[:, 1] / local[:, 2]])
+
+    np.testing.assert_allclose(project(moved, frame.apply(points)), project(cam, points), atol=1e-9)
