@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import httpx
 from sqlalchemy import select
 
 from services.core.dag import DagNode, Queue
@@ -55,3 +56,16 @@ def job_state(rt, job_id: str) -> tuple[Job, list[StageRun]]:
 def job_finished(rt, job_id: str):
     job, _ = job_state(rt, job_id)
     return job if job.status in ("succeeded", "failed", "cancelled") else None
+
+
+def post_raw_upload(
+    api, tenant, data: bytes, filename: str, timeout: float = 120
+) -> httpx.Response:
+    """POST /v1/uploads with the file as the raw body, as `curl --data-binary` sends it."""
+    return httpx.post(
+        f"{api.url}/v1/uploads",
+        params={"filename": filename},
+        content=data,
+        headers={**tenant.headers, "Content-Type": "application/octet-stream"},
+        timeout=timeout,
+    )

@@ -16,19 +16,10 @@ from services.store.models import Job, Upload
 from tests.factories.manifest import make_manifest
 from tests.factories.video import make_box_bomb, make_resolution_bomb, png_bomb_bytes
 from tests.integration.conftest import start_api, stop_process, wait_for
+from tests.integration.helpers import post_raw_upload
 
 BOUNDARY = "hostileboundary5c3f9a"
 MULTIPART = {"Content-Type": f"multipart/form-data; boundary={BOUNDARY}"}
-
-
-def _upload(api, tenant, data: bytes, filename: str) -> httpx.Response:
-    return httpx.post(
-        f"{api.url}/v1/uploads",
-        params={"filename": filename},
-        content=data,
-        headers={**tenant.headers, "Content-Type": "application/octet-stream"},
-        timeout=60,
-    )
 
 
 def _stored(runtime, tenant) -> tuple[int, int]:
@@ -57,7 +48,7 @@ def _job_body(video: bytes, *extra: bytes) -> bytes:
 def test_box_bomb_is_refused_naming_the_box_cap(api, make_tenant, runtime, tmp_path):
     tenant = make_tenant()
     bomb = make_box_bomb(tmp_path / "boxes.mp4").read_bytes()
-    r = _upload(api, tenant, bomb, "boxes.mp4")
+    r = post_raw_upload(api, tenant, bomb, "boxes.mp4")
     assert r.status_code == 422, r.text
     assert "more than 100000 top-level boxes" in r.json()["detail"]
     assert _stored(runtime, tenant) == (0, 0)
@@ -67,7 +58,7 @@ def test_resolution_bomb_is_refused_from_its_headers(api, make_tenant, runtime, 
     tenant = make_tenant()
     bomb = make_resolution_bomb(tmp_path / "huge.avi").read_bytes()
     assert len(bomb) < 10_000
-    r = _upload(api, tenant, bomb, "huge.avi")
+    r = post_raw_upload(api, tenant, bomb, "huge.avi")
     assert r.status_code == 422, r.text
     body = r.json()
     assert "16000x16000" in body["detail"] and "DREAM_MAX_VIDEO_PIXELS" in body["detail"]
@@ -88,7 +79,7 @@ def test_resolution_bomb_is_refused_from_its_headers(api, make_tenant, runtime, 
 def test_png_bomb_is_refused_from_its_header(api, make_tenant, runtime, small_video):
     tenant = make_tenant()
     bomb = png_bomb_bytes((100_000, 100_000))
-    r = _upload(api, tenant, bomb, "bomb.png")
+    r = post_raw_upload(api, tenant, bomb, "bomb.png")
     assert r.status_code == 422, r.text
     assert "DREAM_MAX_STILL_PIXELS" in r.json()["detail"]
     r = httpx.post(
@@ -159,7 +150,7 @@ def tight_api(settings, tmp_path_factory):
 
 def test_probe_time_limit_is_a_422_naming_it(tight_api, make_tenant, runtime, small_video):
     tenant = make_tenant()
-    r = _upload(tight_api, tenant, small_video.read_bytes(), "capture.mp4")
+    r = post_raw_upload(tight_api, tenant, small_video.read_bytes(), "capture.mp4")
     assert r.status_code == 422, r.text
     assert "could not probe the video within 0.05 s" in r.json()["detail"]
     assert _stored(runtime, tenant) == (0, 0)
@@ -177,7 +168,7 @@ def test_concurrent_uploads_beyond_the_tenant_cap_get_429(tight_api, make_tenant
         yield still[16:]
 
     def refused_while_held() -> httpx.Response | None:
-        r = _upload(tight_api, tenant, still, "s.png")
+        r = post_raw_upload(tight_api, tenant, still, "s.png")
         return r if r.status_code == 429 else None
 
     def first_upload() -> None:
@@ -198,7 +189,7 @@ def test_concurrent_uploads_beyond_the_tenant_cap_get_429(tight_api, make_tenant
         assert second.headers["Retry-After"]
         assert "DREAM_MAX_CONCURRENT_UPLOADS_PER_TENANT" in second.json()["detail"]
         # Another tenant is not held up by this one.
-        assert _upload(tight_api, other, still, "o.png").status_code == 201
+        assert post_raw_upload(tight_api, other, still, "o.png").status_code == 201
     finally:
         release.set()
         thread.join(timeout=30)

@@ -17,20 +17,10 @@ from services.store.models import StageRun
 from services.workers.submission import object_part_key
 from tests.factories.manifest import make_manifest
 from tests.integration.conftest import wait_for
-from tests.integration.helpers import job_finished, job_state
+from tests.integration.helpers import job_finished, job_state, post_raw_upload
 from tests.integration.test_object_uploads import SIZE, make_textured_glb
 
 NDJSON = {"Content-Type": "application/x-ndjson"}
-
-
-def _upload(api, tenant, data: bytes, filename: str) -> httpx.Response:
-    return httpx.post(
-        f"{api.url}/v1/uploads",
-        params={"filename": filename},
-        content=data,
-        headers={**tenant.headers, "Content-Type": "application/octet-stream"},
-        timeout=120,
-    )
 
 
 def _post_batch(api, tenant, lines: list[dict]) -> httpx.Response:
@@ -59,15 +49,15 @@ def _cancel(api, tenant, job_ids) -> None:
 def test_a_mesh_is_an_upload_checked_like_an_object_mesh_part(api, make_tenant, tmp_path):
     tenant = make_tenant("mesh-upload")
     glb = make_textured_glb(tmp_path / "cube.glb").read_bytes()
-    first = _upload(api, tenant, glb, "cube.glb")
+    first = post_raw_upload(api, tenant, glb, "cube.glb")
     assert first.status_code == 201, first.text
     body = first.json()
     assert body["kind"] == "mesh" and body["probe"]["format"] == "glb"
     assert body["probe"]["volume"] > 0 and body["probe"]["textured"] is True
-    assert _upload(api, tenant, glb, "again.glb").json()["upload_id"] == body["upload_id"]
+    assert post_raw_upload(api, tenant, glb, "again.glb").json()["upload_id"] == body["upload_id"]
     flat = tmp_path / "flat.ply"
     trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]]).export(flat)
-    refused = _upload(api, tenant, flat.read_bytes(), "flat.ply")
+    refused = post_raw_upload(api, tenant, flat.read_bytes(), "flat.ply")
     assert refused.status_code == 422, refused.text
     assert "zero volume" in refused.json()["detail"]
 
@@ -77,10 +67,10 @@ def test_batch_lines_name_object_uploads_by_id_each_line_on_its_own(
 ):
     alice, bob = make_tenant("objects-alice"), make_tenant("objects-bob")
     glb = make_textured_glb(tmp_path / "cube.glb").read_bytes()
-    video = _upload(api, alice, small_video.read_bytes(), "capture.mp4").json()["upload_id"]
-    mesh = _upload(api, alice, glb, "cube.glb").json()["upload_id"]
+    video = post_raw_upload(api, alice, small_video.read_bytes(), "capture.mp4").json()["upload_id"]
+    mesh = post_raw_upload(api, alice, glb, "cube.glb").json()["upload_id"]
     bobs_glb = make_textured_glb(tmp_path / "b.glb", seed=1).read_bytes()
-    bobs_mesh = _upload(api, bob, bobs_glb, "b.glb").json()["upload_id"]
+    bobs_mesh = post_raw_upload(api, bob, bobs_glb, "b.glb").json()["upload_id"]
     until = _manifest(until="ingest")
     extra = {"object_mesh.cube": mesh, "object_mesh.x": mesh}  # a part no object names
     lines = [
@@ -133,9 +123,11 @@ def test_a_batch_lines_uploaded_mesh_is_registered_by_a_celery_worker(
     builds the mesh copied from the upload into the job's object parts."""
     workers.start("ingest,taskspec", "objects-batch")
     tenant = make_tenant("objects-batch")
-    video = _upload(api, tenant, small_video.read_bytes(), "capture.mp4").json()["upload_id"]
+    video = post_raw_upload(api, tenant, small_video.read_bytes(), "capture.mp4").json()[
+        "upload_id"
+    ]
     glb = make_textured_glb(tmp_path / "cube.glb").read_bytes()
-    mesh = _upload(api, tenant, glb, "cube.glb").json()["upload_id"]
+    mesh = post_raw_upload(api, tenant, glb, "cube.glb").json()["upload_id"]
     line = {
         "upload": video,
         "manifest": _manifest(until="taskspec", seed=5),
