@@ -316,7 +316,9 @@ def blend_forward(
     small margin; the per-pixel tests decide), and exp(-q/2) comes from EXP_TABLE (both
     written inline: numba does not inline small jitted helpers into parallel loops).
     out_last holds, per pixel, the tile-list position of the last blended Gaussian (-1 if
-    none), which the backward pass starts from."""
+    none), which the backward pass starts from. Each row span's alphas come first from a
+    branch-free loop (vectorised; the same arithmetic, so the same values) and the blend then
+    runs over them in order."""
     n_tiles = tile_start.shape[0] - 1
     for tile in prange(n_tiles):
         ty = tile // tiles_x
@@ -340,6 +342,7 @@ def blend_forward(
         # local buffer first keeps many cache misses in flight instead of one at a time.
         local = np.empty((GATHER, RECORD_WIDTH))
         local_box = np.empty((GATHER, 4), np.int64)
+        span_alpha = np.empty(TILE)
         for k in range(start, end):
             slot = (k - start) % GATHER
             if slot == 0:
@@ -378,20 +381,23 @@ def blend_forward(
                 row = (py - y0) * TILE - x0
                 b_dy = 2.0 * cb * dy
                 c_dy = cc * dy * dy
-                for px in range(xa, xb + 1):
-                    lp = row + px
-                    t = trans[lp]
-                    if t <= 0.0:
-                        continue
-                    dx = u - px
+                n_span = xb - xa + 1
+                # Two passes over the row's span: the alphas first, in a branch-free loop the
+                # compiler vectorises (alpha 0 where q > CUT_SQ, which the test below skips as
+                # it skips alpha < ALPHA_MIN), then the sequential blend.
+                for m in range(n_span):
+                    dx = u - (xa + m)
                     q = (ca * dx + b_dy) * dx + c_dy
-                    if q > CUT_SQ:
-                        continue
-                    s_q = q * EXP_TABLE_INV_STEP
+                    s_q = min(q, CUT_SQ) * EXP_TABLE_INV_STEP
                     j_q = int(s_q)
                     g0 = table[j_q]
-                    alpha = min(op * (g0 + (table[j_q + 1] - g0) * (s_q - j_q)), ALPHA_MAX)
-                    if alpha < ALPHA_MIN:
+                    a_m = min(op * (g0 + (table[j_q + 1] - g0) * (s_q - j_q)), ALPHA_MAX)
+                    span_alpha[m] = a_m if q <= CUT_SQ else 0.0
+                for m in range(n_span):
+                    lp = row + xa + m
+                    t = trans[lp]
+                    alpha = span_alpha[m]
+                    if t <= 0.0 or alpha < ALPHA_MIN:
                         continue
                     t_next = t * (1.0 - alpha)
                     if t_next < T_MIN:
@@ -715,3 +721,29 @@ def project_backward(
             g_means[i, 0] = gmx + (g_ux - ux * dot) / dn
             g_means[i, 1] = gmy + (g_uy - uy * dot) / dn
             g_means[i, 2] = gmz + (g_uz - uz * dot) / dn
+
+
+@njit(cache=True, error_model="numpy")
+def composite_over_background(
+    fg_rgb, fg_alpha, fg_depth, bg_rgb, bg_trans, bg_own, bg_depth_cut, colour, out
+):  # fmt: skip
+    """The fixed camera's frame as uint8 (H, W, 3): the moving layer (fg_* float32, rendered
+    over black) blended in front of the static background layer (bg_* float64, rendered
+    once) where fg_depth <= bg_depth_cut (the background's depth plus the margin, float32)
+    or nothing of the background is there, else behind it. Float64 per pixel and no
+    fast-math, so it is the same arithmetic as the torch expression it replaces
+    (FrameComposer._front_over_background), rounded to uint8 as `_to_uint8` rounds."""
+    h, w = fg_alpha.shape
+    for y in range(h):
+        for x in range(w):
+            ft = 1.0 - np.float64(fg_alpha[y, x])
+            bt = bg_trans[y, x]
+            front = fg_depth[y, x] <= bg_depth_cut[y, x] or bt >= 1.0
+            for ch in range(3):
+                f = np.float64(fg_rgb[y, x, ch])
+                if front:
+                    v = f + ft * bg_rgb[y, x, ch]
+                else:
+                    v = bg_own[y, x, ch] + bt * (f + ft * colour[ch])
+                v = min(max(v, 0.0), 1.0)
+                out[y, x, ch] = np.uint8(v * 255.0 + 0.5)

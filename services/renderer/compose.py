@@ -8,6 +8,7 @@ meters, wxyz, OpenCV cameras."""
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -226,7 +227,8 @@ class FrameComposer:
         # the robot and objects over it (see `_front_over_background`).
         self.static_background = static_background
         self.depth_margin_m = DEPTH_MARGIN_M
-        self._front_layer: tuple[torch.Tensor, ...] | None = None
+        self._front_layer: tuple | None = None
+        self._bg_max_scale: npt.NDArray[np.float64] | None = None
         self._full: list[torch.Tensor] | None = None  # [background | robot + objects] rows
         self.kin = RobotKinematics(robot)
         self.background_rgb = tuple(background_rgb)
@@ -285,17 +287,29 @@ class FrameComposer:
         manifest has no wrist camera)."""
         fg, links = self.compose(q, gripper_opening, object_poses, background=False)
         wrist_cam = self.wrist_camera(links)
-        g = (
-            self._with_background(fg)
-            if wrist_cam is not None or not self.static_background
-            else None
-        )
         if self.static_background:
-            front = _to_uint8(self._front_over_background(fg))
+            front = self._front_over_background_uint8(fg)
         else:
-            front = self._image(g, self.front)
-        wrist = self._image(g, wrist_cam) if wrist_cam is not None else np.zeros_like(front)
-        return front, wrist
+            front = self._image(self._with_background(fg), self.front)
+        if wrist_cam is None:
+            return front, np.zeros_like(front)
+        return front, self._image(self._visible_from(fg, wrist_cam), wrist_cam)
+
+    def _visible_from(self, fg: GaussianSet, camera: Camera) -> GaussianSet:
+        """concat_gaussians([background, fg]) less the Gaussians that cannot reach camera's
+        image: those nearer than near_m (which render_view leaves out anyway, tested the same
+        way) and those whose rasterised pixel box is provably empty (`_reach_mask`). The
+        rows kept stay in their order, so the render of this set is the render of the whole
+        set, bit for bit (tests/unit/renderer/test_compose.py); only the gather is cheaper
+        than projecting and copying every background Gaussian each frame."""
+        bg = self.splats.background
+        if self._bg_max_scale is None:
+            self._bg_max_scale = _max_scale(bg)
+        parts = []
+        for g, s_max in ((bg, self._bg_max_scale), (fg, _max_scale(fg))):
+            keep = _reach_mask(g, s_max, camera, self.near_m)
+            parts.append(g if bool(keep.all()) else subset(g, torch.from_numpy(keep)))
+        return concat_gaussians(parts)
 
     def _with_background(self, fg: GaussianSet) -> GaussianSet:
         """concat_gaussians([background, fg]) (the same values in the same order), written
@@ -323,30 +337,53 @@ class FrameComposer:
             buf[n_bg:] = t
         return GaussianSet(*self._full)
 
-    def _front_over_background(self, fg: GaussianSet) -> torch.Tensor:
-        """The fixed camera's (H, W, 3) rgb: the robot and objects rendered alone, blended
-        over the background rendered once. Per pixel, the moving Gaussians go in front of the
-        background unless the background's expected depth is nearer than theirs by more than
-        depth_margin_m (then behind it). Exact where every moving Gaussian of a pixel is in
-        front of every background Gaussian of it (or behind all of them), up to float
-        rounding and the transmittance cut-off; approximate where the two interleave in depth
-        -- where an object or the robot's base rests on the support, and background Gaussians
-        within the margin in front of the moving ones -- where one layer is put wholly in
-        front of the other (tests/unit/renderer/test_compose.py bounds the difference to the
-        full render)."""
+    def _front_over_background_uint8(self, fg: GaussianSet) -> npt.NDArray[np.uint8]:
+        """The fixed camera's (H, W, 3) uint8 image: the robot and objects rendered alone,
+        blended over the background rendered once. Per pixel, the moving Gaussians go in
+        front of the background unless the background's expected depth is nearer than theirs
+        by more than depth_margin_m (then behind it). Exact where every moving Gaussian of a
+        pixel is in front of every background Gaussian of it (or behind all of them), up to
+        float rounding and the transmittance cut-off; approximate where the two interleave in
+        depth -- where an object or the robot's base rests on the support, and background
+        Gaussians within the margin in front of the moving ones -- where one layer is put
+        wholly in front of the other (tests/unit/renderer/test_compose.py bounds the
+        difference to the full render). The blend runs in one compiled pass per frame
+        (float64 per pixel, the arithmetic of `_front_over_background`, uint8 out)."""
+        from services.renderer._numba_kernels import composite_over_background
+
+        bg_rgb, bg_trans, bg_depth_cut, bg_own, colour = self._background_layer()
+        out = self.render_view(fg, self.front, background=(0.0, 0.0, 0.0))
+        image = np.empty((*bg_trans.shape, 3), np.uint8)
+        composite_over_background(
+            _np32(out.rgb), _np32(out.alpha), _np32(out.depth), bg_rgb.numpy(),
+            bg_trans.numpy(), bg_own.numpy(), bg_depth_cut.numpy(), colour.numpy(), image,
+        )  # fmt: skip
+        return image
+
+    def _background_layer(self) -> tuple[torch.Tensor, ...]:
+        """The fixed camera's background layer, rendered on first use: (rgb, transmittance,
+        depth + depth_margin_m, own light, colour behind)."""
         if self._front_layer is None:
             out = self.render_view(self.splats.background, self.front)
             bg_rgb, bg_trans = out.rgb.double(), 1.0 - out.alpha.double()
             colour = torch.tensor(self.background_rgb, dtype=torch.float64)
             # The background's own light without the colour behind it: the same every frame.
             bg_own = bg_rgb - bg_trans[..., None] * colour
-            self._front_layer = (bg_rgb, bg_trans, out.depth, bg_own, colour)
-        bg_rgb, bg_trans, bg_depth, bg_own, colour = self._front_layer
+            cut = (out.depth + self.depth_margin_m).float().contiguous()
+            self._front_layer = tuple(
+                t.contiguous() for t in (bg_rgb, bg_trans, cut, bg_own, colour)
+            )
+        return self._front_layer
+
+    def _front_over_background(self, fg: GaussianSet) -> torch.Tensor:
+        """`_front_over_background_uint8` before rounding, as a float64 (H, W, 3) tensor (the
+        torch expression of the same blend; kept as its reference)."""
+        bg_rgb, bg_trans, bg_depth_cut, bg_own, colour = self._background_layer()
         out = self.render_view(fg, self.front, background=(0.0, 0.0, 0.0))
         fg_rgb, fg_trans = out.rgb.double(), 1.0 - out.alpha.double()
         fg_first = fg_rgb + fg_trans[..., None] * bg_rgb
         bg_first = bg_own + bg_trans[..., None] * (fg_rgb + fg_trans[..., None] * colour)
-        in_front = (out.depth <= bg_depth + self.depth_margin_m) | (bg_trans >= 1.0)
+        in_front = (out.depth <= bg_depth_cut) | (bg_trans >= 1.0)
         return torch.where(in_front[..., None], fg_first, bg_first)
 
     def _image(self, g: GaussianSet, camera: Camera) -> npt.NDArray[np.uint8]:
@@ -368,6 +405,47 @@ class FrameComposer:
 
 def _to_uint8(rgb: torch.Tensor) -> npt.NDArray[np.uint8]:
     return (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def _np32(t: torch.Tensor) -> np.ndarray:
+    return t.detach().float().contiguous().numpy()
+
+
+def _max_scale(g: GaussianSet) -> npt.NDArray[np.float64]:
+    """(N,) each Gaussian's largest standard deviation (meters)."""
+    return np.exp(g.log_scales.detach().double().amax(dim=1).numpy())
+
+
+# A Gaussian's 3-sigma pixel half-extent is at most 3 |J row| s_max + sqrt(9 x LOWPASS_PX2)
+# + BOX_MARGIN_PX (< 1.65 px); the cull keeps this much more on top (rounding, pixel
+# centres): wider only keeps more, never changes the image.
+_REACH_SLACK_PX = 4.0
+
+
+def _reach_mask(
+    g: GaussianSet, max_scale: npt.NDArray[np.float64], camera: Camera, near_m: float
+) -> npt.NDArray[np.bool_]:
+    """(N,) False for the Gaussians the rasteriser would give an empty pixel box in camera
+    (or render_view leaves out, nearer than near_m): a conservative bound on the box of
+    `_numba_kernels.project_gaussians`. The box's half-width is sqrt(q_cut a) + margin with
+    q_cut <= 9 and a = t0 Sigma t0^T + LOWPASS <= |t0|^2 s_max^2 + LOWPASS, where t0 = J00 W0
+    + J02 W2 (orthonormal rows W) has |t0| = fx / z sqrt(1 + rx^2) and |rx| is at most the
+    Jacobian clamp limit; likewise for y. True for every Gaussian the image can show."""
+    from services.renderer import _rules as rules
+
+    near = (camera_depths(g, camera) >= near_m).numpy()  # render_view's own test, same dtype
+    T = camera.camera_from_world
+    p = g.means.detach().double().numpy() @ T[:3, :3].T + T[:3, 3]
+    z = np.maximum(p[:, 2], 1e-9)
+    lims = rules.jacobian_limits(camera)
+    kx = 3.0 * camera.fx * math.sqrt(1.0 + max(lims[0], lims[1]) ** 2)
+    ky = 3.0 * camera.fy * math.sqrt(1.0 + max(lims[2], lims[3]) ** 2)
+    hx = kx * max_scale / z + _REACH_SLACK_PX
+    hy = ky * max_scale / z + _REACH_SLACK_PX
+    u = camera.fx * p[:, 0] / z + camera.cx
+    v = camera.fy * p[:, 1] / z + camera.cy
+    inside = (u + hx >= 0) & (u - hx <= camera.width) & (v + hy >= 0) & (v - hy <= camera.height)
+    return near & inside
 
 
 def camera_depths(g: GaussianSet, camera: Camera) -> torch.Tensor:

@@ -290,13 +290,20 @@ def sh_rotation_matrices(rotation: npt.ArrayLike) -> list[np.ndarray]:
     float64 rounding, no Euler-angle singularities).
     """
     r = np.asarray(rotation, dtype=np.float64)
-    dirs, basis = _sh_fit_directions()
+    dirs, _ = _sh_fit_directions()
     rotated = sh_basis(torch.from_numpy(dirs @ r), 3).numpy()  # rows: basis(R^T d_i)
-    mats = []
-    for lo, hi in ((1, 4), (4, 9), (9, 16)):
-        sol, *_ = np.linalg.lstsq(basis[:, lo:hi], rotated[:, lo:hi], rcond=None)
-        mats.append(sol)
-    return mats
+    # The least-squares solution through the fit basis' pseudo-inverses (computed once).
+    pinvs = _sh_fit_pinvs()
+    return [pinv @ rotated[:, lo:hi] for pinv, (lo, hi) in zip(pinvs, _BANDS, strict=True)]
+
+
+_BANDS = ((1, 4), (4, 9), (9, 16))
+
+
+@lru_cache(maxsize=1)
+def _sh_fit_pinvs() -> tuple[np.ndarray, ...]:
+    _, basis = _sh_fit_directions()
+    return tuple(np.linalg.pinv(basis[:, lo:hi]) for lo, hi in _BANDS)
 
 
 def rotate_sh(sh: torch.Tensor, rotation: npt.ArrayLike) -> torch.Tensor:
@@ -304,15 +311,16 @@ def rotate_sh(sh: torch.Tensor, rotation: npt.ArrayLike) -> torch.Tensor:
     k = sh.shape[1]
     if k == 1:
         return sh
-    parts = [sh[:, :1]]
-    for mat, (lo, hi) in zip(
-        sh_rotation_matrices(rotation), ((1, 4), (4, 9), (9, 16)), strict=True
-    ):
+    # One block-diagonal product for all bands present (the bands do not mix).
+    d = np.zeros((k - 1, k - 1))
+    for mat, (lo, hi) in zip(sh_rotation_matrices(rotation), _BANDS, strict=True):
         if hi > k:
             break
-        d = torch.as_tensor(mat, dtype=sh.dtype, device=sh.device)
-        parts.append(torch.einsum("ij,njc->nic", d, sh[:, lo:hi]))
-    return torch.cat(parts, dim=1)
+        d[lo - 1 : hi - 1, lo - 1 : hi - 1] = mat
+    d_t = torch.as_tensor(d, dtype=sh.dtype, device=sh.device)
+    n = sh.shape[0]
+    rest = (d_t @ sh[:, 1:].permute(1, 0, 2).reshape(k - 1, n * 3)).reshape(k - 1, n, 3)
+    return torch.cat([sh[:, :1], rest.permute(1, 0, 2)], dim=1)
 
 
 def transform_gaussians(g: GaussianSet, matrix: npt.ArrayLike, scale: float = 1.0) -> GaussianSet:
