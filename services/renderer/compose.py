@@ -8,7 +8,6 @@ meters, wxyz, OpenCV cameras."""
 
 from __future__ import annotations
 
-import math
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -228,7 +227,6 @@ class FrameComposer:
         self.static_background = static_background
         self.depth_margin_m = DEPTH_MARGIN_M
         self._front_layer: tuple | None = None
-        self._bg_max_scale: npt.NDArray[np.float64] | None = None
         self._full: list[torch.Tensor] | None = None  # [background | robot + objects] rows
         self.kin = RobotKinematics(robot)
         self.background_rgb = tuple(background_rgb)
@@ -293,23 +291,7 @@ class FrameComposer:
             front = self._image(self._with_background(fg), self.front)
         if wrist_cam is None:
             return front, np.zeros_like(front)
-        return front, self._image(self._visible_from(fg, wrist_cam), wrist_cam)
-
-    def _visible_from(self, fg: GaussianSet, camera: Camera) -> GaussianSet:
-        """concat_gaussians([background, fg]) less the Gaussians that cannot reach camera's
-        image: those nearer than near_m (which render_view leaves out anyway, tested the same
-        way) and those whose rasterised pixel box is provably empty (`_reach_mask`). The
-        rows kept stay in their order, so the render of this set is the render of the whole
-        set, bit for bit (tests/unit/renderer/test_compose.py); only the gather is cheaper
-        than projecting and copying every background Gaussian each frame."""
-        bg = self.splats.background
-        if self._bg_max_scale is None:
-            self._bg_max_scale = _max_scale(bg)
-        parts = []
-        for g, s_max in ((bg, self._bg_max_scale), (fg, _max_scale(fg))):
-            keep = _reach_mask(g, s_max, camera, self.near_m)
-            parts.append(g if bool(keep.all()) else subset(g, torch.from_numpy(keep)))
-        return concat_gaussians(parts)
+        return front, self._image(self._with_background(fg), wrist_cam)
 
     def _with_background(self, fg: GaussianSet) -> GaussianSet:
         """concat_gaussians([background, fg]) (the same values in the same order), written
@@ -409,43 +391,6 @@ def _to_uint8(rgb: torch.Tensor) -> npt.NDArray[np.uint8]:
 
 def _np32(t: torch.Tensor) -> np.ndarray:
     return t.detach().float().contiguous().numpy()
-
-
-def _max_scale(g: GaussianSet) -> npt.NDArray[np.float64]:
-    """(N,) each Gaussian's largest standard deviation (meters)."""
-    return np.exp(g.log_scales.detach().double().amax(dim=1).numpy())
-
-
-# A Gaussian's 3-sigma pixel half-extent is at most 3 |J row| s_max + sqrt(9 x LOWPASS_PX2)
-# + BOX_MARGIN_PX (< 1.65 px); the cull keeps this much more on top (rounding, pixel
-# centres): wider only keeps more, never changes the image.
-_REACH_SLACK_PX = 4.0
-
-
-def _reach_mask(
-    g: GaussianSet, max_scale: npt.NDArray[np.float64], camera: Camera, near_m: float
-) -> npt.NDArray[np.bool_]:
-    """(N,) False for the Gaussians the rasteriser would give an empty pixel box in camera
-    (or render_view leaves out, nearer than near_m): a conservative bound on the box of
-    `_numba_kernels.project_gaussians`. The box's half-width is sqrt(q_cut a) + margin with
-    q_cut <= 9 and a = t0 Sigma t0^T + LOWPASS <= |t0|^2 s_max^2 + LOWPASS, where t0 = J00 W0
-    + J02 W2 (orthonormal rows W) has |t0| = fx / z sqrt(1 + rx^2) and |rx| is at most the
-    Jacobian clamp limit; likewise for y. True for every Gaussian the image can show."""
-    from services.renderer import _rules as rules
-
-    near = (camera_depths(g, camera) >= near_m).numpy()  # render_view's own test, same dtype
-    T = camera.camera_from_world
-    p = g.means.detach().double().numpy() @ T[:3, :3].T + T[:3, 3]
-    z = np.maximum(p[:, 2], 1e-9)
-    lims = rules.jacobian_limits(camera)
-    kx = 3.0 * camera.fx * math.sqrt(1.0 + max(lims[0], lims[1]) ** 2)
-    ky = 3.0 * camera.fy * math.sqrt(1.0 + max(lims[2], lims[3]) ** 2)
-    hx = kx * max_scale / z + _REACH_SLACK_PX
-    hy = ky * max_scale / z + _REACH_SLACK_PX
-    u = camera.fx * p[:, 0] / z + camera.cx
-    v = camera.fy * p[:, 1] / z + camera.cy
-    inside = (u + hx >= 0) & (u - hx <= camera.width) & (v + hy >= 0) & (v - hy <= camera.height)
-    return near & inside
 
 
 def camera_depths(g: GaussianSet, camera: Camera) -> torch.Tensor:

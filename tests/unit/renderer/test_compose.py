@@ -9,21 +9,15 @@ from functools import cache
 
 import numpy as np
 import pytest
-import torch
 from scipy.spatial.transform import Rotation
 
 from services.core.manifest import Intrinsics, Pose, parse_manifest
 from services.planner.sim.world import World
-from services.renderer import _numba_raster
 from services.renderer.compose import (
     FrameComposer,
-    _max_scale,
-    _reach_mask,
     _to_uint8,
-    camera_depths,
     fallback_scene_splats,
 )
-from services.renderer.gaussians import GaussianSet, concat_gaussians, subset
 from services.robots import get_robot
 from services.scene.compose import compose_scene
 from tests.factories.paths import EXAMPLES
@@ -133,53 +127,6 @@ def _frames(robot, scene):
         (np.asarray(robot.home) + 0.2, 0.5, rest + np.array([0.05, -0.1, 0.0])),
         (np.asarray(robot.home) - 0.15, 0.0, rest + np.array([0.0, 0.0, 0.12])),
     ]
-
-
-def test_wrist_cull_renders_the_same_image_as_the_whole_set():
-    """The wrist camera renders only the Gaussians that can reach its image
-    (`_visible_from`): bit for bit the render of background + robot + objects, with rows
-    actually left out."""
-    _, scene, robot, comp = setup()
-    fast = FrameComposer(comp.splats, robot, _manifest().cameras, size=(320, 240))
-    culled = []
-    for q, opening, position in _frames(robot, scene):
-        poses = {"blue_block": (position, np.array([1.0, 0.0, 0.0, 0.0]))}
-        fg, links = fast.compose(q, opening, poses, background=False)
-        cam = fast.wrist_camera(links)
-        whole = concat_gaussians([fast.splats.background, fg])
-        seen = fast._visible_from(fg, cam)
-        np.testing.assert_array_equal(fast._image(seen, cam), fast._image(whole, cam))
-        culled.append(len(whole) - len(seen))
-    assert max(culled) > 0
-
-
-def test_reach_mask_keeps_every_gaussian_the_rasteriser_projects():
-    """The cull's bound is conservative: of random Gaussians all around the wrist camera
-    (sizes 1 mm to 0.4 m, many straddling the image border or behind the camera), every one
-    the numba rasteriser gives a pixel box is kept, and many off-image ones are dropped."""
-    _, _, robot, comp = setup()
-    fast = FrameComposer(comp.splats, robot, _manifest().cameras, size=(320, 240))
-    _, links = fast.compose(robot.home, 1.0, {}, robot=False)
-    cam = fast.wrist_camera(links)
-    rng = np.random.default_rng(3)
-    n = 20000
-    g = GaussianSet(
-        torch.as_tensor(cam.position + rng.uniform(-1.5, 1.5, (n, 3)), dtype=torch.float32),
-        torch.as_tensor(rng.uniform(-7.0, -0.9, (n, 3)), dtype=torch.float32),
-        torch.as_tensor(rng.normal(size=(n, 4)), dtype=torch.float32),
-        torch.as_tensor(rng.uniform(-2.0, 4.0, n), dtype=torch.float32),
-        torch.as_tensor(rng.normal(0.0, 0.5, (n, 1, 3)), dtype=torch.float32),
-    )
-    keep = _reach_mask(g, _max_scale(g), cam, fast.near_m)
-    near = (camera_depths(g, cam) >= fast.near_m).numpy()
-    g_near = subset(g, torch.from_numpy(near))
-    _, _, _, state, _ = _numba_raster._forward(
-        _numba_raster._arrays(g_near.tensors()), _numba_raster._View.of(cam, (0.0,) * 3, 0)
-    )
-    shown = np.flatnonzero(near)[state.order]
-    assert len(shown) > 500
-    assert keep[shown].all()
-    assert keep.sum() < 0.7 * near.sum()
 
 
 def test_front_composite_kernel_is_the_torch_blend():
