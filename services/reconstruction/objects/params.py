@@ -108,15 +108,25 @@ class ObjectParams:
     "poisson": Poisson on the Gaussian centres at octree `mesh_depth`, measured on banana:
     not watertight, Chamfer 1.7 %, volume 1.18; both decimated to `mesh_max_faces` while
     they stay watertight), collision (CoACD via services.assets.convex) and the gates.
+    seed_points: up to this many extra splat seeds from the photo-consistent hull above the
+    support (objects.seed: SfM leaves a weakly textured object almost without points, 0 =
+    off); seed_max_std: their colour consistency bound across views. max_scale_fraction:
+    the object splat's Gaussians are capped at this fraction of its longest extent (0 =
+    off; measured on banana seed 101: silhouette IoU 0.890 -> 0.905).
+    frames: 64 sampled frames (block seed 103, 480 px, 160-430 SIFT features a frame: 40 split
+    SfM into two models, 24 of 40 registered; 64 register all in one model).
     Saved into report.json for provenance."""
 
     frames: FrameSamplingParams = field(
-        default_factory=lambda: FrameSamplingParams(frame_count=40, max_side=480)
+        default_factory=lambda: FrameSamplingParams(frame_count=64, max_side=480)
     )
     sfm: SfmParams = field(default_factory=SfmParams)
     splat: SplatTrainParams = field(default_factory=object_splat_preset)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     gates: ObjectGates = field(default_factory=ObjectGates)
+    seed_points: int = 4000
+    seed_max_std: float = 0.07
+    max_scale_fraction: float = 0.03
     mesh_method: MeshMethod = "carve"
     mesh_resolution: int = 96
     mesh_depth: int = 7
@@ -130,6 +140,10 @@ class ObjectParams:
             raise ValueError("ObjectParams.mesh_resolution must be in [16, 256]")
         if not 4 <= self.mesh_depth <= 10:
             raise ValueError("ObjectParams.mesh_depth must be in [4, 10]")
+        if not 0 <= self.max_scale_fraction <= 1:
+            raise ValueError("ObjectParams.max_scale_fraction must be in [0, 1]")
+        if self.seed_points < 0 or not self.seed_max_std > 0:
+            raise ValueError("ObjectParams.seed_points must be >= 0 and seed_max_std positive")
         if self.mesh_max_faces < 100:
             raise ValueError("ObjectParams.mesh_max_faces must be at least 100")
 

@@ -4,6 +4,7 @@ mesh and convex collision pieces in the object frame, with gates a user can act 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -26,10 +27,11 @@ from services.reconstruction.objects.mesh import (
     write_obj,
 )
 from services.reconstruction.objects.params import ObjectGates, ObjectParams, ObjectResult
+from services.reconstruction.objects.seed import hull_seed_points
 from services.reconstruction.objects.segment import Segmentation, segment_object
 from services.reconstruction.sfm import run_sfm
 from services.reconstruction.splat.colmap_data import colmap_training_data
-from services.reconstruction.splat.trainer import train_from_colmap
+from services.reconstruction.splat.trainer import train_splats
 from services.renderer import Camera, GaussianSet, render, subset, transform_gaussians, write_ply
 
 # progress(fraction of the work done in [0, 1], what it is doing)
@@ -185,6 +187,15 @@ def support_like(
     return low & (vertical >= min_cos)
 
 
+def cap_scales(splat: GaussianSet, max_scale_m: float) -> GaussianSet:
+    """The splat with every Gaussian's standard deviations capped at max_scale_m (none when
+    0): the few large ones trained on the object's rim widen its outline."""
+    if max_scale_m <= 0:
+        return splat
+    capped = torch.clamp(splat.log_scales.detach(), max=float(np.log(max_scale_m)))
+    return dataclasses.replace(splat, log_scales=capped)
+
+
 def object_camera(cam: Camera, frame: ObjectFrame) -> Camera:
     """An SfM-frame camera moved into the object frame (meters)."""
     r, t = frame.object_from_sfm[:3, :3], frame.object_from_sfm[:3, 3]
@@ -266,7 +277,17 @@ def reconstruct_object(
     model = sfm.load_model()
     t = time.perf_counter()
     progress(0.25, "training the splat")
-    trained = train_from_colmap(model, frames_dir, params.splat)
+    data = colmap_training_data(model, frames_dir)
+    seeds = hull_seed_points(
+        data.points, data.cameras, data.image_paths,
+        count=params.seed_points, max_std=params.seed_max_std, seed=params.segmentation.seed,
+    )  # fmt: skip
+    report["hull_seeds"] = {"points": len(seeds.points), "candidates": seeds.candidates}
+    trained = train_splats(
+        data.image_paths, data.cameras,
+        np.concatenate([data.points, seeds.points]), np.concatenate([data.colors, seeds.colors]),
+        params.splat,
+    )  # fmt: skip
     timings["splat_s"] = time.perf_counter() - t
     report["splat"] = {k: v for k, v in trained.to_dict().items() if k not in ("history", "params")}
     if not trained.success:
@@ -275,7 +296,7 @@ def reconstruct_object(
     write_ply(splat, work / "scene_splat.ply")  # the whole capture, SfM frame: for debugging
     t = time.perf_counter()
     progress(0.8, "separating the object from the support")
-    cameras = colmap_training_data(model, frames_dir).cameras
+    cameras = data.cameras
     means = splat.means.detach().cpu().numpy().astype(np.float64)
     depths = rendered_depths(splat, cameras)
     seg = segment_object(means, _opacity(splat), cameras, params.segmentation, depths)
@@ -318,6 +339,7 @@ def reconstruct_object(
         mesh = poisson_object_mesh(
             frame.apply(means[seg.kept]), depth=params.mesh_depth, max_faces=params.mesh_max_faces
         )
+    obj_splat = cap_scales(obj_splat, params.max_scale_fraction * max(frame.extent_m))
     splat_ply = Path(write_ply(obj_splat, out_dir / "splat.ply"))
     visual = out_dir / "visual.obj"
     write_obj(visual, mesh.vertices, mesh.faces)

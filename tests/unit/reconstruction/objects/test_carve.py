@@ -16,7 +16,8 @@ from services.reconstruction.objects.mesh import (
     carved_object_mesh,
     inside_occupancy,
 )
-from services.reconstruction.objects.pipeline import object_camera, support_like
+from services.reconstruction.objects.params import ObjectParams
+from services.reconstruction.objects.pipeline import cap_scales, object_camera, support_like
 from services.reconstruction.objects.segment import SupportPlane
 from services.renderer import Camera, GaussianSet, mesh_to_gaussians
 from tests.unit.reconstruction.objects.conftest import make_ring_cameras
@@ -98,3 +99,21 @@ def test_an_object_camera_sees_a_point_where_the_sfm_camera_does():
         return np.column_stack([local[:, 0] / local[:, 2], local[:, 1] / local[:, 2]])
 
     np.testing.assert_allclose(project(moved, frame.apply(points)), project(cam, points), atol=1e-9)
+
+
+def test_cap_scales_bounds_every_gaussian_and_keeps_the_small_ones(box_splat_and_cameras):
+    splat, _ = box_splat_and_cameras
+    assert cap_scales(splat, 0.0) is splat  # 0: off
+    wide = GaussianSet(
+        splat.means, splat.log_scales + 2.0, splat.rotations, splat.opacity_logits, splat.sh
+    )
+    capped = cap_scales(wide, 0.004)
+    scales = torch.exp(capped.log_scales)
+    assert float(scales.max()) <= 0.004 * (1 + 1e-6)
+    small = torch.exp(wide.log_scales) < 0.004
+    torch.testing.assert_close(scales[small], torch.exp(wide.log_scales)[small])
+    assert torch.equal(capped.means, wide.means)
+    with pytest.raises(ValueError, match="max_scale_fraction"):
+        ObjectParams(max_scale_fraction=1.5)
+    with pytest.raises(ValueError, match="seed_points"):
+        ObjectParams(seed_points=-1)
