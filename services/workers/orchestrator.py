@@ -682,20 +682,14 @@ def _refusal(row: StageRun | None, worker_id: str, attempt: int) -> str | None:
     return None
 
 
-def hold_attempt(
-    session: Session, *, stage_run_id: int, worker_id: str, attempt: int
-) -> str | None:
-    """Locks the shard's row until commit (Postgres: FOR UPDATE, so no claim can take it over
-    meanwhile) and says why (worker_id, attempt) may not complete it, or None when it may: the
-    runner promotes the attempt's outputs under this lock, then completes the shard."""
-    return lock_attempt(session, stage_run_id=stage_run_id, worker_id=worker_id, attempt=attempt)[1]
-
-
 def lock_attempt(
     session: Session, *, stage_run_id: int, worker_id: str, attempt: int
 ) -> tuple[StageRun | None, str | None]:
-    """hold_attempt, and the locked row: a caller that keeps it referenced until it completes
-    the shard saves complete_shard reading it again (the session only holds rows weakly)."""
+    """Locks the shard's row until commit (Postgres: FOR UPDATE, so no claim can take it over
+    meanwhile) and returns it with why (worker_id, attempt) may not complete it, or None when
+    it may: the runner promotes the attempt's outputs under this lock, then completes the
+    shard; keeping the row referenced saves complete_shard reading it again (the session only
+    holds rows weakly)."""
     query = select(StageRun).where(StageRun.id == stage_run_id)
     if is_postgres(session):
         query = query.with_for_update()
@@ -706,7 +700,7 @@ def lock_attempt(
 def attempt_refusal(
     session: Session, *, stage_run_id: int, worker_id: str, attempt: int
 ) -> str | None:
-    """Like hold_attempt, without a lock: what the lease keeper asks when a renewal fails."""
+    """lock_attempt's refusal without the lock: what the lease keeper asks when a renewal fails."""
     return _refusal(session.get(StageRun, stage_run_id), worker_id, attempt)
 
 

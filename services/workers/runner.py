@@ -315,7 +315,7 @@ def execute_shard(
             raise error
         # The keeper goes on renewing while the result is recorded: a database outage at this
         # point is retried for up to a lease, never thrown away with the finished work. Whether
-        # this attempt still holds the shard is for the fence (hold_attempt) to say, not for
+        # this attempt still holds the shard is for the fence (lock_attempt) to say, not for
         # the keeper, which may only have failed to reach the database meanwhile.
         for retry in Retrying(
             retry=retry_if_exception(_recording_may_succeed_later),

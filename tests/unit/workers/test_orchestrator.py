@@ -349,7 +349,7 @@ def test_a_stale_workers_completion_is_refused_and_the_current_one_wins(rt, subm
     row = snapshot(rt, job_id)[1][("a", 0)]
     assert (row.state, row.worker_id, row.attempts) == ("running", "w2", 2)
     with rt.session() as s:
-        refusal = orch.hold_attempt(s, stage_run_id=ref.stage_run_id, worker_id="w1", attempt=1)
+        _, refusal = orch.lock_attempt(s, stage_run_id=ref.stage_run_id, worker_id="w1", attempt=1)
     assert refusal == "attempt 2 on w2 took the shard over"
     with rt.session() as s:
         [b] = complete(s, ref.stage_run_id, "w2", attempt=2)
