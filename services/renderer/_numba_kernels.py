@@ -732,7 +732,7 @@ def composite_over_background(
     once) where fg_depth <= bg_depth_cut (the background's depth plus the margin, float32)
     or nothing of the background is there, else behind it. Float64 per pixel and no
     fast-math, so it is the same arithmetic as the torch expression it replaces
-    (FrameComposer._front_over_background), rounded to uint8 as `_to_uint8` rounds."""
+    (kept in tests/unit/renderer/test_compose.py), rounded to uint8 as `_to_uint8` rounds."""
     h, w = fg_alpha.shape
     for y in range(h):
         for x in range(w):

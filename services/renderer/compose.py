@@ -223,7 +223,7 @@ class FrameComposer:
         self.splats, self.robot, self.backend = splats, robot, backend
         # The fixed camera never moves and the background never changes: with
         # static_background, it is rendered once (first frame) and each frame renders only
-        # the robot and objects over it (see `_front_over_background`).
+        # the robot and objects over it (see `_front_over_background_uint8`).
         self.static_background = static_background
         self.depth_margin_m = DEPTH_MARGIN_M
         self._front_layer: tuple | None = None
@@ -330,7 +330,8 @@ class FrameComposer:
         Gaussians within the margin in front of the moving ones -- where one layer is put
         wholly in front of the other (tests/unit/renderer/test_compose.py bounds the
         difference to the full render). The blend runs in one compiled pass per frame
-        (float64 per pixel, the arithmetic of `_front_over_background`, uint8 out)."""
+        (float64 per pixel, the arithmetic of the torch blend it replaced, which
+        tests/unit/renderer/test_compose.py keeps as its reference; uint8 out)."""
         from services.renderer._numba_kernels import composite_over_background
 
         bg_rgb, bg_trans, bg_depth_cut, bg_own, colour = self._background_layer()
@@ -356,17 +357,6 @@ class FrameComposer:
                 t.contiguous() for t in (bg_rgb, bg_trans, cut, bg_own, colour)
             )
         return self._front_layer
-
-    def _front_over_background(self, fg: GaussianSet) -> torch.Tensor:
-        """`_front_over_background_uint8` before rounding, as a float64 (H, W, 3) tensor (the
-        torch expression of the same blend; kept as its reference)."""
-        bg_rgb, bg_trans, bg_depth_cut, bg_own, colour = self._background_layer()
-        out = self.render_view(fg, self.front, background=(0.0, 0.0, 0.0))
-        fg_rgb, fg_trans = out.rgb.double(), 1.0 - out.alpha.double()
-        fg_first = fg_rgb + fg_trans[..., None] * bg_rgb
-        bg_first = bg_own + bg_trans[..., None] * (fg_rgb + fg_trans[..., None] * colour)
-        in_front = (out.depth <= bg_depth_cut) | (bg_trans >= 1.0)
-        return torch.where(in_front[..., None], fg_first, bg_first)
 
     def _image(self, g: GaussianSet, camera: Camera) -> npt.NDArray[np.uint8]:
         return _to_uint8(self.render_view(g, camera).rgb)

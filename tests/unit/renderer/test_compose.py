@@ -9,6 +9,7 @@ from functools import cache
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from services.core.manifest import Intrinsics, Pose, parse_manifest
@@ -129,9 +130,20 @@ def _frames(robot, scene):
     ]
 
 
+def _torch_front_over_background(comp: FrameComposer, fg) -> torch.Tensor:
+    """The torch expression the compiled front blend replaced, as a float64 (H, W, 3) rgb."""
+    bg_rgb, bg_trans, bg_depth_cut, bg_own, colour = comp._background_layer()
+    out = comp.render_view(fg, comp.front, background=(0.0, 0.0, 0.0))
+    fg_rgb, fg_trans = out.rgb.double(), 1.0 - out.alpha.double()
+    fg_first = fg_rgb + fg_trans[..., None] * bg_rgb
+    bg_first = bg_own + bg_trans[..., None] * (fg_rgb + fg_trans[..., None] * colour)
+    in_front = (out.depth <= bg_depth_cut) | (bg_trans >= 1.0)
+    return torch.where(in_front[..., None], fg_first, bg_first)
+
+
 def test_front_composite_kernel_is_the_torch_blend():
     """The compiled per-frame blend of the fixed camera gives the uint8 image of the torch
-    expression it replaced (`_front_over_background`, rounded by `_to_uint8`), exactly."""
+    expression it replaced (`_torch_front_over_background`, rounded by `_to_uint8`), exactly."""
     _, scene, robot, comp = setup()
     fast = FrameComposer(
         comp.splats, robot, _manifest().cameras, size=(320, 240), background_rgb=(0.6,) * 3,
@@ -141,5 +153,5 @@ def test_front_composite_kernel_is_the_torch_blend():
         poses = {"blue_block": (position, np.array([1.0, 0.0, 0.0, 0.0]))}
         fg, _ = fast.compose(q, opening, poses, background=False)
         np.testing.assert_array_equal(
-            fast._front_over_background_uint8(fg), _to_uint8(fast._front_over_background(fg))
+            fast._front_over_background_uint8(fg), _to_uint8(_torch_front_over_background(fast, fg))
         )
