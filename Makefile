@@ -16,11 +16,12 @@ SERVICES_DIR ?= /tmp/dream-services
 DEMO_DIR ?= build/demo
 PYTEST_ARGS ?=
 
-.PHONY: help setup deps deps-embedded venv lock services services-stop test unit demo bench lint clean
+.PHONY: help setup deps deps-embedded venv lock services services-stop test test-slow unit demo bench lint clean
 
 help:
 	@echo "make demo      run a whole job embedded on the bundled synthetic capture"
 	@echo "make test      install + start Postgres/Redis/MinIO on loopback, run the suite"
+	@echo "make test-slow the tests marked slow (sweeps, whole object-capture jobs: an hour or more)"
 	@echo "make services  start the servers for manual use: eval \"\$$(make -s services)\""
 	@echo "make bench     run the benchmarks in bench/ (JSON under build/bench/)"
 	@echo "make lint      ruff and the import contract (lint-imports)"
@@ -71,8 +72,12 @@ services: setup
 services-stop:
 	@deploy/scripts/services.sh stop $(SERVICES_DIR)
 
+# The suite without the tests marked slow (CI's budget); the 25 slowest are listed at the end.
 test: setup
-	@deploy/scripts/run-tests.sh $(PYTEST_ARGS)
+	@deploy/scripts/run-tests.sh -m "not slow" --durations=25 $(PYTEST_ARGS)
+
+test-slow: setup
+	@deploy/scripts/run-tests.sh -m slow --durations=0 $(PYTEST_ARGS)
 
 unit: venv
 	@$(PY) -m pytest tests/unit -q $(PYTEST_ARGS)
