@@ -70,6 +70,11 @@ class Settings(BaseSettings):
     max_deliveries: int = Field(default=3, ge=1, description="claims of one shard before FAILED")
     max_transient_retries: int = Field(default=5, ge=0)
     reconcile_interval_s: float = Field(default=15.0, ge=0, description="0 disables the thread")
+    staging_sweep_s: float = Field(
+        default=600.0,
+        ge=0,
+        description="how often the reconciler deletes finished jobs' leftover attempt staging",
+    )
     requeue_stale_queued_s: float = Field(default=300.0, gt=0)
     visibility_timeout_s: int = Field(default=7200, gt=0)
     # Fairness: shards of one tenant in one queue handed to the broker at a time; the rest wait

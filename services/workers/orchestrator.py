@@ -903,6 +903,43 @@ def resend_due(row: StageRun, now: datetime, requeue_stale_queued_s: float) -> b
     return (now - sent).total_seconds() >= backoff
 
 
+def sweepable_staging(
+    session: Session, keys: Sequence[str], *, finished_before: datetime
+) -> list[str]:
+    """Of staged attempt prefixes (attempts/{job}/{stage}/{shard}/{attempt}/, from `keys`), those
+    no attempt can promote any more: the job is terminal since before `finished_before` (past
+    any attempt's lease) and the attempt is not newer than the shard's last started one (a job
+    retried meanwhile stages its new attempts under higher numbers, so they are never among
+    them). What SIGKILLed attempts of failed or succeeded jobs leave behind (a cancel deletes
+    its own job's at once)."""
+    staged: dict[tuple[str, str, int], set[int]] = {}
+    for key in keys:
+        parts = key.split("/")
+        if len(parts) < 6 or parts[0] != "attempts" or not (parts[3] + parts[4]).isdigit():
+            continue
+        staged.setdefault((parts[1], parts[2], int(parts[3])), set()).add(int(parts[4]))
+    job_ids = {job for job, _, _ in staged}
+    if not job_ids:
+        return []
+    rows = session.execute(
+        select(StageRun.job_id, StageRun.stage, StageRun.shard, StageRun.attempts)
+        .join(Job, Job.id == StageRun.job_id)
+        .where(
+            StageRun.job_id.in_(job_ids),
+            Job.status.in_([str(s) for s in TERMINAL_JOB_STATES]),
+            Job.finished_at < finished_before,
+        )
+    ).all()
+    started = {(r.job_id, r.stage, r.shard): r.attempts for r in rows}
+    return sorted(
+        f"attempts/{job}/{stage}/{shard}/{attempt}/"
+        for (job, stage, shard), attempts in staged.items()
+        if (job, stage, shard) in started
+        for attempt in attempts
+        if attempt <= started[(job, stage, shard)]
+    )
+
+
 def _aware(value: datetime | None) -> datetime | None:
     """SQLite hands back naive datetimes (written as UTC)."""
     if value is None or value.tzinfo is not None:

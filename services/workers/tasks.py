@@ -7,14 +7,22 @@ import base64
 import json
 import logging
 import os
+import time
 from collections.abc import Sequence
+from datetime import timedelta
 from functools import lru_cache
 
 from sqlalchemy.exc import InterfaceError, OperationalError
 
 from services.settings import get_settings
+from services.store.models import utcnow
 from services.workers.celery_app import RECONCILE_TASK, RUN_SHARD_TASK, enqueue, get_celery
-from services.workers.orchestrator import ShardRef, find_stalled_shards, take_reconciler_lead
+from services.workers.orchestrator import (
+    ShardRef,
+    find_stalled_shards,
+    sweepable_staging,
+    take_reconciler_lead,
+)
 from services.workers.runner import Runtime, build_runtime, execute_shard
 
 log = logging.getLogger(__name__)
@@ -128,7 +136,30 @@ def reconcile_once(*, in_broker=shards_in_broker) -> int:
     enqueue_all(refs)
     if refs:
         log.info("reconciler re-sent %d shards", len(refs))
+    if rt.settings.staging_sweep_s > 0 and time.monotonic() >= _next_sweep[0]:
+        _next_sweep[0] = time.monotonic() + rt.settings.staging_sweep_s
+        try:
+            sweep_staging(rt)
+        except Exception as exc:  # leftovers only cost space; the next sweep tries again
+            log.warning("staging sweep failed: %s", exc)
     return len(refs)
+
+
+_next_sweep = [0.0]  # this process's next staging sweep (time.monotonic)
+
+
+def sweep_staging(rt: Runtime) -> int:
+    """Deletes what killed attempts of finished jobs left under attempts/ (sweepable_staging);
+    returns the number of attempt prefixes deleted."""
+    keys = rt.store.list("attempts/")
+    finished_before = utcnow() - timedelta(seconds=2 * rt.settings.lease_s)
+    with rt.session() as s:
+        prefixes = sweepable_staging(s, keys, finished_before=finished_before)
+    for prefix in prefixes:
+        rt.store.delete_prefix(prefix)
+    if prefixes:
+        log.info("staging sweep deleted %d attempts' leftovers", len(prefixes))
+    return len(prefixes)
 
 
 @app.task(name=RECONCILE_TASK, ignore_result=True)
