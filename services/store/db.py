@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import logging
 import os
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
 from functools import lru_cache
 from pathlib import Path
+from typing import TypeVar
 
 from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
+
+log = logging.getLogger(__name__)
 
 
 def _sqlite_pragmas(dbapi_conn, _record) -> None:
@@ -80,6 +85,32 @@ def is_deadlock(exc: BaseException) -> bool:
     again succeeds once the other transaction has committed."""
     orig = getattr(exc, "orig", None)
     return (getattr(orig, "sqlstate", None) or getattr(orig, "pgcode", None)) == "40P01"
+
+
+DEADLOCK_RETRIES = 5
+T = TypeVar("T")
+
+
+def transact_retrying_deadlocks(
+    session: Callable[[], AbstractContextManager[Session]],
+    work: Callable[[Session], T],
+    *,
+    what: str,
+    tries: int = DEADLOCK_RETRIES,
+) -> T:
+    """`work` in a transaction of its own, run again (up to `tries` times in all) when Postgres
+    picks it as a deadlock's victim: a route that locks a job and then its shards (cancel,
+    retry) meets a worker that locks a shard and then its job; the worker retries its
+    recording, and the route's fresh transaction sees the worker's commit."""
+    for attempt in range(1, tries + 1):
+        try:
+            with session() as s:
+                return work(s)
+        except OperationalError as exc:
+            if not is_deadlock(exc) or attempt == tries:
+                raise
+            log.info("%s lost a deadlock (try %d of %d), running it again", what, attempt, tries)
+    raise AssertionError("unreachable: the last try returns or raises")
 
 
 def is_postgres(session: Session) -> bool:

@@ -12,7 +12,6 @@ from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
-from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 
 from services.api import job_status
@@ -34,7 +33,7 @@ from services.core.errors import ObjectNotFound
 from services.core.manifest import parse_manifest
 from services.dataset.assemble import COMPLETION_MANIFEST
 from services.store import repo
-from services.store.db import is_deadlock
+from services.store.db import transact_retrying_deadlocks
 from services.store.models import Job, Tenant
 from services.workers import orchestrator
 from services.workers.attempt_outputs import attempts_root
@@ -358,24 +357,14 @@ async def job_events(request: Request, job_id: str, tenant: CachedTenantDep, rt:
 
 @router.post("/{job_id}/cancel", response_model=JobPagePublic)
 def cancel_job(job_id: str, tenant: TenantDep, rt: RuntimeDep) -> JobPagePublic:
-    # The cancel locks the job, then its shards; a worker completing a shard locks its shard,
-    # then the job: Postgres may pick either as a deadlock's victim. The worker retries its
-    # recording; the cancel runs again here (a fresh transaction sees the worker's commit).
-    for attempt in range(1, _DEADLOCK_RETRIES + 1):
-        try:
-            with rt.session() as s:
-                orchestrator.cancel_job(s, job=_own_job(s, tenant.id, job_id))
-            break
-        except OperationalError as exc:
-            if not is_deadlock(exc) or attempt == _DEADLOCK_RETRIES:
-                raise
-            log.info("cancel of %s lost a deadlock to a worker, running it again", job_id)
+    transact_retrying_deadlocks(
+        rt.session,
+        lambda s: orchestrator.cancel_job(s, job=_own_job(s, tenant.id, job_id)),
+        what=f"cancel of {job_id}",
+    )
     job_status.forget_job(tenant.id, job_id)
     _discard_staged_attempts(rt, job_id)
     return _load_public(rt, tenant.id, job_id)
-
-
-_DEADLOCK_RETRIES = 5
 
 
 def _discard_staged_attempts(rt, job_id: str) -> None:
@@ -390,14 +379,16 @@ def _discard_staged_attempts(rt, job_id: str) -> None:
 
 @router.post("/{job_id}/retry", response_model=JobPagePublic)
 def retry_job(job_id: str, rt: RuntimeDep, tenant: TenantDep) -> JobPagePublic:
-    with rt.session() as s:
+    def retry(s):
         job = _own_job(s, tenant.id, job_id)
         if job.status not in (JobState.FAILED, JobState.CANCELLED):
             raise HTTPException(
                 status.HTTP_409_CONFLICT,
                 f"job is {job.status}; only failed or cancelled jobs can be retried",
             )
-        ready = orchestrator.retry_job(s, job=job, available=rt.available)
+        return orchestrator.retry_job(s, job=job, available=rt.available)
+
+    ready = transact_retrying_deadlocks(rt.session, retry, what=f"retry of {job_id}")
     job_status.forget_job(tenant.id, job_id)
     for ref in ready:  # QUEUED in the database already: a failed send is resent by the reconciler
         try:
