@@ -224,6 +224,90 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
     return out
 
 
+# Gates that refuse with the measured numbers and an action (issue 16 item 5); a refusal with
+# none of them failed, or telling the user the robot is not in view (every sweep capture films
+# it in every frame), hides the real cause.
+NOT_IN_VIEW = "not in view"
+
+
+def acceptance_violations(case: dict) -> list[str]:
+    """What one swept case (a `cases` entry of the JSON) breaks of issue 16's acceptance, [] when
+    nothing: SfM succeeded; the anchored (final, both stills) estimate succeeded within
+    FINAL_BOUND; on a textured arm the robot-appearance estimate, beside the stills and without
+    them, within TEXTURED_BOUND; on a plain arm the no-stills job within PLAIN_BOUND or refused by
+    a named gate with a reason that is not "robot not in view"."""
+    result = case["result"]
+    if not result["sfm"]["success"]:
+        return [f"sfm failed: {result['sfm']['reason']}"]
+    align, outcomes = result["alignment"], result["outcomes"]
+    violations = []
+    if outcomes["final"] != "within":
+        violations.append(
+            f"anchored estimate {outcomes['final']}: {triple(align['final'])} "
+            f"({align['status']}: {align['reason']})"
+        )
+    if case["textured"]:
+        for name, key in (("robot_appearance", "robot_appearance"),
+                          ("no_stills", "robot_appearance_no_stills")):  # fmt: skip
+            if outcomes[name] != "within":
+                violations.append(
+                    f"textured {name} {outcomes[name]}: {triple(align[key])} "
+                    f"(bound {TEXTURED_BOUND})"
+                )
+    elif outcomes["no_stills"] == "outside":
+        violations.append(
+            f"plain no-stills job succeeded outside {PLAIN_BOUND}: "
+            f"{triple(align['robot_appearance_no_stills'])}"
+        )
+    elif outcomes["no_stills"] == "refused":
+        reason = align["no_stills_reason"] or ""
+        if not align["no_stills_failed_gates"] and align["no_stills_status"] != "no_estimate":
+            violations.append(f"plain no-stills job refused without a failed gate: {reason!r}")
+        if not reason or NOT_IN_VIEW in reason:
+            violations.append(f"plain no-stills job refused without the real reason: {reason!r}")
+    return violations
+
+
+def label(case: dict) -> str:
+    skin = "textured" if case["textured"] else "plain"
+    return f"{case['robot']}-{skin}-{case['variant']}-s{case['seed']}"
+
+
+def run_of(case: dict, shards: list[dict]) -> dict | None:
+    """The run (shard) that measured a case: its JSON, timestamp and load at its start and
+    end; None when no shard's config covers the case."""
+    skin = "textured" if case["textured"] else "plain"
+    for shard in shards:
+        config = shard["config"]
+        if (
+            case["robot"] in config["robots"].split(",")
+            and skin in config["skins"].split(",")
+            and case["variant"] in config["variants"].split(",")
+            and str(case["seed"]) in config["seeds"].split(",")
+        ):
+            return {
+                "out": shard["out"],
+                "timestamp": shard["timestamp"],
+                "load_average_at_start": shard["machine"]["load_average_at_start"],
+                "load_average_at_end": shard["load_average_at_end"],
+            }
+    return None
+
+
+def swept_case(robot: str, skin: str, variant: str, seed: int, args, work: Path) -> dict:
+    """One case of the sweep (run_case under its labels): what the JSON's `cases` hold and
+    acceptance_violations judges. skin: "textured" or "plain"; work: a scratch folder."""
+    textured = skin == "textured"
+    return {
+        "robot": robot,
+        "textured": textured,
+        "variant": variant,
+        "options": VARIANTS[variant].changed(),
+        "seed": seed,
+        "result": run_case(args.example, robot, textured, variant, seed, args, work),
+    }
+
+
 def row(case: dict) -> str:
     sfm = case["result"]["sfm"]
     align = case["result"].get("alignment") or {}
@@ -318,6 +402,10 @@ def write(args, machine: dict, cases: list[dict]) -> dict:
         "no_stills_within_bound": sum(v is True for v in no_stills),
         "no_stills_outside_bound": sum(v is False for v in no_stills),
         "no_stills_refused": sum(v is None for v in no_stills),
+        # issue 16's acceptance per case (acceptance_violations); {} when every case meets it.
+        "acceptance_violations": {
+            label(c): found for c in cases if (found := acceptance_violations(c))
+        },
     }
     data = {
         "benchmark": "fidelity",
@@ -338,7 +426,9 @@ def write(args, machine: dict, cases: list[dict]) -> dict:
     return summary
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """The sweep's options; `build_parser().parse_args([])` gives the defaults run_case takes
+    (tests/e2e/test_e2e_fidelity_sweep.py)."""
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench" / "fidelity.json")
     parser.add_argument("--example", default="block_into_bowl")
@@ -358,16 +448,26 @@ def main() -> None:
     parser.add_argument(
         "--merge", nargs="+", type=Path, help="combine these shards' JSON into --out instead"
     )
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     if args.merge:
         shards = [json.loads(path.read_text()) for path in args.merge]
         machine = shards[0]["machine"]
-        cases = [case for shard in shards for case in shard["cases"]]
-        args.shards = [
-            {"out": str(path), "config": shard["config"], "machine": shard["machine"],
-             "load_average_at_end": shard["load_average_at_end"], "timestamp": shard["timestamp"]}
-            for path, shard in zip(args.merge, shards, strict=True)
-        ]  # fmt: skip
+        args.shards = []
+        cases = []
+        for path, shard in zip(args.merge, shards, strict=True):
+            # A merged JSON brings its own shards, so every run keeps its load.
+            runs = shard["config"].get("shards") or [
+                {"out": str(path), "config": shard["config"], "machine": shard["machine"],
+                 "load_average_at_end": shard["load_average_at_end"],
+                 "timestamp": shard["timestamp"]}
+            ]  # fmt: skip
+            args.shards += runs
+            for case in shard["cases"]:
+                cases.append(case if "run" in case else case | {"run": run_of(case, runs)})
         print(json.dumps(write(args, machine, cases), indent=2))
         print(markdown(cases))
         return
@@ -377,20 +477,17 @@ def main() -> None:
         for seed in (int(s) for s in args.seeds.split(",")):
             for robot in args.robots.split(","):
                 for skin in args.skins.split(","):
+                    load = os.getloadavg()
                     with tempfile.TemporaryDirectory(prefix="dream-bench-fidelity-") as tmp:
-                        result = run_case(
-                            args.example, robot, skin == "textured", variant, seed, args, Path(tmp)
-                        )
-                    case = {
-                        "robot": robot,
-                        "textured": skin == "textured",
-                        "variant": variant,
-                        "options": VARIANTS[variant].changed(),
-                        "seed": seed,
-                        "result": result,
+                        case = swept_case(robot, skin, variant, seed, args, Path(tmp))
+                    case["run"] = {
+                        "out": str(args.out),
+                        "timestamp": datetime.now(UTC).isoformat(),
+                        "load_average_at_start": load,
+                        "load_average_at_end": os.getloadavg(),
                     }
                     cases.append(case)
-                    print(row(case), flush=True)
+                    print(row(case), acceptance_violations(case) or "meets acceptance", flush=True)
                     summary = write(args, machine, cases)
     summary = write(args, machine, cases)
     print(json.dumps(summary, indent=2))

@@ -15,6 +15,7 @@ import numpy.typing as npt
 import torch
 from PIL import Image
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from services.core.errors import InvalidInput
@@ -54,6 +55,10 @@ class AnchorParams:
         closed form from the two camera poses is the answer).
     refine_loss_scale_px: Huber scale of that refinement (pixels).
     max_image_size / max_num_features: SIFT extraction of the stills.
+    guided_rounds / guided_radius_px / guided_min_inliers: a still whose pose has too few
+        inliers, but at least guided_min_inliers, is matched again that many times, each
+        feature only against the points its pose projects within that many pixels of it
+        (ModelFeatureIndex.guided_match); 0 rounds (the default, see the field) turns it off.
     """
 
     max_ratio: float = 0.8
@@ -66,6 +71,12 @@ class AnchorParams:
     max_image_size: int = 1600
     max_num_features: int = 8192
     num_threads: int = 2
+    # Off by default: on bench/fidelity.py's brick_tiles xArm7 it registered the fixed still
+    # (18 -> 231 inliers, 2.5 px rms) but that still's pose alone left the job 2.6 mm /
+    # 0.68 deg / 0.35 % off, outside the 0.5 deg bound, where without it the job is refused.
+    guided_rounds: int = 0
+    guided_radius_px: float = 12.0
+    guided_min_inliers: int = 12
 
     def __post_init__(self) -> None:
         if not 0 < self.max_ratio <= 1:
@@ -78,6 +89,10 @@ class AnchorParams:
             raise ValueError("min_inliers must be at least 4 (absolute pose needs 3 + 1)")
         if not 0 <= self.min_inlier_ratio < 1:
             raise ValueError("min_inlier_ratio must be in [0, 1)")
+        if self.guided_rounds < 0 or self.guided_radius_px <= 0:
+            raise ValueError("guided_rounds must be >= 0 and guided_radius_px positive")
+        if self.guided_min_inliers < 6:
+            raise ValueError("guided_min_inliers must be at least 6")
 
 
 @dataclass(frozen=True)
@@ -305,6 +320,54 @@ class ModelFeatureIndex:
             cols.append(best[keep])
         return np.concatenate(rows).astype(np.int64), np.concatenate(cols).astype(np.int64)
 
+    def guided_match(
+        self,
+        xy: npt.NDArray[np.float64],
+        descriptors: npt.ArrayLike,
+        cam_from_sfm: Matrix4,
+        cam_params: tuple[float, float, float, float],
+        size: tuple[int, int],
+        *,
+        radius_px: float,
+        max_distance: float,
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """(query index, point index into xyz) pairs matched within a pose's reach: each
+        keypoint xy (N, 2, COLMAP pixels) against only the points projecting within radius_px
+        of it under cam_from_sfm (4x4, SfM frame; PINHOLE cam_params; size = (width, height)),
+        the nearest descriptor of those (its closest observation) if within max_distance and
+        clearly nearer than the second-nearest distinct point there (ratio 0.9). Windows
+        tell a repeated brick's copies apart, which no global ratio test can."""
+        uv = _project(cam_from_sfm, cam_params, self.xyz)
+        width, height = size
+        seen = np.flatnonzero(
+            np.isfinite(uv).all(1)
+            & (uv[:, 0] >= -radius_px) & (uv[:, 0] <= width + radius_px)
+            & (uv[:, 1] >= -radius_px) & (uv[:, 1] <= height + radius_px)
+        )  # fmt: skip
+        if len(seen) == 0 or len(xy) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        near = cKDTree(uv[seen]).query_ball_point(xy, r=radius_px)
+        q = _unit(np.asarray(descriptors))
+        ends = np.append(self.starts[1:], len(self.descriptors))
+        rows, cols = [], []
+        for k, candidates in enumerate(near):
+            if not candidates:
+                continue
+            points = seen[np.asarray(candidates)]
+            sims = np.array(
+                [float((self.descriptors[self.starts[p] : ends[p]] @ q[k]).max()) for p in points]
+            )
+            distances = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * sims))
+            order = np.argsort(distances)
+            best = distances[order[0]]
+            if best >= max_distance:
+                continue
+            if len(order) > 1 and best >= 0.9 * distances[order[1]]:
+                continue
+            rows.append(k)
+            cols.append(points[order[0]])
+        return np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)
+
 
 def _unit(desc: npt.NDArray) -> npt.NDArray[np.float32]:
     d = np.asarray(desc, dtype=np.float32)
@@ -396,20 +459,46 @@ def register_still(
     mask = np.asarray(answer["inlier_mask"], dtype=bool)
     inliers = int(mask.sum())
     cam_from_sfm = _rigid_matrix(answer["cam_from_world"])
+    guided = ""
+    too_few = inliers < params.min_inliers or inliers < params.min_inlier_ratio * len(rows)
+    # From fewer than guided_min_inliers the pose is a chance one (the brick_tiles wrist
+    # still's 6 of 164 led guided matching to 26 inliers on the wrong copy, 443 mm off).
+    for _ in range(params.guided_rounds if too_few and inliers >= params.guided_min_inliers else 0):
+        # A repetitive texture (brick, tiles) sends most global matches to the wrong copy of
+        # a brick (bench/fidelity.py brick_tiles: 18 of 541 fixed-still matches were pose
+        # inliers); the pose the few right ones give tells which copy each feature sees.
+        g_rows, g_cols = index.guided_match(
+            xy, desc, cam_from_sfm, cam_params, (width, height),
+            radius_px=params.guided_radius_px, max_distance=params.max_descriptor_distance,
+        )  # fmt: skip
+        if len(g_rows) < params.min_inliers:
+            break
+        retry = pycolmap.estimate_and_refine_absolute_pose(
+            xy[g_rows], index.xyz[g_cols], camera, estimation, refinement
+        )
+        if retry is None or int(np.sum(retry["inlier_mask"])) <= inliers:
+            break
+        rows, cols = g_rows, g_cols
+        points2d, points3d = xy[rows], index.xyz[cols]
+        mask = np.asarray(retry["inlier_mask"], dtype=bool)
+        inliers = int(mask.sum())
+        cam_from_sfm = _rigid_matrix(retry["cam_from_world"])
+        base["matches"] = len(rows)
+        guided = " after matching guided by the pose (repetitive texture?)"
     rms = _reprojection_rms(cam_from_sfm, cam_params, points2d[mask], points3d[mask])
     base.update(inliers=inliers, reprojection_rms_px=rms, camera_params=cam_params)
     if inliers < params.min_inliers or inliers < params.min_inlier_ratio * len(rows):
         return StillRegistration(
             success=False,
             status="too_few_inliers",
-            reason=f"{still.name} still: {inliers} of {len(rows)} matches are pose inliers, "
-            f"need {params.min_inliers} and {params.min_inlier_ratio:.0%}: {_RETAKE}",
+            reason=f"{still.name} still: {inliers} of {len(rows)} matches are pose inliers"
+            f"{guided}, need {params.min_inliers} and {params.min_inlier_ratio:.0%}: {_RETAKE}",
             **base,
         )
     return StillRegistration(
         success=True,
         status="ok",
-        reason=f"{still.name} still registered with {inliers} inliers ({rms:.2f} px rms)",
+        reason=f"{still.name} still registered with {inliers} inliers ({rms:.2f} px rms)" + guided,
         sfm_from_camera=invert_rigid(cam_from_sfm),
         inlier_xy=points2d[mask],
         inlier_xyz=points3d[mask],

@@ -205,7 +205,11 @@ def check_reconstruction_gates(
         out.extend(sfm_gates(gates, sfm))
     if anchor is not None or robot is not None:
         out.append(_estimate_gate(anchor, robot))
-    if (robot is not None or robot_points_seen is not None) and gates.min_robot_points > 0:
+    # A robot method that never ran (no start: the uploaded stills did not register) counted
+    # no points; its 0 would tell the user the robot is missing and to upload the stills they
+    # uploaded (bench/fidelity.py brick_tiles). The estimate gate names the stills' reasons.
+    robot_ran = robot is not None and robot.status != "no_initial_estimate"
+    if (robot_ran or robot_points_seen is not None) and gates.min_robot_points > 0:
         out.append(_robot_points_gate(gates, robot, robot_points_seen, robot_visibility, anchor))
     if anchor is not None and anchor.success:
         out.extend(_anchor_gates(gates, anchor))
@@ -368,8 +372,28 @@ def _anchor_gates(gates: QualityGates, anchor: AnchorResult) -> list[GateResult]
 
 
 def _robot_fit_gates(gates: QualityGates, robot: RobotAlignResult) -> list[GateResult]:
-    """How well the robot's points fit the posed robot model: residual and inlier ratio."""
+    """How well the robot's points fit the posed robot model: residual and inlier ratio. For an
+    estimate the no-stills pose search started, a bad fit first means the search settled on
+    the wrong pose (a plain arm's few features: bench/fidelity.py's plain Panda with shadows
+    ended 312 mm / 157 deg off with a 15.9 mm residual), so the hints say that before doubting
+    the capture joints."""
     residual_mm = None if robot.residual_rms_m is None else 1000.0 * robot.residual_rms_m
+    joints = "check capture_joint_positions and that the robot did not move"
+    if robot.initial_source == "pose_search":
+        searched = (
+            f"the pose search found no pose that fits the robot's {robot.robot_points} "
+            "reconstructed points (too few features on it: a plain arm?): upload both "
+            "deployment-camera stills; otherwise "
+        )
+        residual_hint = f"the reconstructed robot does not fit the robot model: {searched}{joints}"
+        inlier_hint = (
+            f"too few reconstructed robot points lie on the posed robot model: {searched}{joints}"
+        )
+    else:
+        residual_hint = (
+            f"the reconstructed robot does not fit the robot model at the capture joints; {joints}"
+        )
+        inlier_hint = "too few reconstructed robot points lie on the posed robot model"
     return [
         _gate(
             "alignment_residual_mm",
@@ -379,8 +403,7 @@ def _robot_fit_gates(gates: QualityGates, robot: RobotAlignResult) -> list[GateR
             "max",
             fmt=".1f",
             unit=" mm",
-            hint="the reconstructed robot does not fit the robot model at the capture "
-            "joints; check capture_joint_positions and that the robot did not move",
+            hint=residual_hint,
         ),
         _gate(
             "alignment_inlier_ratio",
@@ -388,7 +411,7 @@ def _robot_fit_gates(gates: QualityGates, robot: RobotAlignResult) -> list[GateR
             robot.inlier_ratio,
             gates.min_inlier_ratio,
             "min",
-            hint="too few reconstructed robot points lie on the posed robot model",
+            hint=inlier_hint,
         ),
     ]
 

@@ -1,5 +1,6 @@
 """Deployment-camera anchoring: the reprojection refinement on simulated stills, 2D-3D
-descriptor matching, and the wrist camera's pose against the capture's pybullet FK."""
+descriptor matching (global and guided by a pose), and the wrist camera's pose against the
+capture's pybullet FK."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import pytest
 
 from services.core.geometry import sim3_error, sim3_from_camera_pairs
 from services.reconstruction.align.anchor import (
+    AnchorParams,
     ModelFeatureIndex,
     refine_sim3_on_reprojection,
     wrist_camera_pose,
@@ -63,6 +65,47 @@ def test_descriptor_matching_keeps_distinct_points_and_drops_ambiguous_ones():
     rows, cols = index.match(np.vstack([queries, distractor]), max_ratio=0.8, max_distance=0.7)
     matched = dict(zip(rows.tolist(), cols.tolist(), strict=True))
     assert matched == {1: 5, 2: 7, 3: 9}  # the look-alike and the distractor are dropped
+
+
+def test_guided_matching_tells_the_copies_of_a_repeated_brick_apart():
+    # A brick wall: 10 x 10 bricks, each corner showing one of only 4 looks, so the global
+    # ratio test drops every match; a pose (here the true one, as the few right matches of a
+    # repetitive still give it) lets each keypoint pick the copy it sees.
+    rng = np.random.default_rng(7)
+    looks = rng.normal(size=(4, 128)).astype(np.float32)
+    grid = np.stack(np.meshgrid(np.arange(10), np.arange(10), indexing="ij"), -1).reshape(-1, 2)
+    xyz = np.c_[0.1 * grid - 0.45, np.full(100, 2.0)]  # a wall 2 m in front of the camera
+    look_of = (grid[:, 0] % 2) * 2 + grid[:, 1] % 2
+    observed = looks[look_of] + 0.02 * rng.normal(size=(100, 128))
+    index = ModelFeatureIndex(
+        descriptors=(observed / np.linalg.norm(observed, axis=1, keepdims=True)).astype(np.float32),
+        starts=np.arange(100),
+        point_ids=np.arange(100),
+        xyz=xyz,
+    )
+    cam_params = (400.0, 400.0, 320.0, 240.0)
+    cam_from_sfm = np.eye(4)
+    uv = np.c_[400.0 * xyz[:, 0] / 2.0 + 320.0, 400.0 * xyz[:, 1] / 2.0 + 240.0]
+    keypoints = uv + rng.normal(scale=0.5, size=uv.shape)
+    queries = looks[look_of] + 0.05 * rng.normal(size=(100, 128))
+    rows, _ = index.match(queries, max_ratio=0.8, max_distance=0.7)
+    assert len(rows) == 0  # every corner has look-alikes
+    rows, cols = index.guided_match(
+        keypoints, queries, cam_from_sfm, cam_params, (640, 480), radius_px=12.0, max_distance=0.7
+    )
+    assert len(rows) == 100 and np.array_equal(cols, rows)  # every keypoint, its own brick
+    # A pose two bricks off (the next copy of the same look) matches keypoints to that copy,
+    # which is why the anchoring gates (camera residuals, the cross-check) still judge it.
+    shifted = np.eye(4)
+    shifted[0, 3] = 0.2
+    rows, cols = index.guided_match(
+        keypoints, queries, shifted, cam_params, (640, 480), radius_px=12.0, max_distance=0.7
+    )
+    assert len(rows) > 0 and not np.any(cols == rows)
+    # Off by default (see AnchorParams.guided_rounds); a chance pose may not seed it.
+    assert AnchorParams().guided_rounds == 0
+    with pytest.raises(ValueError, match="guided_min_inliers"):
+        AnchorParams(guided_min_inliers=3)
 
 
 @pytest.mark.parametrize(

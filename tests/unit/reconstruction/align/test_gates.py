@@ -312,6 +312,25 @@ def test_no_estimate_fails_with_both_methods_reasons():
     assert "only 3 points on the robot" in estimate.message
 
 
+def test_stills_that_did_not_register_are_the_reason_not_a_missing_robot():
+    # Both stills uploaded, neither registered (a brick wall): the robot method had no start
+    # and counted no points; the refusal is the stills', not "upload the stills".
+    never_ran = RobotAlignResult(
+        False, "no_initial_estimate", "the robot-appearance method needs an initial estimate"
+    )
+    gates = check_reconstruction_gates(
+        QualityGates(), anchor=make_anchor(success=False), robot=never_ran
+    )
+    failed = by_name(failed_gates(gates))
+    assert set(failed) == {"alignment_estimate"}
+    assert "anchoring needs two stills" in failed["alignment_estimate"].message
+    # A robot method that ran and found few points still fails the robot-points gate.
+    few = check_reconstruction_gates(
+        QualityGates(), anchor=make_anchor(success=False), robot=make_robot(success=False)
+    )
+    assert "robot_points" in by_name(failed_gates(few))
+
+
 def test_method_quality_gates_compare_in_the_right_direction():
     gates = check_reconstruction_gates(
         QualityGates(),
@@ -332,6 +351,28 @@ def test_method_quality_gates_compare_in_the_right_direction():
     assert failed["anchor_inlier_ratio"].message.startswith(
         "deployment-still inlier ratio 0.13 < 0.30"
     )
+
+
+def test_a_searched_estimate_that_does_not_fit_blames_the_search_before_the_joints():
+    # bench/fidelity.py, plain Panda with shadows, no stills: the pose search settled 312 mm /
+    # 157 deg off, its fit 15.9 mm / 0.32 inliers; the capture joints were right.
+    searched = dataclasses.replace(
+        make_robot(residual_m=0.0159, inlier_ratio=0.32), initial_source="pose_search"
+    )
+    failed = by_name(failed_gates(check_reconstruction_gates(QualityGates(), robot=searched)))
+    assert set(failed) == {"alignment_residual_mm", "alignment_inlier_ratio"}
+    for gate in failed.values():
+        message = gate.message
+        assert "the pose search found no pose that fits the robot's 400 reconstructed" in message
+        assert message.index("upload both deployment-camera stills") < message.index(
+            "check capture_joint_positions"
+        )
+    # From the anchored estimate the joints stay the first suspect.
+    given = check_reconstruction_gates(
+        QualityGates(), robot=make_robot(residual_m=0.0159, inlier_ratio=0.32)
+    )
+    message = by_name(given)["alignment_residual_mm"].message
+    assert "pose search" not in message and "check capture_joint_positions" in message
 
 
 def test_missing_reprojection_error_fails_its_gate():
