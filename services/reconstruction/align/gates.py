@@ -431,11 +431,21 @@ def _robot_spread_gates(
             "the robot-appearance estimate is too uncertain to use alone; upload both "
             "deployment-camera stills, or film a robot with more surface detail"
         )
+    spread = dict(robot.spread)
+    what = "robot-appearance spread"
+    floor = few_point_floor(gates, robot) if robot.initial_source == "pose_search" else {}
+    if floor:
+        # No still at all and few robot points (a plain arm): neither the bootstrap nor the
+        # mask restarts see the estimate's bias (bench/fidelity.py: a plain xArm7 with
+        # shadows, refined on GrabCut masks, passed every other gate 7.7 mm / 0.91 deg off),
+        # so it is no more certain than its class floor, which these gates do not accept.
+        spread = {k: max(spread.get(k, 0.0), floor[k]) for k in ("translation_mm", "rotation_deg")}
+        what = f"robot-appearance uncertainty ({robot.robot_points} robot points, no stills)"
     return [
         _gate(
             "robot_spread_mm",
-            "robot-appearance spread",
-            robot.spread.get("translation_mm"),
+            what,
+            spread.get("translation_mm"),
             gates.max_robot_spread_mm,
             "max",
             fmt=".1f",
@@ -444,8 +454,8 @@ def _robot_spread_gates(
         ),
         _gate(
             "robot_spread_deg",
-            "robot-appearance spread",
-            robot.spread.get("rotation_deg"),
+            what,
+            spread.get("rotation_deg"),
             gates.max_robot_spread_deg,
             "max",
             unit=" deg",
