@@ -40,7 +40,9 @@ def submit(
         typer.Option(
             exists=True,
             help="a directory of captures (each subdirectory: capture.mp4 + manifest.json "
-            "[+ fixed_camera.png, wrist_camera.png]) or a .jsonl whose lines name local files",
+            "[+ fixed_camera.png, wrist_camera.png, object_mesh.<name>.<ext>, "
+            "object_video.<name>.<ext>]) or a .jsonl whose lines name local files "
+            '(video, manifest, stills, "objects": {"object_mesh.<name>": PATH, ...})',
         ),
     ] = None,
 ) -> None:
@@ -273,14 +275,18 @@ class LocalJob:
     manifest: dict[str, Any]
     stills: dict[str, Path] = field(default_factory=dict)  # fixed_still / wrist_still
     idempotency_key: str | None = None
+    # "object_mesh.<name>" / "object_video.<name>" -> a local mesh / orbit video
+    objects: dict[str, Path] = field(default_factory=dict)
 
 
 def local_batch_jobs(source: Path) -> list[LocalJob]:
     """The jobs of `dream submit --batch`: each subdirectory of a directory holding
     capture.mp4 + manifest.json (as `dream capture synth` writes them, stills picked up
-    beside the video), or the lines of a .jsonl file, {"video": PATH, "manifest": PATH or
-    {...}, "stills": {"fixed": PATH, "wrist": PATH}, "idempotency_key": "..."} with paths
-    relative to the file. Raises typer.BadParameter naming the directory or line at fault."""
+    beside the video, object files named object_mesh.<name>.<ext> / object_video.<name>.<ext>
+    too), or the lines of a .jsonl file, {"video": PATH, "manifest": PATH or {...}, "stills":
+    {"fixed": PATH, "wrist": PATH}, "objects": {"object_mesh.<name>": PATH,
+    "object_video.<name>": PATH}, "idempotency_key": "..."} with paths relative to the file.
+    Raises typer.BadParameter naming the directory or line at fault."""
     if source.is_dir():
         jobs = [
             LocalJob(
@@ -288,6 +294,7 @@ def local_batch_jobs(source: Path) -> list[LocalJob]:
                 d / "capture.mp4",
                 _read_manifest(d / "manifest.json", d.name),
                 _still_paths_for(d / "capture.mp4", None, None),
+                objects=_object_files_in(d),
             )
             for d in sorted(source.iterdir())
             if (d / "capture.mp4").is_file() and (d / "manifest.json").is_file()
@@ -302,6 +309,19 @@ def local_batch_jobs(source: Path) -> list[LocalJob]:
     if not jobs:
         raise typer.BadParameter(f"{source}: no lines")
     return jobs
+
+
+def _object_files_in(directory: Path) -> dict[str, Path]:
+    """A capture directory's object files: object_mesh.<name>.<ext> / object_video.<name>.<ext>
+    -> {"object_mesh.<name>": path, ...}."""
+    return {
+        path.name.rsplit(".", 1)[0]: path
+        for path in sorted(directory.iterdir())
+        if path.is_file() and path.name.startswith(_OBJECT_KINDS) and path.name.count(".") >= 2
+    }
+
+
+_OBJECT_KINDS = ("object_mesh.", "object_video.")
 
 
 def _read_manifest(path: Path, label: str) -> dict[str, Any]:
@@ -336,8 +356,22 @@ def _local_job_from_line(base: Path, label: str, text: str) -> LocalJob:
         for name, short in _LINE_STILLS.items()
         if (path := (line.get("stills") or {}).get(short))
     }
+    named = line.get("objects") or {}
+    if not isinstance(named, dict) or not all(
+        isinstance(part, str) and part.startswith(_OBJECT_KINDS) and isinstance(path, str)
+        for part, path in named.items()
+    ):
+        raise typer.BadParameter(
+            f'{label}: "objects" must map "object_mesh.<name>" / "object_video.<name>" to a path'
+        )
+    objects = {part: local(path, part) for part, path in named.items()}
     return LocalJob(
-        label, local(line["video"], "video"), manifest, stills, line.get("idempotency_key")
+        label,
+        local(line["video"], "video"),
+        manifest,
+        stills,
+        line.get("idempotency_key"),
+        objects,
     )
 
 
@@ -362,6 +396,7 @@ def batch_line(job: LocalJob, uploads: dict[Path, dict[str, Any]]) -> dict[str, 
     the sha256 of the manifest and the files' bytes, so the same line always has the same key."""
     video = uploads[job.video]
     stills = {_LINE_STILLS[name]: uploads[path]["upload_id"] for name, path in job.stills.items()}
+    objects = {part: uploads[path]["upload_id"] for part, path in job.objects.items()}
     key = job.idempotency_key
     if key is None:
         content = {
@@ -369,14 +404,19 @@ def batch_line(job: LocalJob, uploads: dict[Path, dict[str, Any]]) -> dict[str, 
             "video": video["sha256"],
             "stills": {name: uploads[path]["sha256"] for name, path in job.stills.items()},
         }
+        if job.objects:  # (lines without objects keep the keys they always had)
+            content["objects"] = {p: uploads[path]["sha256"] for p, path in job.objects.items()}
         canonical = json.dumps(content, sort_keys=True, separators=(",", ":"))
         key = "dream-cli-" + hashlib.sha256(canonical.encode()).hexdigest()
-    return {
+    line = {
         "upload": video["upload_id"],
         "manifest": job.manifest,
         "stills": stills,
         "idempotency_key": key,
     }
+    if objects:
+        line["objects"] = objects
+    return line
 
 
 def _submit_batch(source: Path, api: str | None, key: str | None, watch: bool) -> None:
@@ -385,7 +425,7 @@ def _submit_batch(source: Path, api: str | None, key: str | None, watch: bool) -
         uploads: dict[Path, dict[str, Any]] = {}
         by_sha256: dict[str, dict[str, Any]] = {}  # the same bytes at two paths: sent once
         for job in jobs:
-            for path in (job.video, *job.stills.values()):
+            for path in (job.video, *job.stills.values(), *job.objects.values()):
                 if path not in uploads:
                     sha = sha256_of_file(path)
                     if sha not in by_sha256:

@@ -19,7 +19,7 @@ from services.planner.tamp.demos import SourceDemo
 from services.reconstruction.decompose import load_decomposition
 from services.renderer.compose import SceneSplats, fallback_scene_splats
 from services.robots import get_robot
-from services.workers.job_objects import captured_object_splats
+from services.workers.job_objects import captured_object_splats, registered_objects
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
 from services.workers.stages.taskspec import load_scene_and_spec
 
@@ -45,6 +45,12 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
         )
     robot = get_robot(scene.robot.name)
     splats, source = _scene_splats(ctx, scene, robot)
+    # Objects drawn with their object capture's splat: name -> Gaussians drawn.
+    captured = {
+        name: int(splats.objects[name].means.shape[0])
+        for name, obj in registered_objects(ctx).items()
+        if obj.splat is not None and name in splats.objects
+    }
     local = ctx.workdir / "episodes"
     local.mkdir(parents=True, exist_ok=True)
     demos = []
@@ -81,6 +87,7 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
             "frames": result.frames,
             "first_episode": ctx.shard * EPISODES_PER_RENDER_SHARD,
             "splats": source,
+            **({"captured_splats": captured} if captured else {}),
         },
     )
 
