@@ -16,9 +16,10 @@ from sqlalchemy import select
 from services.store.models import StageRun
 from services.workers.submission import object_part_key
 from tests.factories.manifest import make_manifest
+from tests.factories.object_job import CUBE_SIZE as SIZE
+from tests.factories.object_job import make_textured_glb
 from tests.integration.conftest import wait_for
 from tests.integration.helpers import job_finished, job_state, post_raw_upload
-from tests.integration.test_object_uploads import SIZE, make_textured_glb
 
 NDJSON = {"Content-Type": "application/x-ndjson"}
 

@@ -12,7 +12,6 @@ import httpx
 import numpy as np
 import pytest
 import trimesh
-from PIL import Image
 from sqlalchemy import func, select
 
 from services.core.dag import DagNode, Queue
@@ -25,6 +24,7 @@ from services.workers.submission import (
     submit_job,
 )
 from tests.factories.manifest import make_manifest
+from tests.factories.object_job import CUBE_SIZE, make_textured_glb
 from tests.integration.conftest import start_api, stop_process, wait_for
 from tests.integration.helpers import enqueue_strict, job_finished, job_state
 
@@ -37,22 +37,7 @@ PLANNING_DAG = [
     DagNode("augment", Queue.AUGMENT, ("tamp",), 1),
     DagNode("render", Queue.RENDER, ("augment",), 1),
 ]
-SIZE = (0.04, 0.04, 0.04)
-
-
-def make_textured_glb(path: Path, seed: int = 0) -> Path:
-    """A 4 cm cube (any size: the manifest's size_m scales it) with a two-colour PNG texture
-    embedded: green on one half of the u range, magenta on the other."""
-    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0)).subdivide()
-    rng = np.random.default_rng(seed)
-    u = box.vertices[:, 0] + 0.5
-    uv = np.stack([0.05 + 0.9 * u, rng.uniform(0.1, 0.9, len(u))], axis=1)
-    texture = np.zeros((16, 16, 3), dtype=np.uint8)
-    texture[:, :8] = (20, 200, 40)
-    texture[:, 8:] = (200, 20, 200)
-    box.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(texture))
-    box.export(path)
-    return path
+SIZE = CUBE_SIZE
 
 
 def object_manifest(**generation) -> dict:
