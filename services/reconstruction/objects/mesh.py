@@ -114,12 +114,17 @@ def carve_occupancy(
     width: int = 160,
     min_free_views: int = 1,
     alpha: float = 0.8,
+    depth_views: int = 1,
+    fill_holes: bool = False,
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64], float]:
     """Space carving of the object splat (object frame, meters, support at z = 0) by what the
     cameras (object frame) see of it: a voxel of the cube grid over bounds_m (lo, hi) is free
     when, in at least min_free_views views, it projects outside the splat's silhouette
-    (accumulated opacity < alpha) or in front of its rendered depth by more than two voxels.
-    Voxels never seen free stay solid: the unseen underside and inside close the volume.
+    (accumulated opacity < alpha), or in at least depth_views views in front of its
+    rendered depth by more than two voxels (0 = silhouettes only: where the splat misses a
+    piece of the near surface, the depth there is the far side's and carves the inside
+    away; a uniformly coloured block or peach). Voxels never seen free stay solid: the
+    unseen underside and inside close the volume; fill_holes also fills enclosed voids.
     Returns (occupancy (R, R, R) bool, x/y/z index order; grid origin (3,); voxel size m)."""
     import torch
 
@@ -132,6 +137,7 @@ def carve_occupancy(
     c = (np.arange(resolution) + 0.5) * voxel
     grid = np.stack(np.meshgrid(c, c, c, indexing="ij"), axis=-1).reshape(-1, 3) + origin
     free = np.zeros(len(grid), dtype=np.int32)
+    ahead_votes = np.zeros(len(grid), dtype=np.int32)
     with torch.no_grad():
         for cam in cameras:
             s = width / cam.width
@@ -152,8 +158,16 @@ def carve_occupancy(
             ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
             solid = a[vi, ui] >= alpha
             ahead = z[inside] < d[vi, ui] - 2 * voxel
-            free[np.flatnonzero(inside)] += ~solid | ahead
-    occupied = (free < min_free_views).reshape(resolution, resolution, resolution)
+            free[np.flatnonzero(inside)] += ~solid
+            ahead_votes[np.flatnonzero(inside)] += solid & ahead
+    carved = free >= min_free_views
+    if depth_views > 0:
+        carved |= ahead_votes >= depth_views
+    occupied = (~carved).reshape(resolution, resolution, resolution)
+    if fill_holes:
+        from scipy import ndimage
+
+        occupied = ndimage.binary_fill_holes(occupied)
     return occupied, origin, voxel
 
 

@@ -43,8 +43,13 @@ class SegmentationParams:
     seed_height / grow_height: a Gaussian seeds the object cluster when at least seed_height
         above the plane, and joins it down to grow_height when within cluster_eps of it.
     cluster_eps: DBSCAN neighbourhood; cluster_min_points: DBSCAN core size.
-    min_visible_views: multi-view consistency: a Gaussian must be unoccluded (its depth within
-        depth_tolerance of the rendered depth) in at least this many registered views.
+    min_visible_views: multi-view consistency: a Gaussian unoccluded (its depth within
+        depth_tolerance of the rendered depth, plus depth_tolerance_sigmas of its own largest
+        standard deviation) in 1..min_visible_views-1 registered views is a floater and
+        dropped; one unoccluded in none is inside the object and kept (peach seed 102: with
+        the bare 2 % tolerance 1320 of 1672 cluster Gaussians were never unoccluded, the
+        check kept 299 on one side and the measured extent was 77 x 51 x 70 mm for 69 x 70 x
+        63: the scale and carving box followed; with both rules 1619 kept, 70 x 69 x 64).
     support_flat_height / support_flat_cos: a cluster Gaussian in the lowest
         support_flat_height of the object's height lying flat (its thinnest axis within
         acos(support_flat_cos) of the support normal) is the table or the object's shadow
@@ -60,6 +65,7 @@ class SegmentationParams:
     cluster_min_points: int = 5
     min_visible_views: int = 2
     depth_tolerance: float = 0.02
+    depth_tolerance_sigmas: float = 2.0
     support_flat_height: float = 0.25
     support_flat_cos: float = 0.8
     ransac_iterations: int = 2000
@@ -76,6 +82,8 @@ class SegmentationParams:
             raise ValueError("support_flat_height must be in [0, 1], support_flat_cos in (0, 1]")
         if not 0 <= self.min_opacity < 1:
             raise ValueError("SegmentationParams.min_opacity must be in [0, 1)")
+        if self.depth_tolerance_sigmas < 0:
+            raise ValueError("SegmentationParams.depth_tolerance_sigmas must be >= 0")
         if self.cluster_min_points < 1 or self.min_visible_views < 1:
             raise ValueError("cluster_min_points and min_visible_views must be positive")
 
@@ -115,6 +123,12 @@ class ObjectParams:
     off; measured on banana seed 101: silhouette IoU 0.890 -> 0.905).
     frames: 64 sampled frames (block seed 103, 480 px, 160-430 SIFT features a frame: 40 split
     SfM into two models, 24 of 40 registered; 64 register all in one model).
+    carve_min_free_views / carve_depth_views: carving frees a voxel outside the silhouette
+    in that many views / in front of the rendered depth in that many (0 = silhouettes only;
+    enclosed voids are filled). Measured on the seed-102 peach / seed-101 banana splats:
+    depth in 1 view, silhouette in 1: Chamfer 5.1 % / 0.84 %, volume 0.83 / 0.95;
+    silhouettes only in 2: 3.9 % / 0.81 %, 0.98 / 1.05 (the peach splat misses pieces of its
+    near surface; the depth there is the far side's and carved the inside away).
     Saved into report.json for provenance."""
 
     frames: FrameSamplingParams = field(
@@ -129,6 +143,8 @@ class ObjectParams:
     max_scale_fraction: float = 0.03
     mesh_method: MeshMethod = "carve"
     mesh_resolution: int = 96
+    carve_min_free_views: int = 2
+    carve_depth_views: int = 0
     mesh_depth: int = 7
     mesh_max_faces: int = 2000
     collision_timeout_s: float = 300.0
@@ -138,6 +154,8 @@ class ObjectParams:
             raise ValueError("ObjectParams.mesh_method must be 'carve' or 'poisson'")
         if not 16 <= self.mesh_resolution <= 256:
             raise ValueError("ObjectParams.mesh_resolution must be in [16, 256]")
+        if self.carve_min_free_views < 1 or self.carve_depth_views < 0:
+            raise ValueError("carve_min_free_views must be >= 1 and carve_depth_views >= 0")
         if not 4 <= self.mesh_depth <= 10:
             raise ValueError("ObjectParams.mesh_depth must be in [4, 10]")
         if not 0 <= self.max_scale_fraction <= 1:

@@ -151,17 +151,13 @@ def object_splat(
     splat: GaussianSet,
     seg: Segmentation,
     frame: ObjectFrame,
-    min_views: int,
     *,
     max_height: float = 0.25,
     min_cos: float = 0.8,
 ):
-    """The object's Gaussians in the object frame (meters): the cluster less those seen
-    unoccluded in 1..min_views-1 views (floaters) and the support_like ones (max_height,
-    min_cos); never-seen ones are inside the object."""
-    visible = seg.visible_views
-    keep = seg.cluster[(visible >= min_views) | (visible == 0)]
-    part = subset(splat, torch.as_tensor(keep))
+    """The object's Gaussians in the object frame (meters): the segmentation's kept ones (the
+    cluster less floaters) less the support_like ones (max_height, min_cos)."""
+    part = subset(splat, torch.as_tensor(seg.kept))
     # ObjectFrame scales after the translation, transform_gaussians before it.
     matrix = frame.object_from_sfm.copy()
     matrix[:3, 3] *= frame.scale
@@ -299,7 +295,8 @@ def reconstruct_object(
     cameras = data.cameras
     means = splat.means.detach().cpu().numpy().astype(np.float64)
     depths = rendered_depths(splat, cameras)
-    seg = segment_object(means, _opacity(splat), cameras, params.segmentation, depths)
+    radii = splat.log_scales.detach().max(dim=1).values.exp().cpu().numpy().astype(np.float64)
+    seg = segment_object(means, _opacity(splat), cameras, params.segmentation, depths, radii)
     timings["segment_s"] = time.perf_counter() - t
     report["segmentation"] = {
         "support_plane_inliers": None if seg.plane is None else seg.plane.inliers,
@@ -317,7 +314,7 @@ def reconstruct_object(
     frame = object_frame(means[seg.kept], seg.plane, size)
     gates.append(extent_gate(params.gates, frame.extent_m, size))
     obj_splat = object_splat(
-        splat, seg, frame, params.segmentation.min_visible_views,
+        splat, seg, frame,
         max_height=params.segmentation.support_flat_height,
         min_cos=params.segmentation.support_flat_cos,
     )  # fmt: skip
@@ -329,6 +326,9 @@ def reconstruct_object(
             [object_camera(cam, frame) for cam in cameras],
             _carving_bounds(frame.apply(means[seg.kept])),
             resolution=params.mesh_resolution,
+            min_free_views=params.carve_min_free_views,
+            depth_views=params.carve_depth_views,
+            fill_holes=True,
         )
         mesh = occupancy_mesh(occupied, origin, voxel, max_faces=params.mesh_max_faces)
         # Gaussians centred where every view agrees there is nothing are floaters.

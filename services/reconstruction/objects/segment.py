@@ -94,11 +94,17 @@ def segment_object(
     cameras: Sequence[Camera],
     params: SegmentationParams,
     depth_maps: Sequence[npt.NDArray[np.float64]] | None = None,
+    radii: npt.NDArray[np.float64] | None = None,
 ) -> Segmentation:
     """The object's Gaussians among `means` (N, 3, SfM frame) with peak `opacity` (N,), seen
     by `cameras`. depth_maps: the full splat's rendered depth per camera (H, W, at the
     cameras' size; 0 = nothing) for the consistency test; without them every cluster
-    Gaussian is kept. Returns an empty cluster when no plane or object is found."""
+    Gaussian is kept. radii: each Gaussian's largest standard deviation (N,, SfM units):
+    a Gaussian counts as seen up to depth_tolerance_sigmas of them behind the rendered
+    surface too (its centre lies under the surface it draws). Kept: the cluster less the
+    floaters, those unoccluded in 1..min_visible_views-1 views; one unoccluded in no view is
+    inside the object (the hull seeds fill it) and is kept. Returns an empty cluster when no
+    plane or object is found."""
     centre = orbit_centre(cameras)
     centres = np.array([np.asarray(c.world_from_camera)[:3, 3] for c in cameras])
     scale_ref = float(np.median(np.linalg.norm(centres - centre, axis=1)))
@@ -146,10 +152,11 @@ def segment_object(
     if depth_maps is None:
         visible = np.full(len(cluster), len(cameras), dtype=np.int64)
     else:
-        visible = visible_view_counts(
-            means[cluster], cameras, depth_maps, params.depth_tolerance * scale_ref
-        )
-    kept = cluster[visible >= params.min_visible_views]
+        tolerance = np.full(len(cluster), params.depth_tolerance * scale_ref)
+        if radii is not None:
+            tolerance += params.depth_tolerance_sigmas * np.asarray(radii)[cluster]
+        visible = visible_view_counts(means[cluster], cameras, depth_maps, tolerance)
+    kept = cluster[(visible >= params.min_visible_views) | (visible == 0)]
     return Segmentation(plane, scale_ref, centre, cluster, kept, visible)
 
 
@@ -157,13 +164,14 @@ def visible_view_counts(
     points: npt.NDArray[np.float64],
     cameras: Sequence[Camera],
     depth_maps: Sequence[npt.NDArray[np.float64]],
-    tolerance: float,
+    tolerance: float | npt.NDArray[np.float64],
 ) -> npt.NDArray[np.int64]:
     """Per point (N, 3), the number of cameras it lands inside of with its depth no more than
-    `tolerance` (SfM units) behind the rendered depth there: where it is what the camera
-    sees. A floater in front of the surface in one view and behind it in all others scores
-    at most one."""
+    `tolerance` (SfM units; one for all or (N,), one per point) behind the rendered depth
+    there: where it is what the camera sees. A floater in front of the surface in one view
+    and behind it in all others scores at most one."""
     counts = np.zeros(len(points), dtype=np.int64)
+    tol = np.broadcast_to(np.asarray(tolerance, dtype=np.float64), (len(points),))
     for cam, depth in zip(cameras, depth_maps, strict=True):
         pose = np.asarray(cam.world_from_camera)
         local = (points - pose[:3, 3]) @ pose[:3, :3]
@@ -176,6 +184,6 @@ def visible_view_counts(
         inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         seen = np.zeros(len(points), dtype=bool)
         d = depth[v[inside], u[inside]]
-        seen[inside] = (d > 0) & (z[inside] <= d + tolerance)
+        seen[inside] = (d > 0) & (z[inside] <= d + tol[inside])
         counts += seen
     return counts

@@ -117,3 +117,26 @@ def test_cap_scales_bounds_every_gaussian_and_keeps_the_small_ones(box_splat_and
         ObjectParams(max_scale_fraction=1.5)
     with pytest.raises(ValueError, match="seed_points"):
         ObjectParams(seed_points=-1)
+
+
+def test_a_hole_in_the_near_surface_carves_the_inside_only_by_depth(box_splat_and_cameras):
+    # block / peach: where the splat misses a piece of its surface, the rendered depth is
+    # the far side's; carving by it empties the inside, by silhouettes it does not.
+    splat, cams = box_splat_and_cameras
+    keep = torch.nonzero(splat.means[:, 0] < SIZE[0] / 2 - 0.004)[:, 0]
+    holed = GaussianSet(*(t[keep] for t in (
+        splat.means, splat.log_scales, splat.rotations, splat.opacity_logits, splat.sh
+    )))  # fmt: skip
+    box_volume = float(np.prod(SIZE))
+
+    def volume(**kw):
+        occupied, _, voxel = carve_occupancy(holed, cams, BOUNDS, resolution=32, **kw)
+        return occupied.sum() * voxel**3
+
+    by_depth = volume(min_free_views=2, depth_views=1)
+    by_silhouette = volume(min_free_views=2, depth_views=0, fill_holes=True)
+    # 32^3 voxels of 5 mm and 28 views: the visual hull is a bit larger than the box
+    assert box_volume <= by_silhouette <= 1.5 * box_volume
+    assert by_depth < 0.85 * by_silhouette
+    with pytest.raises(ValueError, match="carve_min_free_views"):
+        ObjectParams(carve_min_free_views=0)
