@@ -21,21 +21,10 @@ pytest.importorskip("lerobot")
 from services.core.manifest import parse_manifest
 from services.store.models import StageRun
 from services.workers.submission import UploadedObject, sha256_of_file
-from tests.factories.object_job import make_object_job_inputs
+from tests.factories.object_job import GENERATION, TARGET_DEMOS, make_object_job_inputs
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(2400)]
 
-TARGET_DEMOS = 2
-GENERATION = {
-    "source_demos": 1,
-    "target_demos": TARGET_DEMOS,
-    "width": 160,
-    "height": 120,
-    "fps": 10,
-    "splat_preset": "smoke",
-    "seed": 3,
-    "replay_check_episodes": 0,
-}
 # Every gate the object stage reports must pass (services/reconstruction/objects).
 OBJECT_GATES = {"registered_fraction", "object_cluster_size", "extent_ratio_error"}
 

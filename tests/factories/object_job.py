@@ -16,6 +16,18 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "block_into_bowl"
 CUBE_SIZE = (0.04, 0.04, 0.04)
+# The cheapest generation that still runs every stage of an object job (embedded and Celery).
+TARGET_DEMOS = 2
+GENERATION = {
+    "source_demos": 1,
+    "target_demos": TARGET_DEMOS,
+    "width": 160,
+    "height": 120,
+    "fps": 10,
+    "splat_preset": "smoke",
+    "seed": 3,
+    "replay_check_episodes": 0,
+}
 BANANA_SEED = 101  # the orbit that passes every object gate (bench/objects.py)
 BANANA_POSITION = (0.40, -0.02)  # between the cube and the bowl, in front of the fixed camera
 INSTRUCTION = "put the green cube into the red bowl"

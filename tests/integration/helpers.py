@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import httpx
@@ -13,6 +15,7 @@ from services.store.models import Job, StageRun
 from services.workers.celery_app import enqueue
 from services.workers.submission import UploadedVideo, submit_job
 from tests.factories.manifest import make_manifest
+from tests.integration.conftest import ROOT, child_env
 
 
 def enqueue_strict(refs) -> None:
@@ -67,5 +70,17 @@ def post_raw_upload(
         params={"filename": filename},
         content=data,
         headers={**tenant.headers, "Content-Type": "application/octet-stream"},
+        timeout=timeout,
+    )
+
+
+def run_dream(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    """`dream ARGS...` in a child process with the suite's environment, output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        env=child_env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
         timeout=timeout,
     )

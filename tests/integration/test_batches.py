@@ -9,8 +9,6 @@ import hashlib
 import io
 import json
 import shutil
-import subprocess
-import sys
 
 import httpx
 import pytest
@@ -20,7 +18,7 @@ from sqlalchemy import func, select
 from services.store.models import Batch, IdempotencyKey, Job
 from services.workers.submission import still_key
 from tests.factories.manifest import make_manifest
-from tests.integration.conftest import ROOT, child_env
+from tests.integration.helpers import run_dream as _dream
 
 NDJSON = {"Content-Type": "application/x-ndjson"}
 
@@ -293,17 +291,6 @@ def test_batches_and_uploads_are_tenant_isolated(api, make_tenant, runtime, smal
         assert httpx.get(f"{api.url}/v1/batches/{batch['batch_id']}").status_code == 401
     finally:
         _cancel_all(api, alice, runtime)
-
-
-def _dream(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        env=child_env(),
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
 
 
 def test_dream_submit_batch_watch_runs_the_jobs_and_a_rerun_makes_none(

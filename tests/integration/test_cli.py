@@ -3,25 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 
 import httpx
 
 from tests.factories.manifest import make_manifest
-from tests.integration.conftest import ROOT, child_env
-
-
-def dream(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        env=child_env(),
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+from tests.integration.helpers import run_dream as dream
 
 
 def test_admin_submit_watch_and_status(api, workers, small_video, tmp_path):

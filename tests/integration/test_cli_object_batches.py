@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 
 import httpx
 from sqlalchemy import select
@@ -18,18 +16,7 @@ from services.store.models import Job
 from services.workers.submission import object_part_key
 from tests.factories.manifest import make_manifest
 from tests.factories.object_job import CUBE_SIZE, make_textured_glb
-from tests.integration.conftest import ROOT, child_env
-
-
-def _dream(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        env=child_env(),
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+from tests.integration.helpers import run_dream as _dream
 
 
 def _cube_manifest(seed: int) -> dict:

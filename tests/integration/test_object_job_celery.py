@@ -19,22 +19,11 @@ pytest.importorskip("pycolmap")
 pytest.importorskip("pybullet")
 pytest.importorskip("lerobot")
 
-from tests.factories.object_job import make_object_job_inputs
+from tests.factories.object_job import GENERATION, TARGET_DEMOS, make_object_job_inputs
 from tests.integration.conftest import ROOT, child_env, wait_for
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(3600)]
 
-TARGET_DEMOS = 2
-GENERATION = {
-    "source_demos": 1,
-    "target_demos": TARGET_DEMOS,
-    "width": 160,
-    "height": 120,
-    "fps": 10,
-    "splat_preset": "smoke",
-    "seed": 3,
-    "replay_check_episodes": 0,
-}
 POOLS = {
     "heavy": "ingest,reconstruction",
     "planning": "taskspec,tamp,augment",
