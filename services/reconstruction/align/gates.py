@@ -433,14 +433,18 @@ def _robot_spread_gates(
         )
     spread = dict(robot.spread)
     what = "robot-appearance spread"
-    floor = few_point_floor(gates, robot) if robot.initial_source == "pose_search" else {}
+    searched = robot.initial_source in ("pose_search", "fpfh")
+    floor = few_point_floor(gates, robot) if searched else {}
     if floor:
-        # No still at all and few robot points (a plain arm): neither the bootstrap nor the
-        # mask restarts see the estimate's bias (bench/fidelity.py: a plain xArm7 with
-        # shadows, refined on GrabCut masks, passed every other gate 7.7 mm / 0.91 deg off),
-        # so it is no more certain than its class floor, which these gates do not accept.
+        # No registered still behind it (pose search, FPFH) and few robot points (a plain
+        # arm): neither the bootstrap nor the mask restarts see the estimate's bias
+        # (bench/fidelity.py: a plain xArm7 with shadows, refined on GrabCut masks, passed
+        # every other gate 7.7 mm / 0.91 deg off), so it is no more certain than its class
+        # floor, which these gates do not accept.
         spread = {k: max(spread.get(k, 0.0), floor[k]) for k in ("translation_mm", "rotation_deg")}
-        what = f"robot-appearance uncertainty ({robot.robot_points} robot points, no stills)"
+        what = (
+            f"robot-appearance uncertainty ({robot.robot_points} robot points, no registered still)"
+        )
     return [
         _gate(
             "robot_spread_mm",

@@ -427,10 +427,13 @@ def test_without_stills_a_few_point_estimate_is_no_more_certain_than_its_class_f
     gates = by_name(check_reconstruction_gates(QualityGates(), robot=searched, robot_is_final=True))
     assert not gates["robot_spread_mm"].passed and not gates["robot_spread_deg"].passed
     assert gates["robot_spread_mm"].message.startswith(
-        "robot-appearance uncertainty (400 robot points, no stills) 10.0 mm > 5.0 mm"
+        "robot-appearance uncertainty (400 robot points, no registered still) 10.0 mm > 5.0 mm"
     )
     assert "upload both deployment-camera stills" in gates["robot_spread_mm"].message
     # A textured arm's many points, or a registered still that fixed the pose: the spread.
+    fpfh = dataclasses.replace(searched, initial_source="fpfh")  # no search hit: FPFH's start
+    gates = by_name(check_reconstruction_gates(QualityGates(), robot=fpfh, robot_is_final=True))
+    assert not gates["robot_spread_mm"].passed
     many = dataclasses.replace(searched, robot_points=900)
     one_still = dataclasses.replace(searched, initial_source="one_still")
     for robot in (many, one_still):
