@@ -433,17 +433,19 @@ def _robot_spread_gates(
         )
     spread = dict(robot.spread)
     what = "robot-appearance spread"
+    # An estimate no registered still started (pose search, FPFH) whose points did not stand
+    # alone and that was refined on GrabCut masks of the frames, on few robot points (a plain
+    # arm): neither the bootstrap nor the mask restarts see its bias (bench/fidelity.py: a
+    # plain xArm7 with shadows passed every other gate 7.7 mm / 0.91 deg off), so it is no
+    # more certain than its class floor, which these gates do not accept.
     searched = robot.initial_source in ("pose_search", "fpfh")
-    floor = few_point_floor(gates, robot) if searched else {}
+    on_masks = robot.mask_agreement_iou is not None
+    floor = few_point_floor(gates, robot) if searched and on_masks else {}
     if floor:
-        # No registered still behind it (pose search, FPFH) and few robot points (a plain
-        # arm): neither the bootstrap nor the mask restarts see the estimate's bias
-        # (bench/fidelity.py: a plain xArm7 with shadows, refined on GrabCut masks, passed
-        # every other gate 7.7 mm / 0.91 deg off), so it is no more certain than its class
-        # floor, which these gates do not accept.
         spread = {k: max(spread.get(k, 0.0), floor[k]) for k in ("translation_mm", "rotation_deg")}
         what = (
-            f"robot-appearance uncertainty ({robot.robot_points} robot points, no registered still)"
+            f"robot-appearance uncertainty ({robot.robot_points} robot points, no registered "
+            "still, refined on GrabCut masks)"
         )
     return [
         _gate(

@@ -19,6 +19,7 @@ from services.reconstruction.align.gates import (
     check_reconstruction_gates,
     check_splat_gates,
     failed_gates,
+    robot_estimate_passes,
 )
 from services.reconstruction.align.observations import RobotVisibility
 from services.reconstruction.sfm import SfmReport
@@ -418,26 +419,34 @@ def test_decomposition_gate_fails_when_background_stays_near_the_robot():
         QualityGates(max_background_near_robot_fraction=1.5)
 
 
-def test_without_stills_a_few_point_estimate_is_no_more_certain_than_its_class_floor():
-    # A plain arm's pose-search estimate (400 robot points < 600) with a reassuring spread:
-    # the measured bias of such estimates (bench/fidelity.py: 7.7 mm / 0.91 deg off with
-    # every other gate passing) is not in the spread, so the class floor decides: refused.
+def test_without_stills_a_few_point_estimate_refined_on_masks_is_no_more_certain_than_its_floor():
+    # A plain arm's pose-search estimate (400 robot points < 600) refined on GrabCut masks
+    # with a reassuring spread: the measured bias of such estimates (bench/fidelity.py:
+    # 7.7 mm / 0.91 deg off with every other gate passing) is not in the spread, so the class
+    # floor decides: refused.
     tight = {"translation_mm": 1.5, "rotation_deg": 0.2, "scale_percent": 0.2}
-    searched = dataclasses.replace(make_robot(spread=tight), initial_source="pose_search")
+    searched = dataclasses.replace(
+        make_robot(spread=tight), initial_source="pose_search", mask_agreement_iou=0.95
+    )
     gates = by_name(check_reconstruction_gates(QualityGates(), robot=searched, robot_is_final=True))
     assert not gates["robot_spread_mm"].passed and not gates["robot_spread_deg"].passed
     assert gates["robot_spread_mm"].message.startswith(
-        "robot-appearance uncertainty (400 robot points, no registered still) 10.0 mm > 5.0 mm"
+        "robot-appearance uncertainty (400 robot points, no registered still, refined on GrabCut "
+        "masks) 10.0 mm > 5.0 mm"
     )
     assert "upload both deployment-camera stills" in gates["robot_spread_mm"].message
-    # A textured arm's many points, or a registered still that fixed the pose: the spread.
     fpfh = dataclasses.replace(searched, initial_source="fpfh")  # no search hit: FPFH's start
     gates = by_name(check_reconstruction_gates(QualityGates(), robot=fpfh, robot_is_final=True))
     assert not gates["robot_spread_mm"].passed
+    # Its points standing alone (no masks: a textured arm's 32-frame capture gave 362 points,
+    # 2.7 mm off), a textured arm's many points, or a registered still that fixed the pose:
+    # judged by the spread.
+    points_alone = dataclasses.replace(searched, mask_agreement_iou=None)
     many = dataclasses.replace(searched, robot_points=900)
     one_still = dataclasses.replace(searched, initial_source="one_still")
-    for robot in (many, one_still):
+    for robot in (points_alone, many, one_still):
         gates = by_name(
             check_reconstruction_gates(QualityGates(), robot=robot, robot_is_final=True)
         )
         assert gates["robot_spread_mm"].passed and gates["robot_spread_deg"].passed
+    assert robot_estimate_passes(QualityGates(), points_alone)  # refining on masks: not needed
