@@ -15,9 +15,15 @@ from services.reconstruction.splat import SplatTrainParams
 
 
 def object_splat_preset(**overrides: Any) -> SplatTrainParams:
-    """The small splat budget of an object capture: 1200 iterations at 320 px, up to 40k
-    Gaussians, SH degree 2 (an object fills a third of the frame; the table is only there
-    to be cut away)."""
+    """The small splat budget of an object capture: 1200 iterations at the scale of 320 px
+    frames, up to 40k Gaussians, SH degree 2 (an object fills a third of the frame; the table
+    is only there to be cut away; ObjectParams.train_crop_radius crops the views to it).
+    Measured on banana seed 101 (2 cores): the rasteriser's blend forward + backward is ~85 %
+    of a step (at 39k Gaussians on 320x240 full frames 0.49 s a step, SSIM 0.03, projection
+    0.05, Adam + density 0.02; 240 px 0.34 s). Fewer iterations lost the acceptance: 600 with
+    at most 20k Gaussians on full frames volume 0.90x, IoU 0.883; 800 on crops IoU 0.853 in
+    a bench run (800 on full frames kept it once, IoU 0.913, volume 0.902x: no margin). 1200
+    on crops, bench/objects.py at load 4-6: 0.20 s a step, splat 245 s, IoU 0.902."""
     base = {
         "iterations": 1200,
         "max_width": 320,
@@ -121,6 +127,10 @@ class ObjectParams:
     off); seed_max_std: their colour consistency bound across views. max_scale_fraction:
     the object splat's Gaussians are capped at this fraction of its longest extent (0 =
     off; measured on banana seed 101: silhouette IoU 0.890 -> 0.905).
+    train_crop_radius: the splat trains on each frame cropped to a sphere of this many median
+    camera distances around the orbit centre (the object and the support next to it; 0 = full
+    frames): on banana seed 101, 0.3 keeps 36 % of the pixels, 1200 iterations 0.46 -> 0.22 s
+    a step (load 2-6 / 6-7), the object cluster 530 -> 761 Gaussians, IoU 0.907 -> 0.913.
     frames: 64 sampled frames (block seed 103, 480 px, 160-430 SIFT features a frame: 40 split
     SfM into two models, 24 of 40 registered; 64 register all in one model).
     carve_min_free_views / carve_depth_views: carving frees a voxel outside the silhouette
@@ -141,6 +151,7 @@ class ObjectParams:
     seed_points: int = 4000
     seed_max_std: float = 0.07
     max_scale_fraction: float = 0.03
+    train_crop_radius: float = 0.3
     mesh_method: MeshMethod = "carve"
     mesh_resolution: int = 96
     carve_min_free_views: int = 2
@@ -162,6 +173,8 @@ class ObjectParams:
             raise ValueError("ObjectParams.max_scale_fraction must be in [0, 1]")
         if self.seed_points < 0 or not self.seed_max_std > 0:
             raise ValueError("ObjectParams.seed_points must be >= 0 and seed_max_std positive")
+        if self.train_crop_radius < 0:
+            raise ValueError("ObjectParams.train_crop_radius must be >= 0 (0: full frames)")
         if self.mesh_max_faces < 100:
             raise ValueError("ObjectParams.mesh_max_faces must be at least 100")
 

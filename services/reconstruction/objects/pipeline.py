@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from PIL import Image
 
 from services.core.errors import StageError
 from services.reconstruction.align.gates import GateResult, failure_message
@@ -28,7 +29,7 @@ from services.reconstruction.objects.mesh import (
 )
 from services.reconstruction.objects.params import ObjectGates, ObjectParams, ObjectResult
 from services.reconstruction.objects.seed import hull_seed_points
-from services.reconstruction.objects.segment import Segmentation, segment_object
+from services.reconstruction.objects.segment import Segmentation, orbit_centre, segment_object
 from services.reconstruction.sfm import run_sfm
 from services.reconstruction.splat.colmap_data import colmap_training_data
 from services.reconstruction.splat.trainer import train_splats
@@ -141,6 +142,49 @@ def rendered_depths(splat: GaussianSet, cameras: Sequence[Camera], width: int = 
             depth[result.alpha.cpu().numpy() < 0.5] = 0.0
             out.append(depth)
     return out
+
+
+def object_crop_box(
+    cam: Camera, centre: np.ndarray, radius: float
+) -> tuple[int, int, int, int] | None:
+    """The pixel box (x0, y0, x1, y1, end exclusive) of `cam` around a sphere of `radius` at
+    `centre` (world frame, SfM units), clipped to the frame; None when the centre is behind
+    the camera or the box misses the frame."""
+    uv, z = cam.project(centre[None])
+    if not (z[0] > 0 and np.isfinite(uv).all()):
+        return None
+    (u, v), half = uv[0], radius * max(cam.fx, cam.fy) / float(z[0])
+    x0, y0 = max(0, int(np.floor(u - half))), max(0, int(np.floor(v - half)))
+    x1, y1 = min(cam.width, int(np.ceil(u + half)) + 1), min(cam.height, int(np.ceil(v + half)) + 1)
+    return (x0, y0, x1, y1) if x1 - x0 >= 8 and y1 - y0 >= 8 else None
+
+
+def object_crops(
+    image_paths: Sequence[Path], cameras: Sequence[Camera], radius: float, max_width: int
+) -> tuple[list[np.ndarray], list[Camera]]:
+    """Training views cut to the object: each frame cropped to object_crop_box around the
+    orbit centre, `radius` times the median camera distance to it (the whole frame where the
+    box misses), and resampled at the scale a max_width-wide frame has (the object keeps the
+    pixels it has on a full frame; the rest of the room is never drawn), with each camera's
+    principal point shifted and rescaled to match. Images (H, W, 3) float32 in [0, 1]."""
+    centre = orbit_centre(cameras)
+    reach = radius * float(np.median([np.linalg.norm(c.position - centre) for c in cameras]))
+    images, crops = [], []
+    for path, cam in zip(image_paths, cameras, strict=True):
+        box = object_crop_box(cam, centre, reach) or (0, 0, cam.width, cam.height)
+        scale = min(1.0, max_width / cam.width) if max_width else 1.0
+        with Image.open(path) as im:
+            part = im.convert("RGB").crop(box)
+        x0, y0, x1, y1 = box
+        size = (max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale)))
+        if size != part.size:
+            part = part.resize(size, Image.Resampling.BILINEAR)
+        cropped = Camera(
+            cam.fx, cam.fy, cam.cx - x0, cam.cy - y0, x1 - x0, y1 - y0, cam.world_from_camera
+        )
+        images.append(np.asarray(part, dtype=np.float32) / 255.0)
+        crops.append(cropped.scaled(*size))
+    return images, crops
 
 
 def _opacity(splat: GaussianSet) -> np.ndarray:
@@ -279,10 +323,17 @@ def reconstruct_object(
         count=params.seed_points, max_std=params.seed_max_std, seed=params.segmentation.seed,
     )  # fmt: skip
     report["hull_seeds"] = {"points": len(seeds.points), "candidates": seeds.candidates}
+    images, train_cameras, splat_params = data.image_paths, data.cameras, params.splat
+    if params.train_crop_radius > 0:
+        images, train_cameras = object_crops(
+            data.image_paths, data.cameras, params.train_crop_radius, params.splat.max_width
+        )
+        splat_params = dataclasses.replace(params.splat, max_width=0)  # resampled already
+    report["train_pixels"] = int(sum(c.width * c.height for c in train_cameras))
     trained = train_splats(
-        data.image_paths, data.cameras,
+        images, train_cameras,
         np.concatenate([data.points, seeds.points]), np.concatenate([data.colors, seeds.colors]),
-        params.splat,
+        splat_params,
     )  # fmt: skip
     timings["splat_s"] = time.perf_counter() - t
     report["splat"] = {k: v for k, v in trained.to_dict().items() if k not in ("history", "params")}
