@@ -74,11 +74,12 @@ def post_raw_upload(
     )
 
 
-def run_dream(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    """`dream ARGS...` in a child process with the suite's environment, output captured."""
+def run_dream(*args: str, timeout: float = 240, **env: str) -> subprocess.CompletedProcess:
+    """`dream ARGS...` in a child process with the suite's environment (plus `env`), output
+    captured."""
     return subprocess.run(
         [sys.executable, "-m", "services.cli", *args],
-        env=child_env(),
+        env=child_env(**env),
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -9,8 +9,6 @@ stage 624 s of it): slow."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import httpx
 import pytest
@@ -20,7 +18,8 @@ pytest.importorskip("pybullet")
 pytest.importorskip("lerobot")
 
 from tests.factories.object_job import GENERATION, TARGET_DEMOS, make_object_job_inputs
-from tests.integration.conftest import ROOT, child_env, wait_for
+from tests.integration.conftest import wait_for
+from tests.integration.helpers import run_dream
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(3600)]
 
@@ -87,14 +86,10 @@ def test_a_job_with_an_uploaded_mesh_and_an_object_video_runs_on_celery(
         assert r["metrics"]["captured_splats"]["banana"] > 0
 
     out = tmp_path / "pulled"
-    pulled = subprocess.run(
-        [sys.executable, "-m", "services.cli", "dataset", "pull", job_id, "--to", str(out)],
-        env=child_env(DREAM_API_URL=api.url, DREAM_API_KEY=tenant.key),
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=ROOT,
-    )
+    pulled = run_dream(
+        "dataset", "pull", job_id, "--to", str(out), timeout=300,
+        DREAM_API_URL=api.url, DREAM_API_KEY=tenant.key,
+    )  # fmt: skip
     assert pulled.returncode == 0, pulled.stderr
     dataset = LeRobotDataset(f"dream/{job_id}", root=out)
     assert dataset.num_episodes == TARGET_DEMOS

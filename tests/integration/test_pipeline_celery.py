@@ -8,8 +8,6 @@ count."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import httpx
@@ -20,7 +18,8 @@ pytest.importorskip("pybullet")
 pytest.importorskip("lerobot")
 
 from services.synthetic.capture import synthesize_capture
-from tests.integration.conftest import ROOT, child_env, wait_for
+from tests.integration.conftest import ROOT, wait_for
+from tests.integration.helpers import run_dream
 
 pytestmark = pytest.mark.e2e
 
@@ -106,14 +105,10 @@ def test_the_whole_dag_runs_on_celery_and_the_dataset_loads_in_lerobot(
     assert not set.intersection(*by_family.values()), by_family
 
     out = tmp_path / "pulled"
-    pulled = subprocess.run(
-        [sys.executable, "-m", "services.cli", "dataset", "pull", job_id, "--to", str(out)],
-        env=child_env(DREAM_API_URL=api.url, DREAM_API_KEY=tenant.key),
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=ROOT,
-    )
+    pulled = run_dream(
+        "dataset", "pull", job_id, "--to", str(out), timeout=300,
+        DREAM_API_URL=api.url, DREAM_API_KEY=tenant.key,
+    )  # fmt: skip
     assert pulled.returncode == 0, pulled.stderr
     info = json.loads((out / "meta" / "info.json").read_text())
     dataset = LeRobotDataset(f"dream/{job_id}", root=out)
