@@ -290,7 +290,7 @@ def _run_shard(
         settings=rt.settings,
     )
     scene, spec = load_scene_and_spec(ctx)
-    splats, _ = _scene_splats(ctx, scene, get_robot(scene.robot.name))
+    splats, _, _ = _scene_splats(ctx, scene, get_robot(scene.robot.name))
     features, fps = Twin.read_features(dataset)
     twin = Twin(scene, spec.rubric, splats, manifest.cameras, features, fps, manifest.instruction)
     device = resolve_device(request.get("device", "auto"))

@@ -32,7 +32,7 @@ def run_assemble(ctx: ShardContext) -> ShardOutcome:
     scene, spec = load_scene_and_spec(ctx)
     video = ctx.workdir / "video"
     ctx.store.get_file(ctx.upload_key, video)
-    splats, source = _scene_splats(ctx, scene, get_robot(scene.robot.name))
+    splats, source, _ = _scene_splats(ctx, scene, get_robot(scene.robot.name))
     check_episodes = ctx.manifest.generation.replay_check_episodes
 
     def replay_check(root) -> ReplayGate:

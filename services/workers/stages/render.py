@@ -19,7 +19,7 @@ from services.planner.tamp.demos import SourceDemo
 from services.reconstruction.decompose import load_decomposition
 from services.renderer.compose import SceneSplats, fallback_scene_splats
 from services.robots import get_robot
-from services.workers.job_objects import captured_object_splats, registered_objects
+from services.workers.job_objects import captured_object_splats
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
 from services.workers.stages.taskspec import load_scene_and_spec
 
@@ -44,13 +44,7 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
             f"render shard {ctx.shard}: no accepted episodes for it ({len(keys)} accepted)"
         )
     robot = get_robot(scene.robot.name)
-    splats, source = _scene_splats(ctx, scene, robot)
-    # Objects drawn with their object capture's splat: name -> Gaussians drawn.
-    captured = {
-        name: int(splats.objects[name].means.shape[0])
-        for name, obj in registered_objects(ctx).items()
-        if obj.splat is not None and name in splats.objects
-    }
+    splats, source, captured = _scene_splats(ctx, scene, robot)
     local = ctx.workdir / "episodes"
     local.mkdir(parents=True, exist_ok=True)
     demos = []
@@ -94,10 +88,11 @@ def run_render(ctx: ShardContext) -> ShardOutcome:
 
 def _scene_splats(
     ctx: ShardContext, scene: SceneDescription, robot: RobotConfig
-) -> tuple[SceneSplats, str]:
+) -> tuple[SceneSplats, str, dict[str, int]]:
     """The decomposed reconstruction (jobs/{job}/decompose/0/) when the job has one, else
     splats from meshes (a DAG without reconstruction, e.g. in tests); an object reconstructed
-    from its own video (the `object` stage) is drawn with that splat in either case."""
+    from its own video (the `object` stage) is drawn with that splat in either case. Also
+    returns those objects' Gaussian counts by name (the render metrics' captured_splats)."""
     # First: it registers the job's uploaded objects, which the mesh fallback samples.
     uploads = any(o.asset.startswith("upload:") for o in scene.objects)
     captured = captured_object_splats(ctx, scene) if uploads else {}
@@ -110,4 +105,5 @@ def _scene_splats(
         splats, source = fallback_scene_splats(scene, robot), "mesh fallback"
     if captured:  # `source` stays a key of the dataset card's RENDERERS
         splats = replace(splats, objects={**splats.objects, **captured})
-    return splats, source
+    counts = {name: int(g.means.shape[0]) for name, g in captured.items()}
+    return splats, source, counts
