@@ -27,6 +27,14 @@ def attempts_root(job_id: str) -> str:
     return f"attempts/{job_id}/"
 
 
+def parse_staging_key(key: str) -> tuple[str, str, int, int] | None:
+    """(job, stage, shard, attempt) of a key under staging_prefix, None for any other key."""
+    parts = key.split("/")
+    if len(parts) < 6 or parts[0] != "attempts" or not (parts[3] + parts[4]).isdigit():
+        return None
+    return parts[1], parts[2], int(parts[3]), int(parts[4])
+
+
 def shard_prefix(job_id: str, stage: str, shard: int) -> str:
     """The shard's published prefix (what downstream stages read): jobs/{job}/{stage}/{shard}/."""
     return stage_key(job_id, stage, shard) + "/"

@@ -33,6 +33,7 @@ from services.settings import get_settings
 from services.store import repo
 from services.store.db import is_postgres
 from services.store.models import Job, StageRun, utcnow
+from services.workers.attempt_outputs import parse_staging_key, staging_prefix
 from services.workers.webhooks import emit_dataset_published, emit_job_finished
 
 log = logging.getLogger(__name__)
@@ -913,11 +914,9 @@ def sweepable_staging(
     them). What SIGKILLed attempts of failed or succeeded jobs leave behind (a cancel deletes
     its own job's at once)."""
     staged: dict[tuple[str, str, int], set[int]] = {}
-    for key in keys:
-        parts = key.split("/")
-        if len(parts) < 6 or parts[0] != "attempts" or not (parts[3] + parts[4]).isdigit():
-            continue
-        staged.setdefault((parts[1], parts[2], int(parts[3])), set()).add(int(parts[4]))
+    for parsed in filter(None, map(parse_staging_key, keys)):
+        job, stage, shard, attempt = parsed
+        staged.setdefault((job, stage, shard), set()).add(attempt)
     job_ids = {job for job, _, _ in staged}
     if not job_ids:
         return []
@@ -932,7 +931,7 @@ def sweepable_staging(
     ).all()
     started = {(r.job_id, r.stage, r.shard): r.attempts for r in rows}
     return sorted(
-        f"attempts/{job}/{stage}/{shard}/{attempt}/"
+        staging_prefix(job, stage, shard, attempt)
         for (job, stage, shard), attempts in staged.items()
         if (job, stage, shard) in started
         for attempt in attempts
