@@ -40,16 +40,15 @@ def object_frame(
     the measured extents match `size_m` (meters): one value = the longest extent; three = the
     least-squares single scale over the sorted extents (the proportions are left to the
     extent gate). Extents are taken between the `percentile` and 100 - `percentile`
-    percentiles (stray Gaussians do not stretch them); z from the plane up."""
+    percentiles (stray Gaussians do not stretch them); z from the plane up; x along the longer side of the footprint's smallest box
+    (footprint_axis), y across it."""
     n = plane.normal
     helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(n, helper)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     flat = np.stack([points @ e1, points @ e2], axis=1)
-    cov = np.cov((flat - flat.mean(0)).T)
-    _, vecs = np.linalg.eigh(cov)
-    major = vecs[:, -1]
+    major = footprint_axis(flat, percentile)
     x_axis = major[0] * e1 + major[1] * e2
     y_axis = np.cross(n, x_axis)
     rot = np.stack([x_axis, y_axis, n])  # rows: object axes in SfM coordinates
@@ -65,6 +64,30 @@ def object_frame(
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = rot, t
     return ObjectFrame(pose, scale, tuple(float(v) for v in scale * extent))
+
+
+def footprint_axis(
+    flat: npt.NDArray[np.float64], percentile: float = 0.5, step_deg: float = 1.0
+) -> npt.NDArray[np.float64]:
+    """The unit 2-vector along the longer side of the smallest-area box around the footprint
+    points (N, 2), extents between the `percentile` and 100 - `percentile` percentiles, over
+    headings every step_deg in a quarter turn. The footprint's principal axis is no heading
+    for a square or round one (its covariance is isotropic): block seed 103's was 17 deg off
+    its faces, the box along it 52 mm wide for a 40 mm block, and the scale from it 0.82 of
+    the truth."""
+    angles = np.radians(np.arange(0.0, 90.0, step_deg))
+    dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    along = flat @ dirs.T  # (N, A): coordinate along each heading
+    across = flat @ np.stack([-dirs[:, 1], dirs[:, 0]], axis=1).T
+
+    def spread(values: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        lo, hi = np.percentile(values, [percentile, 100 - percentile], axis=0)
+        return hi - lo
+
+    a, b = spread(along), spread(across)
+    best = int(np.argmin(a * b))
+    d = dirs[best]
+    return d if a[best] >= b[best] else np.array([-d[1], d[0]])
 
 
 def metric_scale(extent: npt.NDArray[np.float64], size_m: Sequence[float]) -> float:

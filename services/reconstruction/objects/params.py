@@ -126,7 +126,10 @@ class ObjectParams:
     support (objects.seed: SfM leaves a weakly textured object almost without points, 0 =
     off); seed_max_std: their colour consistency bound across views. max_scale_fraction:
     the object splat's Gaussians are capped at this fraction of its longest extent (0 =
-    off; measured on banana seed 101: silhouette IoU 0.890 -> 0.905).
+    off; measured on banana seed 101: silhouette IoU 0.890 -> 0.905; on the saved splats of
+    banana 101 / peach 102 / block 103, IoU at 0: 0.905 / 0.900 / 0.947, 0.03: 0.917 / 0.908 /
+    0.871 (the block's uniform faces are a few large Gaussians: capped, they leave holes),
+    0.04: 0.910 / 0.907 / 0.908, 0.05: 0.900 / 0.905 / 0.926).
     train_crop_radius: the splat trains on each frame cropped to a sphere of this many median
     camera distances around the orbit centre (the object and the support next to it; 0 = full
     frames): on banana seed 101, 0.3 keeps 36 % of the pixels, 1200 iterations 0.46 -> 0.22 s
@@ -138,7 +141,11 @@ class ObjectParams:
     enclosed voids are filled). Measured on the seed-102 peach / seed-101 banana splats:
     depth in 1 view, silhouette in 1: Chamfer 5.1 % / 0.84 %, volume 0.83 / 0.95;
     silhouettes only in 2: 3.9 % / 0.81 %, 0.98 / 1.05 (the peach splat misses pieces of its
-    near surface; the depth there is the far side's and carved the inside away).
+    near surface; the depth there is the far side's and carved the inside away). Depth in
+    48 of the 64 views (only what nearly every view sees in front of the surface): the
+    block's visual hull keeps a roof over its top face that no silhouette from a 30-degree
+    orbit removes; on the saved block 103 splat Chamfer 3.6 % -> 3.1 %, volume 1.03 -> 0.98,
+    peach 102 and banana 101 unchanged (8 views: block volume 0.75, 16: 0.84, 32: 0.98).
     Saved into report.json for provenance."""
 
     frames: FrameSamplingParams = field(
@@ -150,12 +157,12 @@ class ObjectParams:
     gates: ObjectGates = field(default_factory=ObjectGates)
     seed_points: int = 4000
     seed_max_std: float = 0.07
-    max_scale_fraction: float = 0.03
+    max_scale_fraction: float = 0.04
     train_crop_radius: float = 0.3
     mesh_method: MeshMethod = "carve"
     mesh_resolution: int = 96
     carve_min_free_views: int = 2
-    carve_depth_views: int = 0
+    carve_depth_views: int = 48
     mesh_depth: int = 7
     mesh_max_faces: int = 2000
     collision_timeout_s: float = 300.0

@@ -32,6 +32,23 @@ def test_a_box_in_an_arbitrary_sfm_frame_comes_back_resting_and_metric():
     np.testing.assert_allclose((local.min(0) + local.max(0))[:2] / 2, 0.0, atol=2e-3)
 
 
+@pytest.mark.parametrize("yaw_deg", [17.0, 30.0, 45.0])
+def test_a_cube_is_measured_along_its_faces_at_any_heading(yaw_deg):
+    # A square footprint has no principal axis; measured along the wrong heading the box
+    # around it is up to 41 % wider, and the scale follows (block seed 103: 0.82).
+    rng = np.random.default_rng(5)
+    t = np.radians(yaw_deg)
+    yaw = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+    cube = box_surface_points((0.04, 0.04, 0.04), rng, 6000) @ yaw.T
+    sfm, rot = _tilted(cube, scale=2.0)
+    normal = rot @ [0.0, 0.0, 1.0]
+    plane = SupportPlane(normal, float(-normal @ [0.3, -0.2, 1.0]), 0)
+    frame = object_frame(sfm, plane, (0.04, 0.04, 0.04))
+    np.testing.assert_allclose(frame.scale, 0.5, rtol=0.02)
+    np.testing.assert_allclose(frame.extent_m, (0.04, 0.04, 0.04), rtol=0.03)
+    assert extent_ratio_error(frame.extent_m, (0.04, 0.04, 0.04)) < 0.03
+
+
 def test_metric_scale_from_one_or_three_lengths():
     extent = np.array([2.0, 1.0, 0.5])
     assert metric_scale(extent, (0.4,)) == pytest.approx(0.2)
