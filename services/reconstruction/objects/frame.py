@@ -40,8 +40,8 @@ def object_frame(
     the measured extents match `size_m` (meters): one value = the longest extent; three = the
     least-squares single scale over the sorted extents (the proportions are left to the
     extent gate). Extents are taken between the `percentile` and 100 - `percentile`
-    percentiles (stray Gaussians do not stretch them); z from the plane up; x along the longer side of the footprint's smallest box
-    (footprint_axis), y across it."""
+    percentiles (stray Gaussians do not stretch them); z from the plane up; x along the
+    longer side of the footprint's smallest box (footprint_axis), y across it."""
     n = plane.normal
     helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(n, helper)
