@@ -31,17 +31,28 @@ TARGETS = {
 }
 
 
-def run_one(name: str, seed: int, work: Path, duration_s: float) -> dict:
+def run_one(name: str, seed: int, work: Path, duration_s: float, reuse: bool = False) -> dict:
     t0 = time.perf_counter()
-    capture = synthesize_object_capture(
-        name, work / name / "capture", seed=seed, duration_s=duration_s
+    video, truth_path = (
+        work / name / "capture" / "capture.mp4",
+        work / name / "capture" / "ground_truth.json",
     )
+    if not (reuse and video.exists() and truth_path.exists()):
+        capture = synthesize_object_capture(
+            name, work / name / "capture", seed=seed, duration_s=duration_s
+        )
+        video, truth_path = capture.video, capture.ground_truth
     capture_s = time.perf_counter() - t0
-    truth = json.loads(capture.ground_truth.read_text())
+    truth = json.loads(truth_path.read_text())
     out = work / name / "object"
-    row: dict = {"object": name, "seed": seed, "capture_s": round(capture_s, 1)}
+    row: dict = {
+        "object": name,
+        "seed": seed,
+        "capture_s": round(capture_s, 1),
+        "reused_work": reuse,
+    }
     try:
-        result = reconstruct_object(capture.video, tuple(truth["size_m"]), out)
+        result = reconstruct_object(video, tuple(truth["size_m"]), out, reuse_work=reuse)
     except StageError as exc:
         return row | {"passed": False, "reason": str(exc)}
     row |= {
@@ -57,7 +68,8 @@ def run_one(name: str, seed: int, work: Path, duration_s: float) -> dict:
         metrics = write_truth_metrics(out, truth)
         row |= metrics
         row["meets"] = {
-            "fixed_cost": row["fixed_cost_s"] <= TARGETS["fixed_cost_s"],
+            # Reused work skips SfM and training: its cost says nothing about the target.
+            "fixed_cost": None if reuse else row["fixed_cost_s"] <= TARGETS["fixed_cost_s"],
             "chamfer": metrics["chamfer_fraction"] <= TARGETS["chamfer_fraction"],
             "volume": abs(metrics["volume_ratio"] - 1) <= TARGETS["volume_ratio_error"],
             "silhouette_iou": metrics["silhouette_iou"] >= TARGETS["silhouette_iou"],
@@ -71,11 +83,17 @@ def main() -> None:
     parser.add_argument("--duration-s", type=float, default=15.0)
     parser.add_argument("--work", type=Path, default=ROOT / "build" / "bench" / "objects_work")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench" / "objects.json")
+    parser.add_argument(
+        "--reuse-work", action="store_true",
+        help="keep the captures, SfM models and trained splats an earlier run left in --work and "
+        "run only the segmentation, meshing and collision again (for tuning those settings; "
+        "the fixed cost then excludes SfM and training)",
+    )  # fmt: skip
     args = parser.parse_args()
     machine = machine_info()
     rows = []
     for name in args.objects:
-        row = run_one(name, SEEDS[name], args.work, args.duration_s)
+        row = run_one(name, SEEDS[name], args.work, args.duration_s, args.reuse_work)
         print(json.dumps(row, default=str), flush=True)
         rows.append(row)
     machine["load_average_at_end"] = os.getloadavg()

@@ -35,13 +35,18 @@ def object_frame(
     size_m: Sequence[float],
     *,
     percentile: float = 0.5,
+    covariances: npt.NDArray[np.float64] | None = None,
+    reach_sigmas: float = 0.0,
 ) -> ObjectFrame:
     """The object frame of the object's points (N, 3, SfM frame) resting on `plane`, scaled so
     the measured extents match `size_m` (meters): one value = the longest extent; three = the
     least-squares single scale over the sorted extents (the proportions are left to the
     extent gate). Extents are taken between the `percentile` and 100 - `percentile`
     percentiles (stray Gaussians do not stretch them); z from the plane up; x along the
-    longer side of the footprint's smallest box (footprint_axis), y across it."""
+    longer side of the footprint's smallest box (footprint_axis), y across it. With the
+    points' covariances (N, 3, 3) each point reaches `reach_sigmas` of its standard deviation
+    along an axis beyond its centre: a splat's surface Gaussians sit inside the surface
+    they draw (peach seed 102: median 1.7 mm inside, the extent 5 % short on centres)."""
     n = plane.normal
     helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(n, helper)
@@ -53,12 +58,17 @@ def object_frame(
     y_axis = np.cross(n, x_axis)
     rot = np.stack([x_axis, y_axis, n])  # rows: object axes in SfM coordinates
     local = points @ rot.T
-    lo = np.percentile(local[:, :2], percentile, axis=0)
-    hi = np.percentile(local[:, :2], 100 - percentile, axis=0)
+    reach = np.zeros_like(local)
+    if covariances is not None and reach_sigmas > 0:
+        # The standard deviation along each object axis a: sqrt(a^T Sigma a).
+        variances = np.einsum("ai,nij,aj->na", rot, covariances, rot)
+        reach = reach_sigmas * np.sqrt(np.maximum(variances, 0.0))
+    lo = np.percentile(local[:, :2] - reach[:, :2], percentile, axis=0)
+    hi = np.percentile(local[:, :2] + reach[:, :2], 100 - percentile, axis=0)
     centre_xy = (lo + hi) / 2
     # The plane n . x + d = 0 is z = -d in these coordinates.
     t = np.array([-centre_xy[0], -centre_xy[1], plane.offset])
-    top = float(np.percentile(local[:, 2] + plane.offset, 100 - percentile))
+    top = float(np.percentile(local[:, 2] + reach[:, 2] + plane.offset, 100 - percentile))
     extent = np.array([hi[0] - lo[0], hi[1] - lo[1], max(top, 1e-12)])
     scale = metric_scale(extent, size_m)
     pose = np.eye(4)

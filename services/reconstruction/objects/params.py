@@ -129,7 +129,18 @@ class ObjectParams:
     off; measured on banana seed 101: silhouette IoU 0.890 -> 0.905; on the saved splats of
     banana 101 / peach 102 / block 103, IoU at 0: 0.905 / 0.900 / 0.947, 0.03: 0.917 / 0.908 /
     0.871 (the block's uniform faces are a few large Gaussians: capped, they leave holes),
-    0.04: 0.910 / 0.907 / 0.908, 0.05: 0.900 / 0.905 / 0.926).
+    0.04: 0.910 / 0.907 / 0.908, 0.05: 0.900 / 0.905 / 0.926). cap_rim_only: cap only the
+    Gaussians whose principal axes reach outside the carved occupancy at 2 sigma
+    (pipeline.reaching_outside; "carve" meshes only): at 0.03 on those splats 0.909 / 0.906 /
+    0.937, on a second training of the same captures (training is not bit-reproducible:
+    threaded reductions) 0.892 / 0.913 / 0.889 where capping all at 0.04 gave 0.893 / 0.912 /
+    0.876.
+    extent_reach_sigmas: the measured extents (hence the scale) reach this many standard
+    deviations of each Gaussian beyond its centre (objects.frame.object_frame; 0 = centres,
+    the default): volume ratio at 0 -> 1 on the first splats banana 1.056 -> 0.964, peach
+    1.160 -> 1.109, block 0.982 -> 0.954; on the second training banana 0.955 -> 0.884,
+    peach 1.148 -> 1.093, block 0.904 -> 0.860: it helps the peach (whose surface Gaussians
+    sit ~1.7 mm inside its skin) and hurts the others, so it is off.
     train_crop_radius: the splat trains on each frame cropped to a sphere of this many median
     camera distances around the orbit centre (the object and the support next to it; 0 = full
     frames): on banana seed 101, 0.3 keeps 36 % of the pixels, 1200 iterations 0.46 -> 0.22 s
@@ -157,8 +168,10 @@ class ObjectParams:
     gates: ObjectGates = field(default_factory=ObjectGates)
     seed_points: int = 4000
     seed_max_std: float = 0.07
-    max_scale_fraction: float = 0.04
+    max_scale_fraction: float = 0.03
     train_crop_radius: float = 0.3
+    extent_reach_sigmas: float = 0.0
+    cap_rim_only: bool = True
     mesh_method: MeshMethod = "carve"
     mesh_resolution: int = 96
     carve_min_free_views: int = 2
@@ -178,6 +191,8 @@ class ObjectParams:
             raise ValueError("ObjectParams.mesh_depth must be in [4, 10]")
         if not 0 <= self.max_scale_fraction <= 1:
             raise ValueError("ObjectParams.max_scale_fraction must be in [0, 1]")
+        if self.extent_reach_sigmas < 0:
+            raise ValueError("ObjectParams.extent_reach_sigmas must be >= 0")
         if self.seed_points < 0 or not self.seed_max_std > 0:
             raise ValueError("ObjectParams.seed_points must be >= 0 and seed_max_std positive")
         if self.train_crop_radius < 0:

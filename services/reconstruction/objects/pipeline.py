@@ -30,10 +30,19 @@ from services.reconstruction.objects.mesh import (
 from services.reconstruction.objects.params import ObjectGates, ObjectParams, ObjectResult
 from services.reconstruction.objects.seed import hull_seed_points
 from services.reconstruction.objects.segment import Segmentation, orbit_centre, segment_object
-from services.reconstruction.sfm import run_sfm
+from services.reconstruction.sfm import load_sfm_result, run_sfm
 from services.reconstruction.splat.colmap_data import colmap_training_data
 from services.reconstruction.splat.trainer import train_splats
-from services.renderer import Camera, GaussianSet, render, subset, transform_gaussians, write_ply
+from services.renderer import (
+    Camera,
+    GaussianSet,
+    read_ply,
+    render,
+    subset,
+    transform_gaussians,
+    write_ply,
+)
+from services.renderer.gaussians import quaternion_to_matrix
 
 # progress(fraction of the work done in [0, 1], what it is doing)
 Progress = Callable[[float, str], None]
@@ -187,6 +196,13 @@ def object_crops(
     return images, crops
 
 
+def covariances(splat: GaussianSet) -> np.ndarray:
+    """Each Gaussian's covariance (N, 3, 3, float64): R diag(s^2) R^T."""
+    rot = quaternion_to_matrix(splat.rotations.detach().double()).cpu().numpy()
+    var = np.exp(2 * splat.log_scales.detach().double().cpu().numpy())
+    return np.einsum("nij,nj,nkj->nik", rot, var, rot)
+
+
 def _opacity(splat: GaussianSet) -> np.ndarray:
     return torch.sigmoid(splat.opacity_logits).detach().cpu().numpy().astype(np.float64)
 
@@ -227,13 +243,44 @@ def support_like(
     return low & (vertical >= min_cos)
 
 
-def cap_scales(splat: GaussianSet, max_scale_m: float) -> GaussianSet:
+def cap_scales(
+    splat: GaussianSet, max_scale_m: float, which: np.ndarray | None = None
+) -> GaussianSet:
     """The splat with every Gaussian's standard deviations capped at max_scale_m (none when
-    0): the few large ones trained on the object's rim widen its outline."""
+    0), or only those of the Gaussians `which` (bool (N,)) marks: the few large ones trained
+    on the object's rim widen its outline."""
     if max_scale_m <= 0:
         return splat
-    capped = torch.clamp(splat.log_scales.detach(), max=float(np.log(max_scale_m)))
+    scales = splat.log_scales.detach()
+    capped = torch.clamp(scales, max=float(np.log(max_scale_m)))
+    if which is not None:
+        capped = torch.where(torch.as_tensor(which)[:, None], capped, scales)
     return dataclasses.replace(splat, log_scales=capped)
+
+
+def reaching_outside(
+    splat: GaussianSet,
+    occupied: np.ndarray,
+    origin: np.ndarray,
+    voxel: float,
+    *,
+    sigmas: float = 2.0,
+) -> np.ndarray:
+    """Per Gaussian (object frame), whether the ends of its principal axes at `sigmas`
+    standard deviations fall outside the carved occupancy (grown by a voxel): what draws
+    beyond the object's visual hull. A uniform face's few large flat Gaussians lie along the
+    surface and stay inside (block seed 103: capping every Gaussian left holes in its
+    faces, silhouette IoU 0.947 -> 0.871)."""
+    rot = quaternion_to_matrix(splat.rotations.detach().double()).cpu().numpy()
+    std = np.exp(splat.log_scales.detach().double().cpu().numpy())
+    means = splat.means.detach().double().cpu().numpy()
+    outside = np.zeros(len(means), dtype=bool)
+    for axis in range(3):
+        offset = sigmas * rot[:, :, axis] * std[:, axis : axis + 1]
+        for sign in (1.0, -1.0):
+            ends = means + sign * offset
+            outside |= ~inside_occupancy(ends, occupied, origin, voxel)
+    return outside
 
 
 def object_camera(cam: Camera, frame: ObjectFrame) -> Camera:
@@ -267,6 +314,7 @@ def reconstruct_object(
     params: ObjectParams | None = None,
     *,
     progress: Progress = _quiet,
+    reuse_work: bool = False,
 ) -> ObjectResult:
     """Reconstruct the object filmed in `video` (alone on a flat surface, filmed around it) at
     size `size_m` (meters: its longest extent, or all three) into out_dir: splat.ply and
@@ -277,7 +325,9 @@ def reconstruct_object(
     Returns passed False with the failed gates' reasons (registered frames, watertightness,
     extent proportions). Raises StageError when no object separates from the support
     (report.json written first), InvalidInput on an unreadable video, ValueError on a bad
-    size_m."""
+    size_m. reuse_work: take the SfM model and trained splat an earlier call left under
+    out_dir/work (the segmentation, meshing and collision run again with `params`: how
+    bench/objects.py --reuse-work measures those settings without retraining)."""
     params = params or ObjectParams()
     size = tuple(float(v) for v in size_m)
     if len(size) not in (1, 3) or not all(v > 0 for v in size):
@@ -307,7 +357,12 @@ def reconstruct_object(
     n_frames = len(ingest.report.frames)
     t = time.perf_counter()
     progress(0.08, f"SfM on {n_frames} frames")
-    sfm = run_sfm(frames_dir, work / "sfm", params=params.sfm)
+    saved_splat = work / "scene_splat.ply"
+    reuse = reuse_work and saved_splat.exists() and (work / "sfm" / "sfm_report.json").exists()
+    if reuse:
+        sfm = load_sfm_result(work / "sfm", frames_dir)
+    else:
+        sfm = run_sfm(frames_dir, work / "sfm", params=params.sfm)
     timings["sfm_s"] = time.perf_counter() - t
     registered = sfm.report.registered if sfm.success else 0
     gates.append(registered_gate(params.gates, registered, n_frames))
@@ -330,17 +385,24 @@ def reconstruct_object(
         )
         splat_params = dataclasses.replace(params.splat, max_width=0)  # resampled already
     report["train_pixels"] = int(sum(c.width * c.height for c in train_cameras))
-    trained = train_splats(
-        images, train_cameras,
-        np.concatenate([data.points, seeds.points]), np.concatenate([data.colors, seeds.colors]),
-        splat_params,
-    )  # fmt: skip
+    if reuse:
+        splat = read_ply(saved_splat)
+        report["splat"] = {"reused": str(saved_splat)}
+    else:
+        trained = train_splats(
+            images, train_cameras,
+            np.concatenate([data.points, seeds.points]),
+            np.concatenate([data.colors, seeds.colors]),
+            splat_params,
+        )  # fmt: skip
+        report["splat"] = {
+            k: v for k, v in trained.to_dict().items() if k not in ("history", "params")
+        }
+        if not trained.success:
+            return finish(False, f"splat training failed: {trained.reason}")
+        splat = trained.gaussians
+        write_ply(splat, saved_splat)  # the whole capture, SfM frame
     timings["splat_s"] = time.perf_counter() - t
-    report["splat"] = {k: v for k, v in trained.to_dict().items() if k not in ("history", "params")}
-    if not trained.success:
-        return finish(False, f"splat training failed: {trained.reason}")
-    splat = trained.gaussians
-    write_ply(splat, work / "scene_splat.ply")  # the whole capture, SfM frame: for debugging
     t = time.perf_counter()
     progress(0.8, "separating the object from the support")
     cameras = data.cameras
@@ -362,7 +424,11 @@ def reconstruct_object(
             gates[-1].message if seg.plane else f"{NO_OBJECT}: no support plane found: {FILM_HINT}",
         )
         raise StageError(result.reason)
-    frame = object_frame(means[seg.kept], seg.plane, size)
+    frame = object_frame(
+        means[seg.kept], seg.plane, size,
+        covariances=covariances(subset(splat, torch.as_tensor(seg.kept))),
+        reach_sigmas=params.extent_reach_sigmas,
+    )  # fmt: skip
     gates.append(extent_gate(params.gates, frame.extent_m, size))
     obj_splat = object_splat(
         splat, seg, frame,
@@ -386,11 +452,14 @@ def reconstruct_object(
         inside = inside_occupancy(obj_splat.means.detach().cpu().numpy(), occupied, origin, voxel)
         report["floaters_cropped"] = int((~inside).sum())
         obj_splat = subset(obj_splat, torch.as_tensor(np.flatnonzero(inside)))
+        rim = reaching_outside(obj_splat, occupied, origin, voxel) if params.cap_rim_only else None
+        report["rim_capped"] = None if rim is None else int(rim.sum())
     else:
+        rim = None
         mesh = poisson_object_mesh(
             frame.apply(means[seg.kept]), depth=params.mesh_depth, max_faces=params.mesh_max_faces
         )
-    obj_splat = cap_scales(obj_splat, params.max_scale_fraction * max(frame.extent_m))
+    obj_splat = cap_scales(obj_splat, params.max_scale_fraction * max(frame.extent_m), rim)
     splat_ply = Path(write_ply(obj_splat, out_dir / "splat.ply"))
     visual = out_dir / "visual.obj"
     write_obj(visual, mesh.vertices, mesh.faces)

@@ -17,7 +17,12 @@ from services.reconstruction.objects.mesh import (
     inside_occupancy,
 )
 from services.reconstruction.objects.params import ObjectParams
-from services.reconstruction.objects.pipeline import cap_scales, object_camera, support_like
+from services.reconstruction.objects.pipeline import (
+    cap_scales,
+    object_camera,
+    reaching_outside,
+    support_like,
+)
 from services.reconstruction.objects.segment import SupportPlane
 from services.renderer import Camera, GaussianSet, mesh_to_gaussians
 from tests.unit.reconstruction.objects.conftest import make_ring_cameras
@@ -117,6 +122,28 @@ def test_cap_scales_bounds_every_gaussian_and_keeps_the_small_ones(box_splat_and
         ObjectParams(max_scale_fraction=1.5)
     with pytest.raises(ValueError, match="seed_points"):
         ObjectParams(seed_points=-1)
+
+
+def test_only_gaussians_reaching_out_of_the_hull_are_capped():
+    # A flat Gaussian lying on a face stays inside the carved box whatever its size; one as
+    # wide standing off the face reaches out of it and is the only one capped.
+    occupied = np.zeros((40, 40, 40), dtype=bool)
+    occupied[5:35, 5:35, 0:30] = True  # a 30 mm cube of 1 mm voxels, origin at 0
+    origin, voxel = np.zeros(3), 0.001
+    flat_on_top = [0.02, 0.02, 0.0295]
+    tilted_out = [0.02, 0.02, 0.025]
+    means = torch.tensor([flat_on_top, tilted_out], dtype=torch.float32)
+    # Both 6 mm along two axes and 0.2 mm thin; the second turned 90 deg about x, so one
+    # of its wide axes is vertical and reaches 12 mm up at 2 sigma, 7 mm above the top.
+    log_scales = torch.log(torch.tensor([[0.006, 0.006, 0.0002]] * 2))
+    half = float(np.sqrt(0.5))
+    rotations = torch.tensor([[1.0, 0.0, 0.0, 0.0], [half, half, 0.0, 0.0]])
+    splat = GaussianSet(means, log_scales, rotations, torch.zeros(2), torch.zeros(2, 1, 3))
+    rim = reaching_outside(splat, occupied, origin, voxel)
+    assert rim.tolist() == [False, True]
+    capped = torch.exp(cap_scales(splat, 0.002, rim).log_scales)
+    torch.testing.assert_close(capped[0], torch.exp(log_scales[0]))
+    assert float(capped[1].max()) <= 0.002 * (1 + 1e-6)
 
 
 def test_a_hole_in_the_near_surface_carves_the_inside_only_by_depth(box_splat_and_cameras):
