@@ -157,8 +157,8 @@ class SplatTrainParams:
         smoke: 400 iterations, 320 px wide, up to 20k Gaussians: the suite's whole-DAG runs and
         quick looks (the splat reaches ~22 dB held-out, above the 18 dB gate, not a twin to
         train policies on). demo: 1500 iterations, 320 px wide, up to 50k Gaussians.
-        default: 3000 iterations, 320 px, up to 100k (the issue's CPU budget). quality: 7000 iterations, 640 px, up to
-        300k (meant for gsplat on CUDA; hours on the CPU).
+        default: 3000 iterations, 320 px, up to 100k (the issue's CPU budget). quality: 7000
+        iterations, 640 px, up to 300k (meant for gsplat on CUDA; hours on the CPU).
         demo and default never reset opacities: measured on a 60-frame synthetic capture of
         block_into_bowl (bench/splat_train.py, 320x240, 1 thread), a reset at 600 of 1500
         iterations ended at 24.9 dB held-out against 30.3 dB without, and one at 1000 of
