@@ -307,6 +307,29 @@ def _write_report(out_dir: Path, body: dict[str, Any]) -> Path:
     return path
 
 
+def _train_capture_splat(data, params: ObjectParams, report: dict[str, Any]):
+    """The whole capture's splat (SfM frame), seeded from the SfM points and the
+    photo-consistent hull, trained on views cropped to the object (train_crop_radius);
+    records the seeds and training pixels in `report`."""
+    seeds = hull_seed_points(
+        data.points, data.cameras, data.image_paths,
+        count=params.seed_points, max_std=params.seed_max_std, seed=params.segmentation.seed,
+    )  # fmt: skip
+    report["hull_seeds"] = {"points": len(seeds.points), "candidates": seeds.candidates}
+    images, train_cameras, splat_params = data.image_paths, data.cameras, params.splat
+    if params.train_crop_radius > 0:
+        images, train_cameras = object_crops(
+            data.image_paths, data.cameras, params.train_crop_radius, params.splat.max_width
+        )
+        splat_params = dataclasses.replace(params.splat, max_width=0)  # resampled already
+    report["train_pixels"] = int(sum(c.width * c.height for c in train_cameras))
+    return train_splats(
+        images, train_cameras,
+        np.concatenate([data.points, seeds.points]), np.concatenate([data.colors, seeds.colors]),
+        splat_params,
+    )  # fmt: skip
+
+
 def reconstruct_object(
     video: Path,
     size_m: tuple[float, ...],
@@ -373,28 +396,11 @@ def reconstruct_object(
     t = time.perf_counter()
     progress(0.25, "training the splat")
     data = colmap_training_data(model, frames_dir)
-    seeds = hull_seed_points(
-        data.points, data.cameras, data.image_paths,
-        count=params.seed_points, max_std=params.seed_max_std, seed=params.segmentation.seed,
-    )  # fmt: skip
-    report["hull_seeds"] = {"points": len(seeds.points), "candidates": seeds.candidates}
-    images, train_cameras, splat_params = data.image_paths, data.cameras, params.splat
-    if params.train_crop_radius > 0:
-        images, train_cameras = object_crops(
-            data.image_paths, data.cameras, params.train_crop_radius, params.splat.max_width
-        )
-        splat_params = dataclasses.replace(params.splat, max_width=0)  # resampled already
-    report["train_pixels"] = int(sum(c.width * c.height for c in train_cameras))
     if reuse:
         splat = read_ply(saved_splat)
         report["splat"] = {"reused": str(saved_splat)}
     else:
-        trained = train_splats(
-            images, train_cameras,
-            np.concatenate([data.points, seeds.points]),
-            np.concatenate([data.colors, seeds.colors]),
-            splat_params,
-        )  # fmt: skip
+        trained = _train_capture_splat(data, params, report)
         report["splat"] = {
             k: v for k, v in trained.to_dict().items() if k not in ("history", "params")
         }
@@ -426,7 +432,11 @@ def reconstruct_object(
         raise StageError(result.reason)
     frame = object_frame(
         means[seg.kept], seg.plane, size,
-        covariances=covariances(subset(splat, torch.as_tensor(seg.kept))),
+        covariances=(
+            covariances(subset(splat, torch.as_tensor(seg.kept)))
+            if params.extent_reach_sigmas > 0
+            else None
+        ),
         reach_sigmas=params.extent_reach_sigmas,
     )  # fmt: skip
     gates.append(extent_gate(params.gates, frame.extent_m, size))
