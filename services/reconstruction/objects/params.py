@@ -132,13 +132,13 @@ class ObjectParams:
     0.04: 0.910 / 0.907 / 0.908, 0.05: 0.900 / 0.905 / 0.926). cap_rim_only: cap only the
     Gaussians whose principal axes reach outside the carved occupancy at 2 sigma
     (pipeline.reaching_outside; "carve" meshes only): at 0.03 on those splats 0.909 / 0.906 /
-    0.937, on a second training of the same captures (training is not bit-reproducible:
-    threaded reductions) 0.892 / 0.913 / 0.889 where capping all at 0.04 gave 0.893 / 0.912 /
+    0.937, on a second run of the same captures (its SfM one point off, the splat trained
+    from it different) 0.892 / 0.913 / 0.889 where capping all at 0.04 gave 0.893 / 0.912 /
     0.876.
     extent_reach_sigmas: the measured extents (hence the scale) reach this many standard
     deviations of each Gaussian beyond its centre (objects.frame.object_frame; 0 = centres,
     the default): volume ratio at 0 -> 1 on the first splats banana 1.056 -> 0.964, peach
-    1.160 -> 1.109, block 0.982 -> 0.954; on the second training banana 0.955 -> 0.884,
+    1.160 -> 1.109, block 0.982 -> 0.954; on the second run banana 0.955 -> 0.884,
     peach 1.148 -> 1.093, block 0.904 -> 0.860: it helps the peach (whose surface Gaussians
     sit ~1.7 mm inside its skin) and hurts the others, so it is off.
     train_crop_radius: the splat trains on each frame cropped to a sphere of this many median
