@@ -54,8 +54,11 @@ class SfmParams:
     deterministic: match and map on one thread. Measured with pycolmap 4.2.1: with two
         matching threads the surviving matches change from run to run (a few points and
         millimetres of camera drift); single-threaded, the same frames give the same points
-        and poses within about 1e-4 model units (0.03 mm here). Extraction is reproducible
-        on any thread count; matching and mapping are about a third of the time.
+        and poses within about 1e-4 model units (0.03 mm here). Extraction is not quite
+        reproducible on two threads: 64 frames of block seed 103's object capture gave 1374
+        and 1377 points in two runs, 1377 and 1377 with num_threads=1 (22.8 s against 16.3 s
+        at load 4); the object stage uses one thread. Matching and mapping are about a third
+        of the time.
     seed: the mapper's random seed.
     max_trajectory_jump: a registered frame whose camera centre or view direction is more
         than this many typical deviations off the trajectory through its neighbours is

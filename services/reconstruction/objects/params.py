@@ -145,6 +145,9 @@ class ObjectParams:
     camera distances around the orbit centre (the object and the support next to it; 0 = full
     frames): on banana seed 101, 0.3 keeps 36 % of the pixels, 1200 iterations 0.46 -> 0.22 s
     a step (load 2-6 / 6-7), the object cluster 530 -> 761 Gaussians, IoU 0.907 -> 0.913.
+    sfm: one thread, so the same capture gives the same model and the same splat (on two
+    threads SIFT extraction is not reproducible: one point of 1377 differed between two runs
+    and the splats trained from them drifted apart, silhouette IoU 0.937 vs 0.889 on block).
     frames: 64 sampled frames (block seed 103, 480 px, 160-430 SIFT features a frame: 40 split
     SfM into two models, 24 of 40 registered; 64 register all in one model).
     carve_min_free_views / carve_depth_views: carving frees a voxel outside the silhouette
@@ -162,7 +165,7 @@ class ObjectParams:
     frames: FrameSamplingParams = field(
         default_factory=lambda: FrameSamplingParams(frame_count=64, max_side=480)
     )
-    sfm: SfmParams = field(default_factory=SfmParams)
+    sfm: SfmParams = field(default_factory=lambda: SfmParams(num_threads=1))
     splat: SplatTrainParams = field(default_factory=object_splat_preset)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     gates: ObjectGates = field(default_factory=ObjectGates)
