@@ -111,6 +111,7 @@ def run_render(
         size=(params.width, params.height),
         background_rgb=BACKGROUND_RGB,
         static_background=True,  # the fixed camera's background rendered once per shard
+        images_only=True,  # the float32 vectorised blend (`render`'s images_only)
     )
     total = sum(len(d) for d in inputs.episodes)
     done = 0

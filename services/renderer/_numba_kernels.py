@@ -428,6 +428,135 @@ def blend_forward(
                 out_count[py, px] = count[lp]
 
 
+@njit(cache=True, fastmath=FAST, error_model="numpy")
+def _exp_half_neg32(q):
+    """exp(-q/2) in float32 for q in [0, CUT_SQ]: exp(-q/32) from its Taylor series to the
+    6th power (remainder below 2e-8 on [0, 0.29]), squared four times (relative error
+    below 1e-6), all multiply-adds, so a loop of them vectorises (no table gather, no
+    libm call)."""
+    z = q * np.float32(1.0 / 32.0)
+    e = np.float32(1.0 / 720.0)
+    e = e * -z + np.float32(1.0 / 120.0)
+    e = e * -z + np.float32(1.0 / 24.0)
+    e = e * -z + np.float32(1.0 / 6.0)
+    e = e * -z + np.float32(0.5)
+    e = e * -z + np.float32(1.0)
+    e = e * -z + np.float32(1.0)
+    e = e * e
+    e = e * e
+    e = e * e
+    return e * e
+
+
+@njit(parallel=True, cache=True, fastmath=FAST, error_model="numpy")
+def blend_image(
+    tile_start, pair_gauss, record, box, width, height, tiles_x, background,
+    out_rgb, out_trans, out_depth, out_count,
+):  # fmt: skip
+    """`blend_forward` for images only (no backward replay): the same rules in float32, each
+    row span in one branch-free loop over unsigned indices (selects instead of jumps, exp by
+    `_exp_half_neg32`), which the compiler vectorises. Values agree with `blend_forward` to
+    float32 rounding (tests/unit/renderer/test_raster.py)."""
+    f32 = np.float32
+    u64 = np.uint64
+    n_tiles = tile_start.shape[0] - 1
+    cut = f32(CUT_SQ)
+    a_max = f32(ALPHA_MAX)
+    a_min = f32(ALPHA_MIN)
+    t_min = f32(T_MIN)
+    for tile in prange(n_tiles):
+        ty = tile // tiles_x
+        tx = tile - ty * tiles_x
+        x0 = tx * TILE
+        y0 = ty * TILE
+        x1 = min(x0 + TILE, width) - 1
+        y1 = min(y0 + TILE, height) - 1
+        tile_w = x1 - x0 + 1
+        n_pix = tile_w * (y1 - y0 + 1)
+        trans = np.ones(TILE * TILE, np.float32)  # 0 marks a finished pixel
+        t_done = np.ones(TILE * TILE, np.float32)
+        acc_r = np.zeros(TILE * TILE, np.float32)
+        acc_g = np.zeros(TILE * TILE, np.float32)
+        acc_b = np.zeros(TILE * TILE, np.float32)
+        acc_z = np.zeros(TILE * TILE, np.float32)
+        count = np.zeros(TILE * TILE, np.int32)
+        row_alive = np.full(TILE, tile_w, np.int64)
+        n_done = 0
+        for k in range(tile_start[tile], tile_start[tile + 1]):
+            i = pair_gauss[k]
+            u = record[i, P_U]
+            v = record[i, P_V]
+            ca = record[i, P_A]
+            cb = record[i, P_B]
+            cc = record[i, P_C]
+            op = f32(record[i, P_OP])
+            col0 = f32(record[i, P_R])
+            col1 = f32(record[i, P_G])
+            col2 = f32(record[i, P_BL])
+            cz = f32(record[i, P_Z])
+            ca32 = f32(ca)
+            q_cut = record[i, P_QCUT]
+            inv_a = 1.0 / ca
+            gx0 = max(box[i, 0], x0)
+            gx1 = min(box[i, 1], x1)
+            for py in range(max(box[i, 2], y0), min(box[i, 3], y1) + 1):
+                if row_alive[py - y0] == 0:
+                    continue
+                dy = v - py
+                disc = cb * cb * dy * dy - ca * (cc * dy * dy - q_cut)
+                if disc < 0.0:
+                    continue
+                mid = u + cb * dy * inv_a
+                half = math.sqrt(disc) * inv_a + MARGIN
+                xa = max(gx0, math.ceil(mid - half))
+                xb = min(gx1, math.floor(mid + half))
+                if xb < xa:
+                    continue
+                # The whole tile row in fixed-width lanes masked to the span: a constant
+                # trip count vectorises without a scalar remainder (spans average ~13 px).
+                lo = xa - x0
+                hi = xb - x0
+                base = u64((py - y0) * TILE)
+                dx0 = f32(u - x0)
+                b_dy = f32(2.0 * cb * dy)
+                c_dy = f32(cc * dy * dy)
+                n_fin = 0
+                for m in range(TILE):
+                    lp = base + u64(m)
+                    dx = dx0 - f32(m)
+                    q = (ca32 * dx + b_dy) * dx + c_dy
+                    alpha = min(op * _exp_half_neg32(min(max(q, f32(0.0)), cut)), a_max)
+                    t = trans[lp]
+                    in_span = (m >= lo) & (m <= hi)
+                    valid = in_span & (q <= cut) & (alpha >= a_min) & (t > f32(0.0))
+                    t_next = t * (f32(1.0) - alpha)
+                    fin = valid & (t_next < t_min)  # stops unblended (3DGS)
+                    blend = valid & (t_next >= t_min)
+                    w = alpha * t if blend else f32(0.0)
+                    acc_r[lp] += w * col0
+                    acc_g[lp] += w * col1
+                    acc_b[lp] += w * col2
+                    acc_z[lp] += w * cz
+                    t_done[lp] = t if fin else t_done[lp]
+                    trans[lp] = f32(0.0) if fin else (t_next if blend else t)
+                    count[lp] += np.int32(blend)
+                    n_fin += np.int64(fin)
+                n_done += n_fin
+                row_alive[py - y0] -= n_fin
+            if n_done == n_pix:
+                break
+        for py in range(y0, y1 + 1):
+            for px in range(x0, x1 + 1):
+                lp = (py - y0) * TILE + px - x0
+                t = np.float64(trans[lp] if trans[lp] > f32(0.0) else t_done[lp])
+                out_rgb[py, px, 0] = acc_r[lp] + t * background[0]
+                out_rgb[py, px, 1] = acc_g[lp] + t * background[1]
+                out_rgb[py, px, 2] = acc_b[lp] + t * background[2]
+                out_trans[py, px] = t
+                out_depth[py, px] = acc_z[lp] / (1.0 - t) if t < 1.0 else 0.0
+                out_count[py, px] = count[lp]
+
+
 @njit(parallel=True, cache=True, fastmath=FAST, error_model="numpy")
 def blend_backward(
     tile_start, pair_gauss, record, box, width, height, tiles_x, background, table,

@@ -109,6 +109,43 @@ def _forward(arrays: tuple[np.ndarray, ...], view: _View):
     return rgb, (1.0 - trans).astype(np.float32), depth_img, state, stats
 
 
+def _forward_image(arrays: tuple[np.ndarray, ...], view: _View):
+    """`_forward` for pixels only: projection, sort and binning as there, then the float32
+    vectorised blend (`kernels.blend_image`); returns (rgb, alpha, depth, stats)."""
+    means, log_scales, quats, logits, sh = arrays
+    n = means.shape[0]
+    record = np.empty((n, kernels.RECORD_WIDTH))
+    box = np.empty((n, 4), np.int32)
+    ok = np.zeros(n, np.bool_)
+    if n:
+        kernels.project_gaussians(
+            means, log_scales, quats, logits, sh, view.n_coeffs, view.view, view.campos,
+            view.intr, view.lims, view.width, view.height, record, box, ok,
+        )  # fmt: skip
+    visible = np.flatnonzero(ok)
+    depth = record[visible, kernels.P_Z]
+    sort = np.argsort(depth, kind="quicksort")
+    order = visible[sort]
+    kernels.order_ties_by_index(depth[sort], order)
+    tile_start, pair_gauss = kernels.bin_tiles(order, box, view.tiles_x, view.n_tiles)
+    h, w = view.height, view.width
+    rgb = np.empty((h, w, 3), np.float32)
+    trans = np.empty((h, w), np.float32)
+    depth_img = np.empty((h, w), np.float32)
+    count = np.empty((h, w), np.int32)
+    with numba.parallel_chunksize(1):
+        kernels.blend_image(
+            tile_start, pair_gauss, record, box, w, h, view.tiles_x, view.background,
+            rgb, trans, depth_img, count,
+        )  # fmt: skip
+    stats = {
+        "visible": len(order),
+        "tile_pairs": len(pair_gauss),
+        "blended_per_pixel": float(count.mean()),
+    }
+    return rgb, 1.0 - trans, depth_img, stats
+
+
 def _backward(arrays, view: _View, state: _ForwardState, grad_rgb, grad_alpha):
     means, log_scales, quats, logits, sh = arrays
     pair_grad = np.zeros((len(state.pair_gauss), kernels.GRAD_WIDTH))
@@ -162,15 +199,23 @@ class _NumbaRasterize(torch.autograd.Function):
 
 
 def rasterize(
-    g: GaussianSet, camera: Camera, background: tuple[float, float, float], sh_degree: int
+    g: GaussianSet,
+    camera: Camera,
+    background: tuple[float, float, float],
+    sh_degree: int,
+    images_only: bool = False,
 ):
     """Render on the CPU with the numba kernels: (rgb, alpha, depth, stats) as float32
-    tensors of shape (H, W, 3), (H, W), (H, W); differentiable w.r.t. every parameter."""
+    tensors of shape (H, W, 3), (H, W), (H, W); differentiable w.r.t. every parameter
+    (images_only: no gradient, blended in float32 by the vectorised kernel)."""
     tensors = tuple(t.float() for t in g.tensors())  # kernels read float32 inputs
     view = _View.of(camera, background, sh_degree)
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         stats: dict = {}
         rgb, alpha, depth = _NumbaRasterize.apply(*tensors, view, stats)
         return rgb, alpha, depth, stats
+    if images_only:
+        rgb, alpha, depth, stats = _forward_image(_arrays(tensors), view)
+        return torch.from_numpy(rgb), torch.from_numpy(alpha), torch.from_numpy(depth), stats
     rgb, alpha, depth, _, stats = _forward(_arrays(tensors), view)
     return torch.from_numpy(rgb), torch.from_numpy(alpha), torch.from_numpy(depth), stats

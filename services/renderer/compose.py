@@ -219,8 +219,11 @@ class FrameComposer:
         background_rgb: Sequence[float] = (0.0, 0.0, 0.0),
         near_m: float = 0.02,
         static_background: bool = False,
+        images_only: bool = False,
     ) -> None:
         self.splats, self.robot, self.backend = splats, robot, backend
+        # Pixels only (the render stage, the evaluator): `render`'s float32 vectorised blend.
+        self.images_only = images_only
         # The fixed camera never moves and the background never changes: with
         # static_background, it is rendered once (first frame) and each frame renders only
         # the robot and objects over it (see `_front_over_background_uint8`).
@@ -372,7 +375,9 @@ class FrameComposer:
             g = subset(g, z >= self.near_m)
         colour = self.background_rgb if background is None else background
         with torch.no_grad():
-            return render(g, camera, backend=self.backend, background=colour)
+            return render(
+                g, camera, backend=self.backend, background=colour, images_only=self.images_only
+            )
 
 
 def _to_uint8(rgb: torch.Tensor) -> npt.NDArray[np.uint8]:

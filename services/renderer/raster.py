@@ -79,6 +79,7 @@ def render(
     backend: Backend = "auto",
     background: Sequence[float] = (0.0, 0.0, 0.0),
     sh_degree: int | None = None,
+    images_only: bool = False,
 ) -> RenderOutput:
     """Rasterise a Gaussian set (world frame, meters) for a pinhole camera.
 
@@ -88,8 +89,12 @@ def render(
     background: linear rgb in [0, 1] behind everything.  sh_degree: SH bands to evaluate
     (default: all the set has; lower degrees ignore the higher coefficients).
     Differentiable w.r.t. all Gaussian parameters through rgb and alpha on every backend
-    (depth too on 'torch' and 'gsplat').  Raises ValueError on misuse; GsplatUnavailable
-    (an ImportError) when gsplat is asked for and missing.
+    (depth too on 'torch' and 'gsplat').
+    images_only: the caller wants pixels, no gradient (call it under torch.no_grad()): the
+    numba backend then blends in float32 in a vectorised pass, several times faster and
+    within float32 rounding of its float64 blend (the other backends ignore it).  Raises
+    ValueError on misuse; GsplatUnavailable (an ImportError) when gsplat is asked for and
+    missing.
     """
     if not isinstance(gaussians, GaussianSet):
         raise ValueError(f"gaussians must be a GaussianSet, got {type(gaussians).__name__}")
@@ -106,6 +111,10 @@ def render(
         )
     else:
         degree = sh_degree
+    if images_only and torch.is_grad_enabled() and any(
+        t.requires_grad for t in gaussians.tensors()
+    ):
+        raise ValueError("images_only renders without gradients: call it under torch.no_grad()")
     chosen = _pick_backend(backend, gaussians)
     target = gaussians.device
     if chosen == "torch":
@@ -117,7 +126,10 @@ def render(
             gaussians = gaussians.to("cpu")
     else:
         from services.renderer import _gsplat_raster as impl
-    rgb, alpha, depth, stats = impl.rasterize(gaussians, camera, bg, degree)
+    if chosen == "numba":
+        rgb, alpha, depth, stats = impl.rasterize(gaussians, camera, bg, degree, images_only)
+    else:
+        rgb, alpha, depth, stats = impl.rasterize(gaussians, camera, bg, degree)
     dtype = gaussians.dtype
     rgb, alpha, depth = (t.to(device=target, dtype=dtype) for t in (rgb, alpha, depth))
     return RenderOutput(rgb=rgb, alpha=alpha, depth=depth, stats=RenderStats(**stats))

@@ -284,6 +284,7 @@ class ClosedLoop:
             size=twin.size,
             backend=twin.backend,
             background_rgb=BACKGROUND_RGB,
+            images_only=True,  # as the render stage draws the dataset's frames
         )
         self.robot = self.composer.robot
         self.per_step = 240 // twin.fps

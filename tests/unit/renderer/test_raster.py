@@ -74,6 +74,60 @@ def test_numba_matches_the_torch_reference(seed, count, degree, size):
     assert ref.alpha.max() > 0.9 and ref.stats.blended_per_pixel > 1.0  # not a trivial image
 
 
+@pytest.mark.parametrize(
+    "seed, count, size, scales, opacities",
+    [
+        (0, 300, (96, 72), (0.01, 0.12), (0.05, 0.99)),
+        (4, 1500, (100, 75), (0.01, 0.12), (0.05, 0.99)),  # partial tiles on both edges
+        (3, 1200, (64, 48), (0.05, 0.3), (0.5, 0.9999)),  # dense: pixels terminate
+    ],
+)
+def test_images_only_blend_is_the_float64_blend_to_float32_rounding(
+    seed, count, size, scales, opacities
+):
+    """The render stage's float32 vectorised blend draws what the float64 blend draws:
+    the same Gaussians reach the same tiles, colours and alpha within float32 rounding, and
+    as 8-bit images at most one level apart on a handful of pixels."""
+    cam = make_camera(*size, fx=0.9 * size[0])
+    g = make_scene(
+        cam, count, seed=seed, sh_degree=2, overscan=1.5, sh_rest_std=0.3,
+        scale_range_m=scales, opacity_range=opacities,
+    )  # fmt: skip
+    with torch.no_grad():
+        full = render(g, cam, backend="numba", background=BACKGROUND)
+        fast = render(g, cam, backend="numba", background=BACKGROUND, images_only=True)
+    assert fast.rgb.dtype == full.rgb.dtype and fast.rgb.shape == full.rgb.shape
+    torch.testing.assert_close(fast.rgb, full.rgb, atol=2e-5, rtol=0)
+    torch.testing.assert_close(fast.alpha, full.alpha, atol=2e-5, rtol=0)
+    covered = full.alpha > 0.5
+    torch.testing.assert_close(fast.depth[covered], full.depth[covered], atol=1e-4, rtol=1e-5)
+    assert fast.stats.visible == full.stats.visible
+    assert fast.stats.tile_pairs == full.stats.tile_pairs
+    assert fast.stats.blended_per_pixel == pytest.approx(full.stats.blended_per_pixel, rel=1e-3)
+    a = (full.rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8).astype(int)
+    b = (fast.rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8).astype(int)
+    assert np.abs(a - b).max() <= 1
+    assert (a != b).mean() < 1e-3
+    assert full.stats.blended_per_pixel > 1.0 and float(full.alpha.max()) > 0.9
+
+
+def test_images_only_exp_is_accurate_over_the_cut():
+    from services.renderer._numba_kernels import CUT_SQ, _exp_half_neg32
+
+    for q in np.linspace(0.0, CUT_SQ, 1001, dtype=np.float32):
+        assert _exp_half_neg32(q) == pytest.approx(math.exp(-0.5 * float(q)), rel=2e-6)
+
+
+def test_images_only_refuses_gradients():
+    g = blobs([(0.0, 0.0, 2.0)], [(0.5, 0.5, 0.5)])
+    g.means.requires_grad_(True)
+    with pytest.raises(ValueError, match="no_grad"):
+        render(g, front_camera(), backend="numba", images_only=True)
+    with torch.no_grad():
+        out = render(g, front_camera(), backend="numba", images_only=True)
+    assert float(out.alpha.max()) > 0.5
+
+
 def _gsplat_on_cuda() -> bool:
     import importlib.util
 
