@@ -235,6 +235,24 @@ class Strided:
         return len(self.arm_q)
 
 
+@contextmanager
+def float64_blend():
+    """The render stage as it was before the float32 images-only blend (the in-run
+    baseline): its FrameComposer built with images_only=False."""
+    from services.dataset import render
+
+    saved = render.FrameComposer
+
+    def composer(*args, **kwargs):
+        return saved(*args, **(kwargs | {"images_only": False}))
+
+    render.FrameComposer = composer
+    try:
+        yield
+    finally:
+        render.FrameComposer = saved
+
+
 def measure_render(task, splats, robot, cameras, trial_paths, size, codec, work, stride=1):
     """Render + write the accepted trials (every stride-th frame) as one shard through
     run_render, then assemble (merge) it: CPU seconds per demo by part, per-frame parts
@@ -311,6 +329,12 @@ def main() -> None:
     parser.add_argument("--sizes", default="320x240,640x480")
     parser.add_argument("--stride", type=int, default=1, help="render every k-th frame")
     parser.add_argument(
+        "--baseline-float64",
+        action="store_true",
+        help="also measure each size with the float64 blend (the render stage before the "
+        "images-only blend), back to back, as the in-run baseline",
+    )
+    parser.add_argument(
         "--trials-dir",
         type=Path,
         default=ROOT / "build" / "bench" / "cache" / "marginal-trials",
@@ -385,6 +409,19 @@ def main() -> None:
                     "break_even_demos": break_even(row["fixed"], marginal),
                     **m,
                 }
+                if args.baseline_float64:
+                    with float64_blend():
+                        b = measure_render(
+                            task, splats, robot, cameras, paths, size, args.codec, work,
+                            args.stride,
+                        )  # fmt: skip
+                    b_parts = {"augment_trial": t["cpu_s_per_accepted"], **b.pop("parts_s")}
+                    row[f"{size[0]}x{size[1]}"]["baseline_float64_blend"] = {
+                        "marginal_s_per_demo": sum(b_parts.values()),
+                        "parts_s": b_parts,
+                        "break_even_demos": break_even(row["fixed"], sum(b_parts.values())),
+                        **b,
+                    }
                 print(task, size, json.dumps(row[f"{size[0]}x{size[1]}"], default=float))
             report[task] = row
             args.out.parent.mkdir(parents=True, exist_ok=True)  # each task as it completes

@@ -189,11 +189,11 @@ def _cov2d(tmat, sigma):
 @njit(parallel=True, cache=True, fastmath=FAST, error_model="numpy")
 def project_gaussians(
     means, log_scales, quats, logits, sh, n_coeffs, view, campos, intr, lims, width, height,
-    record, box, ok,
+    near, record, box, ok,
 ):  # fmt: skip
     """Fill each Gaussian's render record (see `_torch_raster.project`) and inclusive pixel
-    box (x0, x1, y0, y1); ok[i] says whether Gaussian i is in front of the near plane,
-    alive and overlaps the image."""
+    box (x0, x1, y0, y1); ok[i] says whether Gaussian i is beyond the near plane (camera z
+    > near, at least NEAR), alive and overlaps the image."""
     n = means.shape[0]
     n_chunks = (n + CHUNK - 1) // CHUNK
     for chunk in prange(n_chunks):
@@ -208,7 +208,7 @@ def project_gaussians(
                 view[2, 0] * means[i, 0] + view[2, 1] * means[i, 1] + view[2, 2] * means[i, 2]
                 + view[2, 3]
             )  # fmt: skip
-            if not pz > NEAR:
+            if not pz > near:
                 continue
             px, py, pz, _, _, _, _, _, _, _, _, _ = _covariance_terms(
                 i, means, log_scales, quats, view, intr, lims, rot, mmat, sigma, tmat
@@ -473,14 +473,16 @@ def blend_image(
         y1 = min(y0 + TILE, height) - 1
         tile_w = x1 - x0 + 1
         n_pix = tile_w * (y1 - y0 + 1)
-        trans = np.ones(TILE * TILE, np.float32)  # 0 marks a finished pixel
-        t_done = np.ones(TILE * TILE, np.float32)
+        # running transmittance; a finished pixel keeps its final one negated
+        trans = np.ones(TILE * TILE, np.float32)
         acc_r = np.zeros(TILE * TILE, np.float32)
         acc_g = np.zeros(TILE * TILE, np.float32)
         acc_b = np.zeros(TILE * TILE, np.float32)
         acc_z = np.zeros(TILE * TILE, np.float32)
         count = np.zeros(TILE * TILE, np.int32)
         row_alive = np.full(TILE, tile_w, np.int64)
+        row_lo = np.empty(TILE, np.int64)  # per row of the tile: the span's first and
+        row_hi = np.empty(TILE, np.int64)  # last column (tile coordinates)
         n_done = 0
         for k in range(tile_start[tile], tile_start[tile + 1]):
             i = pair_gauss[k]
@@ -499,23 +501,26 @@ def blend_image(
             inv_a = 1.0 / ca
             gx0 = max(box[i, 0], x0)
             gx1 = min(box[i, 1], x1)
-            for py in range(max(box[i, 2], y0), min(box[i, 3], y1) + 1):
-                if row_alive[py - y0] == 0:
-                    continue
-                dy = v - py
+            ya = max(box[i, 2], y0) - y0
+            yb = min(box[i, 3], y1) - y0
+            # Every row's span first, in one fixed-width loop (vectorised: sqrt, rounding);
+            # rows outside the box or missing the ellipse get an empty span (lo > hi).
+            for r in range(TILE):
+                dy = v - (y0 + r)
                 disc = cb * cb * dy * dy - ca * (cc * dy * dy - q_cut)
-                if disc < 0.0:
-                    continue
                 mid = u + cb * dy * inv_a
-                half = math.sqrt(disc) * inv_a + MARGIN
-                xa = max(gx0, math.ceil(mid - half))
-                xb = min(gx1, math.floor(mid + half))
-                if xb < xa:
+                half = math.sqrt(max(disc, 0.0)) * inv_a + MARGIN
+                keep = (r >= ya) & (r <= yb) & (disc >= 0.0)
+                row_lo[r] = max(gx0, math.ceil(mid - half)) - x0 if keep else TILE
+                row_hi[r] = min(gx1, math.floor(mid + half)) - x0 if keep else -1
+            for py in range(ya + y0, yb + y0 + 1):
+                lo = row_lo[py - y0]
+                hi = row_hi[py - y0]
+                if hi < lo or row_alive[py - y0] == 0:
                     continue
                 # The whole tile row in fixed-width lanes masked to the span: a constant
                 # trip count vectorises without a scalar remainder (spans average ~13 px).
-                lo = xa - x0
-                hi = xb - x0
+                dy = v - py
                 base = u64((py - y0) * TILE)
                 dx0 = f32(u - x0)
                 b_dy = f32(2.0 * cb * dy)
@@ -537,8 +542,7 @@ def blend_image(
                     acc_g[lp] += w * col1
                     acc_b[lp] += w * col2
                     acc_z[lp] += w * cz
-                    t_done[lp] = t if fin else t_done[lp]
-                    trans[lp] = f32(0.0) if fin else (t_next if blend else t)
+                    trans[lp] = -t if fin else (t_next if blend else t)
                     count[lp] += np.int32(blend)
                     n_fin += np.int64(fin)
                 n_done += n_fin
@@ -548,7 +552,7 @@ def blend_image(
         for py in range(y0, y1 + 1):
             for px in range(x0, x1 + 1):
                 lp = (py - y0) * TILE + px - x0
-                t = np.float64(trans[lp] if trans[lp] > f32(0.0) else t_done[lp])
+                t = np.float64(abs(trans[lp]))
                 out_rgb[py, px, 0] = acc_r[lp] + t * background[0]
                 out_rgb[py, px, 1] = acc_g[lp] + t * background[1]
                 out_rgb[py, px, 2] = acc_b[lp] + t * background[2]

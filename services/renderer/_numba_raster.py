@@ -28,9 +28,12 @@ class _View:
     height: int
     background: np.ndarray  # (3,)
     n_coeffs: int
+    near: float = rules.NEAR_PLANE_M  # Gaussians at or nearer than this camera z are culled
 
     @classmethod
-    def of(cls, camera: Camera, background, sh_degree: int) -> _View:
+    def of(
+        cls, camera: Camera, background, sh_degree: int, near: float = rules.NEAR_PLANE_M
+    ) -> _View:
         return cls(
             view=np.ascontiguousarray(camera.camera_from_world[:3]),
             campos=camera.position,
@@ -40,6 +43,7 @@ class _View:
             height=camera.height,
             background=np.asarray(background, dtype=np.float64),
             n_coeffs=(sh_degree + 1) ** 2,
+            near=max(float(near), rules.NEAR_PLANE_M),
         )
 
     @property
@@ -78,7 +82,7 @@ def _forward(arrays: tuple[np.ndarray, ...], view: _View):
     if n:
         kernels.project_gaussians(
             means, log_scales, quats, logits, sh, view.n_coeffs, view.view, view.campos,
-            view.intr, view.lims, view.width, view.height, record, box, ok,
+            view.intr, view.lims, view.width, view.height, view.near, record, box, ok,
         )  # fmt: skip
     visible = np.flatnonzero(ok)
     depth = record[visible, kernels.P_Z]
@@ -120,7 +124,7 @@ def _forward_image(arrays: tuple[np.ndarray, ...], view: _View):
     if n:
         kernels.project_gaussians(
             means, log_scales, quats, logits, sh, view.n_coeffs, view.view, view.campos,
-            view.intr, view.lims, view.width, view.height, record, box, ok,
+            view.intr, view.lims, view.width, view.height, view.near, record, box, ok,
         )  # fmt: skip
     visible = np.flatnonzero(ok)
     depth = record[visible, kernels.P_Z]
@@ -204,12 +208,14 @@ def rasterize(
     background: tuple[float, float, float],
     sh_degree: int,
     images_only: bool = False,
+    near_m: float = rules.NEAR_PLANE_M,
 ):
     """Render on the CPU with the numba kernels: (rgb, alpha, depth, stats) as float32
     tensors of shape (H, W, 3), (H, W), (H, W); differentiable w.r.t. every parameter
-    (images_only: no gradient, blended in float32 by the vectorised kernel)."""
+    (images_only: no gradient, blended in float32 by the vectorised kernel); Gaussians at
+    or nearer than near_m (camera z) are culled in the projection."""
     tensors = tuple(t.float() for t in g.tensors())  # kernels read float32 inputs
-    view = _View.of(camera, background, sh_degree)
+    view = _View.of(camera, background, sh_degree, near_m)
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         stats: dict = {}
         rgb, alpha, depth = _NumbaRasterize.apply(*tensors, view, stats)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property, partial
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +29,9 @@ from services.renderer.camera import Camera
 from services.renderer.gaussians import (
     GaussianSet,
     concat_gaussians,
-    subset,
+    matrix_to_quaternion,
+    quaternion_multiply,
+    sh_rotation_blocks,
     transform_gaussians,
 )
 from services.renderer.mesh_gaussians import mesh_to_gaussians
@@ -61,10 +65,44 @@ class RobotRig:
 
     links: Mapping[str, GaussianSet]
 
+    @cached_property
+    def _stacked(self) -> tuple[GaussianSet, tuple[str, ...], torch.Tensor, list[slice]]:
+        """Every link's Gaussians in one set (links in order, SH padded to one degree), the
+        link names, each Gaussian's link index and each link's rows."""
+        names = tuple(self.links)
+        sizes = [len(self.links[name].means) for name in names]
+        bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        link_of = torch.repeat_interleave(torch.arange(len(names)), torch.tensor(sizes))
+        rows = [slice(int(lo), int(hi)) for lo, hi in pairwise(bounds)]
+        return concat_gaussians([self.links[n] for n in names]), names, link_of, rows
+
     def posed(self, link_poses: Mapping[str, Array]) -> GaussianSet:
-        """All links' Gaussians in the base frame; link_poses: link -> base_from_link 4x4."""
-        parts = [transform_gaussians(g, link_poses[name]) for name, g in self.links.items()]
-        return concat_gaussians(parts)
+        """All links' Gaussians in the base frame; link_poses: link -> base_from_link 4x4.
+        What transform_gaussians does per link, for all links in one pass (rotations,
+        quaternions and SH rotation blocks computed per link as a batch, then gathered)."""
+        g, names, link_of, rows = self._stacked
+        mats = np.stack([np.asarray(link_poses[name], dtype=np.float64) for name in names])
+        r = mats[:, :3, :3]
+        eye = np.broadcast_to(np.eye(3), r.shape)
+        if not (
+            np.isfinite(mats).all()
+            and np.allclose(np.einsum("lij,lkj->lik", r, r), eye, atol=1e-5)
+            and (np.linalg.det(r) > 0).all()
+        ):
+            raise ValueError("link poses must be finite rigid transforms (proper rotations)")
+        as_t = partial(torch.as_tensor, dtype=g.dtype, device=g.device)
+        r_t, t_t = as_t(r), as_t(mats[:, :3, 3])
+        q_t = as_t(np.stack([matrix_to_quaternion(m) for m in r]))
+        means = torch.einsum("nij,nj->ni", r_t[link_of], g.means) + t_t[link_of]
+        rotations = quaternion_multiply(q_t[link_of], g.rotations)
+        sh = g.sh
+        if sh.shape[1] > 1:
+            blocks = as_t(sh_rotation_blocks(r, sh.shape[1]))
+            sh = torch.empty_like(g.sh)
+            sh[:, :1] = g.sh[:, :1]
+            for d, rows_l in zip(blocks, rows, strict=True):
+                sh[rows_l, 1:] = torch.einsum("ij,njc->nic", d, g.sh[rows_l, 1:])
+        return GaussianSet(means, g.log_scales, rotations, g.opacity_logits, sh)
 
     def __len__(self) -> int:
         return sum(len(g.means) for g in self.links.values())
@@ -370,13 +408,15 @@ class FrameComposer:
         """Render g from camera, leaving out Gaussians nearer than near_m (a real wrist camera
         sees nothing of the gripper parts touching its lens, nor does pybullet's);
         background: the colour behind everything (default: the composer's)."""
-        z = camera_depths(g, camera)
-        if bool((z < self.near_m).any()):
-            g = subset(g, z >= self.near_m)
         colour = self.background_rgb if background is None else background
         with torch.no_grad():
             return render(
-                g, camera, backend=self.backend, background=colour, images_only=self.images_only
+                g,
+                camera,
+                backend=self.backend,
+                background=colour,
+                images_only=self.images_only,
+                near_m=self.near_m,
             )
 
 
@@ -386,12 +426,6 @@ def _to_uint8(rgb: torch.Tensor) -> npt.NDArray[np.uint8]:
 
 def _np32(t: torch.Tensor) -> np.ndarray:
     return t.detach().float().contiguous().numpy()
-
-
-def camera_depths(g: GaussianSet, camera: Camera) -> torch.Tensor:
-    """(N,) z of each Gaussian mean in the camera frame (meters)."""
-    T = torch.as_tensor(camera.camera_from_world, dtype=g.means.dtype)
-    return g.means @ T[2, :3] + T[2, 3]
 
 
 def _pose(pose: Pose) -> tuple[Sequence[float], Sequence[float]]:

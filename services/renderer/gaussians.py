@@ -306,6 +306,23 @@ def _sh_fit_pinvs() -> tuple[np.ndarray, ...]:
     return tuple(np.linalg.pinv(basis[:, lo:hi]) for lo, hi in _BANDS)
 
 
+def sh_rotation_blocks(rotations: npt.ArrayLike, num_coeffs: int) -> np.ndarray:
+    """`sh_rotation_matrices` for a batch of 3x3 rotations (L, 3, 3), as the block-diagonal
+    matrix of the bands below num_coeffs: (L, K - 1, K - 1), the same fit in one pass."""
+    r = np.asarray(rotations, dtype=np.float64)
+    k = num_coeffs
+    out = np.zeros((len(r), max(k - 1, 0), max(k - 1, 0)))
+    if k == 1:
+        return out
+    dirs, _ = _sh_fit_directions()
+    rotated = sh_basis(torch.from_numpy(np.einsum("dj,ljk->ldk", dirs, r)), 3).numpy()
+    for pinv, (lo, hi) in zip(_sh_fit_pinvs(), _BANDS, strict=True):
+        if hi > k:
+            break
+        out[:, lo - 1 : hi - 1, lo - 1 : hi - 1] = pinv @ rotated[:, :, lo:hi]
+    return out
+
+
 def rotate_sh(sh: torch.Tensor, rotation: npt.ArrayLike) -> torch.Tensor:
     """SH coefficients (N, K, 3) expressed in a frame rotated by R (3x3)."""
     k = sh.shape[1]

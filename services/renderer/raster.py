@@ -10,8 +10,9 @@ from typing import Literal
 
 import torch
 
+from services.renderer import _rules as rules
 from services.renderer.camera import Camera
-from services.renderer.gaussians import GaussianSet
+from services.renderer.gaussians import GaussianSet, subset
 
 Backend = Literal["auto", "torch", "numba", "gsplat"]
 BACKENDS: tuple[str, ...] = ("auto", "torch", "numba", "gsplat")
@@ -72,6 +73,11 @@ def _pick_backend(backend: str, g: GaussianSet) -> str:
     return backend
 
 
+def _camera_z(g: GaussianSet, camera: Camera) -> torch.Tensor:
+    t = torch.as_tensor(camera.camera_from_world, dtype=g.dtype, device=g.device)
+    return g.means @ t[2, :3] + t[2, 3]
+
+
 def render(
     gaussians: GaussianSet,
     camera: Camera,
@@ -80,6 +86,7 @@ def render(
     background: Sequence[float] = (0.0, 0.0, 0.0),
     sh_degree: int | None = None,
     images_only: bool = False,
+    near_m: float | None = None,
 ) -> RenderOutput:
     """Rasterise a Gaussian set (world frame, meters) for a pinhole camera.
 
@@ -92,7 +99,10 @@ def render(
     (depth too on 'torch' and 'gsplat').
     images_only: the caller wants pixels, no gradient (call it under torch.no_grad()): the
     numba backend then blends in float32 in a vectorised pass, several times faster and
-    within float32 rounding of its float64 blend (the other backends ignore it).  Raises
+    within float32 rounding of its float64 blend (the other backends ignore it).
+    near_m: leave out the Gaussians whose camera-frame z is at or below this (default and
+    minimum: NEAR_PLANE_M); the numba backend culls them in its projection, without a
+    copy of the set.  Raises
     ValueError on misuse; GsplatUnavailable (an ImportError) when gsplat is asked for and
     missing.
     """
@@ -115,6 +125,11 @@ def render(
         t.requires_grad for t in gaussians.tensors()
     ):
         raise ValueError("images_only renders without gradients: call it under torch.no_grad()")
+    near = rules.NEAR_PLANE_M
+    if near_m is not None:
+        if not (isinstance(near_m, int | float) and math.isfinite(near_m) and near_m >= 0):
+            raise ValueError(f"near_m must be a finite number >= 0, got {near_m!r}")
+        near = max(float(near_m), rules.NEAR_PLANE_M)
     chosen = _pick_backend(backend, gaussians)
     target = gaussians.device
     if chosen == "torch":
@@ -127,8 +142,12 @@ def render(
     else:
         from services.renderer import _gsplat_raster as impl
     if chosen == "numba":
-        rgb, alpha, depth, stats = impl.rasterize(gaussians, camera, bg, degree, images_only)
+        rgb, alpha, depth, stats = impl.rasterize(
+            gaussians, camera, bg, degree, images_only, near
+        )
     else:
+        if near > rules.NEAR_PLANE_M:
+            gaussians = subset(gaussians, _camera_z(gaussians, camera) > near)
         rgb, alpha, depth, stats = impl.rasterize(gaussians, camera, bg, degree)
     dtype = gaussians.dtype
     rgb, alpha, depth = (t.to(device=target, dtype=dtype) for t in (rgb, alpha, depth))

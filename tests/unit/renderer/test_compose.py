@@ -155,3 +155,34 @@ def test_front_composite_kernel_is_the_torch_blend():
         np.testing.assert_array_equal(
             fast._front_over_background_uint8(fg), _to_uint8(_torch_front_over_background(fast, fg))
         )
+
+
+def test_the_rig_posed_in_one_pass_is_each_link_transformed_and_concatenated():
+    """RobotRig.posed (all links in one batched pass) gives what transform_gaussians per link
+    and concat_gaussians give, SH bands included, to float32 rounding; a pose that is not a
+    rigid transform is refused."""
+    from services.renderer.compose import RobotRig
+    from services.renderer.gaussians import concat_gaussians, transform_gaussians
+    from services.renderer.random_scene import random_gaussians_in_view
+
+    _, _, robot, comp = setup()
+    rng = np.random.default_rng(7)
+    links = {
+        name: random_gaussians_in_view(comp.front, 40 + 9 * i, rng, sh_degree=3, sh_rest_std=0.3)
+        for i, name in enumerate(("base", "upper", "hand"))
+    }
+    rig = RobotRig(links)
+    for seed in range(3):
+        r = Rotation.random(3, random_state=seed).as_matrix()
+        poses = {}
+        for k, name in enumerate(links):
+            m = np.eye(4)
+            m[:3, :3], m[:3, 3] = r[k], rng.normal(size=3)
+            poses[name] = m
+        got = rig.posed(poses)
+        want = concat_gaussians([transform_gaussians(g, poses[n]) for n, g in links.items()])
+        for a, b in zip(got.tensors(), want.tensors(), strict=True):
+            torch.testing.assert_close(a, b, atol=2e-6, rtol=1e-5)
+    bad = dict(poses, hand=np.diag([1.0, 1.0, 2.0, 1.0]))
+    with pytest.raises(ValueError, match="rigid"):
+        rig.posed(bad)

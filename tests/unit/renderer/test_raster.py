@@ -11,7 +11,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from services.renderer import Camera, GaussianSet, render, transform_gaussians
+from services.renderer import Camera, GaussianSet, render, subset, transform_gaussians
 from services.renderer import _gsplat_raster as gsplat_backend
 from services.renderer.gaussians import rgb_to_sh_dc
 from tests.unit.renderer.conftest import make_camera, make_scene
@@ -126,6 +126,27 @@ def test_images_only_refuses_gradients():
     with torch.no_grad():
         out = render(g, front_camera(), backend="numba", images_only=True)
     assert float(out.alpha.max()) > 0.5
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_near_m_leaves_out_what_is_nearer_as_a_subset_would(backend):
+    """near_m culls the Gaussians at or nearer than it (camera z) inside the render, the
+    image a subset of the farther ones gives; the numba backend does it in its projection."""
+    cam = make_camera(96, 72, fx=86)
+    g = make_scene(cam, 600, seed=5, scale_range_m=(0.01, 0.08))
+    t = torch.as_tensor(cam.camera_from_world, dtype=g.dtype)
+    z = g.means @ t[2, :3] + t[2, 3]
+    near = float(z.quantile(0.3))
+    with torch.no_grad():
+        culled = render(g, cam, backend=backend, background=BACKGROUND, near_m=near)
+        farther = render(subset(g, z > near), cam, backend=backend, background=BACKGROUND)
+        full = render(g, cam, backend=backend, background=BACKGROUND)
+    torch.testing.assert_close(culled.rgb, farther.rgb, atol=1e-6, rtol=0)
+    torch.testing.assert_close(culled.alpha, farther.alpha, atol=1e-6, rtol=0)
+    assert culled.stats.visible == farther.stats.visible < full.stats.visible
+    assert float((culled.rgb - full.rgb).abs().max()) > 0.1
+    with pytest.raises(ValueError, match="near_m"):
+        render(g, cam, backend=backend, near_m=float("nan"))
 
 
 def _gsplat_on_cuda() -> bool:
