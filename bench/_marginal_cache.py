@@ -96,16 +96,27 @@ def build_decomposition(
 
 
 DEMO_JOB = ROOT / "build" / "demo" / "run" / "store"
+# Where each example's embedded run lives: `make demo` writes BlockIntoBowl's; FruitPacking's
+# comes from `dream capture synth --scene examples/fruit_packing/scene.json --out
+# build/fruit/capture --seed 0 --frames 120` and `dream run build/fruit/capture/capture.mp4
+# --manifest build/fruit/capture/manifest.json --workdir build/fruit/run --until decompose
+# --splat-preset demo` (README "Benchmarks").
+RUN_STORES = {
+    "block_into_bowl": DEMO_JOB,
+    "fruit_packing": ROOT / "build" / "fruit" / "run" / "store",
+}
 
 
-def demo_capture_inputs() -> tuple[Path, Path, dict[str, Path], Path] | None:
-    """The demo run's block_into_bowl capture as ingested (make demo wrote it): frames,
-    manifest, stills, scene.json; None when there is no demo run."""
-    jobs = sorted((DEMO_JOB / "jobs").glob("*/ingest/0/frames")) if DEMO_JOB.exists() else []
+def demo_capture_inputs(
+    store: Path = DEMO_JOB,
+) -> tuple[Path, Path, dict[str, Path], Path] | None:
+    """An embedded run's capture as ingested (by default the demo run's BlockIntoBowl, which
+    make demo wrote): frames, manifest, stills, scene.json; None when there is no such run."""
+    jobs = sorted((store / "jobs").glob("*/ingest/0/frames")) if store.exists() else []
     if not jobs:
         return None
     job = jobs[0].parents[2]
-    ups = sorted((DEMO_JOB / "uploads").glob(f"*/{job.name}/stills"))
+    ups = sorted((store / "uploads").glob(f"*/{job.name}/stills"))
     stills = {}
     if ups:
         for kind in ("fixed", "wrist"):

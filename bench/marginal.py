@@ -9,10 +9,12 @@ n* = ceil(fixed / (teleop - marginal / workers)) against 12 / 30 / 60 s per tele
 for 1 and 2 workers. The fixed part is the 30 s capture + reconstruction + 50 TAMP source demos
 (bench/reconstruction.py's and bench/tamp.py's JSON when present, else their README rows).
 
-BlockIntoBowl renders the `default` splat preset reconstructed from the demo run's capture
-(reconstruct -> align -> decompose, built once and cached under build/bench/cache, see
-bench/_marginal_cache.py); FruitPacking has no capture here, so it renders mesh-fallback
-splats (documented in the JSON). Writes JSON; never asserts."""
+Each example renders the splats reconstructed from its embedded run's capture
+(`_marginal_cache.RUN_STORES`: make demo's BlockIntoBowl run; a FruitPacking run made as
+README "Benchmarks" says): with `--background default` the `default` preset rebuilt from that
+capture (reconstruct -> align -> decompose, built once and cached under build/bench/cache),
+with `demo-run` the run's own decomposition; an example without a run, or `--background
+mesh`, renders mesh-fallback splats (the JSON says which). Writes JSON; never asserts."""
 
 from __future__ import annotations
 
@@ -202,6 +204,31 @@ def make_trials(task: str, sources: int, trials: int, work: Path) -> dict:
     }
 
 
+def reconstruction_for(task: str, background: str) -> dict | None:
+    """Where `task`'s reconstructed splats come from: its embedded run's capture
+    (`_marginal_cache.RUN_STORES`), as that run decomposed it (`demo-run`) or rebuilt with
+    the `default` preset (cached); None (mesh fallback) for `mesh` or without a run."""
+    from bench import _marginal_cache
+
+    store = _marginal_cache.RUN_STORES.get(task)
+    got = None if background == "mesh" or store is None else (
+        _marginal_cache.demo_capture_inputs(store)
+    )
+    if got is None:
+        return None
+    if background == "default":
+        path, built = _marginal_cache.build_decomposition(*got, preset="default")
+        return built | {"path": str(path), "manifest": str(got[1])}
+    job = got[1].parents[2]
+    manifest = json.loads(got[1].read_text())
+    return {
+        "preset": manifest["generation"]["splat_preset"],
+        "source": f"the embedded run's own decompose stage output ({store.parent})",
+        "path": str(job / "decompose" / "0"),
+        "manifest": str(got[1]),
+    }
+
+
 def scene_splats(task: str, cache_report: dict | None):
     from services.core.manifest import parse_manifest
     from services.robots import get_robot
@@ -209,7 +236,7 @@ def scene_splats(task: str, cache_report: dict | None):
 
     manifest = parse_manifest((ROOT / "examples" / task / "manifest.json").read_text())
     robot = get_robot("xarm7")
-    if task == "block_into_bowl" and cache_report is not None:
+    if cache_report is not None:
         from services.reconstruction.decompose import load_decomposition
 
         ingested = parse_manifest(Path(cache_report["manifest"]).read_text())
@@ -353,7 +380,6 @@ def main() -> None:
 
     numba.set_num_threads(1)
     torch.set_num_threads(1)
-    from bench import _marginal_cache
 
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     report: dict = {
@@ -361,27 +387,19 @@ def main() -> None:
         "machine": machine_info() | {"numba_threads": 1, "torch_threads": 1},
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
     }
-    cache_report = None
-    got = None if args.background == "mesh" else _marginal_cache.demo_capture_inputs()
-    if got is not None and args.background == "default":
-        path, cache_report = _marginal_cache.build_decomposition(*got, preset="default")
-        cache_report = cache_report | {"path": str(path), "manifest": str(got[1])}
-    elif got is not None:
-        job = got[1].parents[2]
-        manifest = json.loads(got[1].read_text())
-        cache_report = {
-            "preset": manifest["generation"]["splat_preset"],
-            "source": "the demo run's own decompose stage output (make demo)",
-            "path": str(job / "decompose" / "0"),
-            "manifest": str(got[1]),
-        }
-    report["reconstructed_background"] = cache_report or "none: no demo run capture"
+    backgrounds = {
+        task: reconstruction_for(task, args.background) for task in args.tasks.split(",")
+    }
+    report["reconstructed_background"] = {
+        task: b or "none: no run of this example's capture (mesh-fallback splats)"
+        for task, b in backgrounds.items()
+    }
     work = Path(tempfile.mkdtemp(prefix="bench-marginal-"))
     trials_dir = args.trials_dir
     try:
         for task in args.tasks.split(","):
             t = make_trials(task, args.sources, args.trials, trials_dir)
-            splats, robot, cameras, source = scene_splats(task, cache_report)
+            splats, robot, cameras, source = scene_splats(task, backgrounds[task])
             row: dict = {
                 "splats": source,
                 "gaussians": {

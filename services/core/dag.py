@@ -161,8 +161,9 @@ PIPELINE: tuple[PipelineStage, ...] = (
     PipelineStage("ingest", Queue.INGEST, (), _one),
     PipelineStage("reconstruct", Queue.RECONSTRUCTION, ("ingest",), _one),
     PipelineStage("align", Queue.RECONSTRUCTION, ("reconstruct",), _one),
-    PipelineStage("decompose", Queue.RECONSTRUCTION, ("align", OBJECT_STAGE), _one),
     PipelineStage("taskspec", Queue.TASKSPEC, ("ingest", OBJECT_STAGE), _one),
+    # decompose reads taskspec's scene.json (which objects to cut out of the splat)
+    PipelineStage("decompose", Queue.RECONSTRUCTION, ("align", "taskspec", OBJECT_STAGE), _one),
     PipelineStage(
         "tamp",
         Queue.TAMP,

@@ -70,8 +70,16 @@ def test_until_taskspec_keeps_only_ingest_and_taskspec():
 def test_until_tamp_keeps_its_ancestors_in_pipeline_order():
     nodes = plan_job_dag(Generation(until="tamp", source_demos=50))
     assert [n.stage for n in nodes] == [
-        "ingest", "reconstruct", "align", "decompose", "taskspec", "tamp"]
+        "ingest", "reconstruct", "align", "taskspec", "decompose", "tamp"]
     assert nodes[-1].shards == 5
+
+
+def test_until_decompose_keeps_the_taskspec_whose_scene_it_reads():
+    """decompose cuts the scene's objects out of the splat (taskspec's scene.json): a job
+    stopped after it still plans taskspec, and decompose waits for it."""
+    nodes = {n.stage: n for n in plan_job_dag(Generation(until="decompose"))}
+    assert set(nodes) == {"ingest", "reconstruct", "align", "taskspec", "decompose"}
+    assert "taskspec" in nodes["decompose"].after
 
 
 def test_until_ingest_is_a_single_root():
