@@ -165,7 +165,7 @@ def test_the_rig_posed_in_one_pass_is_each_link_transformed_and_concatenated():
     from services.renderer.gaussians import concat_gaussians, transform_gaussians
     from services.renderer.random_scene import random_gaussians_in_view
 
-    _, _, robot, comp = setup()
+    *_, comp = setup()
     rng = np.random.default_rng(7)
     links = {
         name: random_gaussians_in_view(comp.front, 40 + 9 * i, rng, sh_degree=3, sh_rest_std=0.3)
