@@ -880,3 +880,17 @@ def composite_over_background(
                     v = bg_own[y, x, ch] + bt * (f + ft * colour[ch])
                 v = min(max(v, 0.0), 1.0)
                 out[y, x, ch] = np.uint8(v * 255.0 + 0.5)
+
+
+@njit(cache=True, error_model="numpy")
+def rgb_to_uint8(rgb, out):
+    """float32 (H, W, 3) colours in one pass to uint8: clamp to [0, 1], x 255 + 0.5,
+    truncate; no fast-math, so it rounds as the numpy expression it replaces
+    (`compose._to_uint8`) does, value for value."""
+    flat = rgb.reshape(-1)
+    dst = out.reshape(-1)
+    lo = np.float32(0.0)
+    hi = np.float32(1.0)
+    for k in range(flat.shape[0]):
+        v = min(max(flat[k], lo), hi)
+        dst[k] = np.uint8(v * np.float32(255.0) + np.float32(0.5))

@@ -93,8 +93,10 @@ class RobotRig:
         as_t = partial(torch.as_tensor, dtype=g.dtype, device=g.device)
         r_t, t_t = as_t(r), as_t(mats[:, :3, 3])
         q_t = as_t(np.stack([matrix_to_quaternion(m) for m in r]))
-        means = torch.einsum("nij,nj->ni", r_t[link_of], g.means) + t_t[link_of]
         rotations = quaternion_multiply(q_t[link_of], g.rotations)
+        means = torch.empty_like(g.means)
+        for k, rows_l in enumerate(rows):
+            torch.addmm(t_t[k], g.means[rows_l], r_t[k].T, out=means[rows_l])
         sh = g.sh
         if sh.shape[1] > 1:
             blocks = as_t(sh_rotation_blocks(r, sh.shape[1]))
@@ -421,6 +423,12 @@ class FrameComposer:
 
 
 def _to_uint8(rgb: torch.Tensor) -> npt.NDArray[np.uint8]:
+    if rgb.dtype == torch.float32 and rgb.is_contiguous() and rgb.device.type == "cpu":
+        from services.renderer._numba_kernels import rgb_to_uint8
+
+        out = np.empty(rgb.shape, np.uint8)
+        rgb_to_uint8(rgb.numpy(), out)  # the expression below in one compiled pass
+        return out
     return (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
 
 

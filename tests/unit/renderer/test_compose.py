@@ -186,3 +186,18 @@ def test_the_rig_posed_in_one_pass_is_each_link_transformed_and_concatenated():
     bad = dict(poses, hand=np.diag([1.0, 1.0, 2.0, 1.0]))
     with pytest.raises(ValueError, match="rigid"):
         rig.posed(bad)
+
+
+def test_the_compiled_uint8_conversion_rounds_as_the_numpy_expression():
+    """compose._to_uint8's compiled pass (float32 frames) gives the numpy expression's bytes,
+    edge values and out-of-range colours included."""
+    rng = np.random.default_rng(3)
+    rgb = rng.uniform(-0.2, 1.2, size=(48, 64, 3)).astype(np.float32)
+    edges = np.array([0.0, 1.0, -0.0, 0.5 / 255, 1.5 / 255, 254.5 / 255, 1e-8, 0.99999994])
+    rgb.reshape(-1)[: len(edges)] = edges.astype(np.float32)
+    t = torch.from_numpy(rgb)
+    want = (t.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+    np.testing.assert_array_equal(_to_uint8(t), want)
+    d = t.double()  # other dtypes keep the numpy expression (in their own precision)
+    want64 = (d.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+    np.testing.assert_array_equal(_to_uint8(d), want64)
