@@ -305,6 +305,15 @@ def bin_tiles(order, box, tiles_x, n_tiles):
     return tile_start, pair_gauss
 
 
+@njit(inline="always", cache=True, error_model="numpy")
+def _tile_rect(tile, tiles_x, width, height):
+    """Inclusive pixel rectangle (x0, y0, x1, y1) of a tile (row-major tile index)."""
+    ty = tile // tiles_x
+    x0 = (tile - ty * tiles_x) * TILE
+    y0 = ty * TILE
+    return x0, y0, min(x0 + TILE, width) - 1, min(y0 + TILE, height) - 1
+
+
 @njit(parallel=True, cache=True, fastmath=FAST, error_model="numpy")
 def blend_forward(
     tile_start, pair_gauss, record, box, width, height, tiles_x, background, table,
@@ -321,12 +330,7 @@ def blend_forward(
     runs over them in order."""
     n_tiles = tile_start.shape[0] - 1
     for tile in prange(n_tiles):
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
-        x0 = tx * TILE
-        y0 = ty * TILE
-        x1 = min(x0 + TILE, width) - 1
-        y1 = min(y0 + TILE, height) - 1
+        x0, y0, x1, y1 = _tile_rect(tile, tiles_x, width, height)
         tile_w = x1 - x0 + 1
         n_pix = tile_w * (y1 - y0 + 1)
         trans = np.ones(TILE * TILE)  # running transmittance; 0 marks a finished pixel
@@ -465,12 +469,7 @@ def blend_image(
     a_min = f32(ALPHA_MIN)
     t_min = f32(T_MIN)
     for tile in prange(n_tiles):
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
-        x0 = tx * TILE
-        y0 = ty * TILE
-        x1 = min(x0 + TILE, width) - 1
-        y1 = min(y0 + TILE, height) - 1
+        x0, y0, x1, y1 = _tile_rect(tile, tiles_x, width, height)
         tile_w = x1 - x0 + 1
         n_pix = tile_w * (y1 - y0 + 1)
         # running transmittance; a finished pixel keeps its final one negated
@@ -571,12 +570,7 @@ def blend_backward(
     tiles never write the same memory)."""
     n_tiles = tile_start.shape[0] - 1
     for tile in prange(n_tiles):
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
-        x0 = tx * TILE
-        y0 = ty * TILE
-        x1 = min(x0 + TILE, width) - 1
-        y1 = min(y0 + TILE, height) - 1
+        x0, y0, x1, y1 = _tile_rect(tile, tiles_x, width, height)
         trans = np.ones(TILE * TILE)
         t_fin = np.ones(TILE * TILE)
         behind = np.zeros((TILE * TILE, 3))  # colour blended behind the current Gaussian

@@ -73,7 +73,9 @@ def _arrays(tensors: tuple[torch.Tensor, ...]) -> tuple[np.ndarray, ...]:
     return tuple(t.detach().contiguous().numpy() for t in tensors)
 
 
-def _forward(arrays: tuple[np.ndarray, ...], view: _View):
+def _project_and_bin(arrays: tuple[np.ndarray, ...], view: _View):
+    """Render records and pixel boxes of every Gaussian, the visible ones in depth order and
+    their per-tile lists: (order, record, box, tile_start, pair_gauss)."""
     means, log_scales, quats, logits, sh = arrays
     n = means.shape[0]
     record = np.empty((n, kernels.RECORD_WIDTH))
@@ -92,6 +94,11 @@ def _forward(arrays: tuple[np.ndarray, ...], view: _View):
     order = visible[sort]
     kernels.order_ties_by_index(depth[sort], order)
     tile_start, pair_gauss = kernels.bin_tiles(order, box, view.tiles_x, view.n_tiles)
+    return order, record, box, tile_start, pair_gauss
+
+
+def _forward(arrays: tuple[np.ndarray, ...], view: _View):
+    order, record, box, tile_start, pair_gauss = _project_and_bin(arrays, view)
     h, w = view.height, view.width
     rgb = np.empty((h, w, 3), np.float32)
     trans = np.empty((h, w))
@@ -116,22 +123,7 @@ def _forward(arrays: tuple[np.ndarray, ...], view: _View):
 def _forward_image(arrays: tuple[np.ndarray, ...], view: _View):
     """`_forward` for pixels only: projection, sort and binning as there, then the float32
     vectorised blend (`kernels.blend_image`); returns (rgb, alpha, depth, stats)."""
-    means, log_scales, quats, logits, sh = arrays
-    n = means.shape[0]
-    record = np.empty((n, kernels.RECORD_WIDTH))
-    box = np.empty((n, 4), np.int32)
-    ok = np.zeros(n, np.bool_)
-    if n:
-        kernels.project_gaussians(
-            means, log_scales, quats, logits, sh, view.n_coeffs, view.view, view.campos,
-            view.intr, view.lims, view.width, view.height, view.near, record, box, ok,
-        )  # fmt: skip
-    visible = np.flatnonzero(ok)
-    depth = record[visible, kernels.P_Z]
-    sort = np.argsort(depth, kind="quicksort")
-    order = visible[sort]
-    kernels.order_ties_by_index(depth[sort], order)
-    tile_start, pair_gauss = kernels.bin_tiles(order, box, view.tiles_x, view.n_tiles)
+    order, record, box, tile_start, pair_gauss = _project_and_bin(arrays, view)
     h, w = view.height, view.width
     rgb = np.empty((h, w, 3), np.float32)
     trans = np.empty((h, w), np.float32)
