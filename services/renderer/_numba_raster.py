@@ -97,6 +97,14 @@ def _project_and_bin(arrays: tuple[np.ndarray, ...], view: _View):
     return order, record, box, tile_start, pair_gauss
 
 
+def _stats(order: np.ndarray, pair_gauss: np.ndarray, count: np.ndarray) -> dict:
+    return {
+        "visible": len(order),
+        "tile_pairs": len(pair_gauss),
+        "blended_per_pixel": float(count.mean()),
+    }
+
+
 def _forward(arrays: tuple[np.ndarray, ...], view: _View):
     order, record, box, tile_start, pair_gauss = _project_and_bin(arrays, view)
     h, w = view.height, view.width
@@ -112,11 +120,7 @@ def _forward(arrays: tuple[np.ndarray, ...], view: _View):
             kernels.EXP_TABLE, rgb, trans, depth_img, last, count,
         )  # fmt: skip
     state = _ForwardState(order, record, box, tile_start, pair_gauss, trans, last)
-    stats = {
-        "visible": len(order),
-        "tile_pairs": len(pair_gauss),
-        "blended_per_pixel": float(count.mean()),
-    }
+    stats = _stats(order, pair_gauss, count)
     return rgb, (1.0 - trans).astype(np.float32), depth_img, state, stats
 
 
@@ -134,11 +138,7 @@ def _forward_image(arrays: tuple[np.ndarray, ...], view: _View):
             tile_start, pair_gauss, record, box, w, h, view.tiles_x, view.background,
             rgb, trans, depth_img, count,
         )  # fmt: skip
-    stats = {
-        "visible": len(order),
-        "tile_pairs": len(pair_gauss),
-        "blended_per_pixel": float(count.mean()),
-    }
+    stats = _stats(order, pair_gauss, count)
     return rgb, 1.0 - trans, depth_img, stats
 
 
