@@ -12,7 +12,6 @@ from numba import njit, prange
 from services.renderer import _rules as rules
 from services.renderer.gaussians import SH_C0, SH_C1, SH_C2, SH_C3
 
-NEAR = rules.NEAR_PLANE_M
 LOWPASS = rules.LOWPASS_PX2
 CUT_SQ = rules.SIGMA_CUT_SQ
 ALPHA_MAX = rules.ALPHA_MAX
@@ -193,7 +192,7 @@ def project_gaussians(
 ):  # fmt: skip
     """Fill each Gaussian's render record (see `_torch_raster.project`) and inclusive pixel
     box (x0, x1, y0, y1); ok[i] says whether Gaussian i is beyond the near plane (camera z
-    > near, at least NEAR), alive and overlaps the image."""
+    > near, at least rules.NEAR_PLANE_M), alive and overlaps the image."""
     n = means.shape[0]
     n_chunks = (n + CHUNK - 1) // CHUNK
     for chunk in prange(n_chunks):
