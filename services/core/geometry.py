@@ -393,3 +393,81 @@ def sim3_error(
         max_displacement_m=max_d,
         rms_displacement_m=rms_d,
     )
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """A plane normal . x + offset = 0 (normal unit) and the indices of the points within the
+    RANSAC threshold of it."""
+
+    normal: Array
+    offset: float
+    inliers: npt.NDArray[np.int64]
+
+
+def _plane_through(points: Array) -> tuple[Array, float] | None:
+    """Least-squares plane through (N >= 3, 3) points, None when they span no plane."""
+    centre = points.mean(0)
+    _, sigma, vt = np.linalg.svd(points - centre, full_matrices=False)
+    if len(sigma) < 2 or sigma[1] <= 1e-12 * max(sigma[0], 1e-300):
+        return None
+    normal = vt[-1]
+    return normal, float(-normal @ centre)
+
+
+def ransac_plane(
+    points: npt.ArrayLike,
+    threshold: float,
+    *,
+    iterations: int = 2000,
+    seed: int = 0,
+    confidence: float = 0.99999,
+    batch: int = 64,
+) -> PlaneFit | None:
+    """The dominant plane through (N, 3) points: RANSAC over point triples drawn from a seeded
+    generator (most inliers within `threshold`, ties to the lower residual), refitted by least
+    squares on its inliers. At most `iterations` triples, fewer once `confidence` that an
+    all-inlier triple was drawn is reached. The same inputs give the same plane whatever the
+    thread count (open3d's segment_plane draws its triples from threads in the order they run:
+    measured here, 2 answers in 30 calls on one cloud with 2 OpenMP threads). None with fewer
+    than 3 points or none spanning a plane."""
+    pts = _as_points("points", points)
+    if len(pts) < 3 or not threshold > 0:
+        return None
+    rng = np.random.default_rng(seed)
+    best: tuple[int, float, Array, float] | None = None
+    needed, drawn = iterations, 0
+    while drawn < min(needed, iterations):
+        count = min(batch, iterations - drawn)
+        drawn += count
+        triples = pts[rng.integers(0, len(pts), size=(count, 3))]
+        normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+        norms = np.linalg.norm(normals, axis=1)
+        ok = norms > 1e-12
+        if not ok.any():
+            continue
+        normals = normals[ok] / norms[ok, None]
+        offsets = -np.einsum("ij,ij->i", normals, triples[ok, 0])
+        distance = np.abs(normals @ pts.T + offsets[:, None])
+        within = distance < threshold
+        counts = within.sum(1)
+        residual = np.where(within, distance * distance, 0.0).sum(1) / np.maximum(counts, 1)
+        order = np.lexsort((residual, -counts))[0]
+        score = (int(counts[order]), float(residual[order]))
+        if best is None or score[0] > best[0] or (score[0] == best[0] and score[1] < best[1]):
+            best = (score[0], score[1], normals[order], float(offsets[order]))
+            ratio = best[0] / len(pts)
+            if ratio >= 1.0:
+                needed = drawn
+            elif ratio > 0:
+                needed = math.ceil(math.log(1 - confidence) / math.log(1 - ratio**3))
+    if best is None or best[0] < 3:
+        return None
+    normal, offset = best[2], best[3]
+    inliers = np.flatnonzero(np.abs(pts @ normal + offset) < threshold)
+    refit = _plane_through(pts[inliers])
+    if refit is not None:
+        refit_inliers = np.flatnonzero(np.abs(pts @ refit[0] + refit[1]) < threshold)
+        if len(refit_inliers) >= len(inliers):
+            (normal, offset), inliers = refit, refit_inliers
+    return PlaneFit(normal, offset, inliers.astype(np.int64))

@@ -22,7 +22,7 @@ import numpy.typing as npt
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from services.core.geometry import Sim3
+from services.core.geometry import Sim3, ransac_plane
 from services.core.manifest import WorkspaceManifest
 from services.reconstruction.align.icp import icp_options, scaled_icp
 from services.reconstruction.align.observations import ModelObservations, count_seen_through
@@ -118,7 +118,11 @@ def search_robot_pose(
         return None, info
     centre = np.median(xyz, axis=0)
     extent = float(np.median(np.linalg.norm(xyz - centre, axis=1)))
-    normal, offset, inliers = _support_plane(observations, params, extent)
+    plane = _support_plane(observations, params, extent)
+    if plane is None:
+        info["reason"] = "the reconstructed points span no plane: no support to search on"
+        return None, info
+    normal, offset, inliers = plane
     heights = xyz @ normal + offset
     info["plane_inlier_fraction"] = len(inliers) / len(xyz)
     cluster = _robot_cluster(xyz, heights, normal, inliers, params, robot_params, extent, info)
@@ -157,27 +161,26 @@ def search_robot_pose(
 
 def _support_plane(
     observations: ModelObservations, params: PoseSearchParams, extent: float
-) -> tuple[npt.NDArray[np.float64], float, list[int]]:
-    """The model's dominant plane (RANSAC, seeded) as (unit normal pointing towards the
-    cameras, offset, inlier indices): normal . x + offset is a point's height over it."""
+) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.int64]] | None:
+    """The model's dominant plane (`ransac_plane`, seeded) as (unit normal pointing towards
+    the cameras, offset, inlier indices): normal . x + offset is a point's height over it;
+    None when the points span no plane."""
     xyz = observations.xyz
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-    o3d.utility.random.seed(params.seed)
-    plane, inliers = cloud.segment_plane(params.plane_threshold * extent, 3, 2000)
-    normal = np.asarray(plane[:3], dtype=np.float64)
-    normal_norm = float(np.linalg.norm(normal))
-    normal, offset = normal / normal_norm, float(plane[3]) / normal_norm
+    fit = ransac_plane(xyz, params.plane_threshold * extent, iterations=2000, seed=params.seed)
+    if fit is None:
+        return None
+    normal, offset = fit.normal, fit.offset
     cameras = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
     if float(np.mean(cameras @ normal + offset)) < 0:  # the cameras look down on the support
         normal, offset = -normal, -offset
-    return normal, offset, inliers
+    return normal, offset, fit.inliers
 
 
 def _robot_cluster(
     xyz: npt.NDArray[np.float64],
     heights: npt.NDArray[np.float64],
     normal: npt.NDArray[np.float64],
-    inliers: list[int],
+    inliers: npt.NDArray[np.int64],
     params: PoseSearchParams,
     robot_params: RobotAlignParams,
     extent: float,

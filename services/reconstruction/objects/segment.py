@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from services.core.geometry import ransac_plane
 from services.reconstruction.objects.params import SegmentationParams
 from services.renderer import Camera
 
@@ -64,18 +65,14 @@ def fit_support_plane(
     iterations: int = 2000,
     seed: int = 0,
 ) -> SupportPlane | None:
-    """RANSAC plane (open3d, seeded) through points (N, 3), its normal turned towards the mean
-    camera centre; None with fewer than 50 points."""
-    import open3d as o3d
-
+    """RANSAC plane (seeded, `ransac_plane`) through points (N, 3), its normal turned towards
+    the mean camera centre; None with fewer than 50 points."""
     if len(points) < 50:
         return None
-    o3d.utility.random.seed(seed)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    (a, b, c, d), inliers = cloud.segment_plane(threshold, 3, iterations)
-    normal = np.array([a, b, c])
-    norm = np.linalg.norm(normal)
-    normal, offset = normal / norm, d / norm
+    fit = ransac_plane(points, threshold, iterations=iterations, seed=seed)
+    if fit is None:
+        return None
+    normal, offset, inliers = fit.normal, fit.offset, fit.inliers
     if np.mean(camera_centres @ normal + offset) < 0:
         normal, offset = -normal, -offset
     return SupportPlane(normal, float(offset), len(inliers))

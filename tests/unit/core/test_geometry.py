@@ -17,6 +17,7 @@ from services.core.geometry import (
     mean_rotation,
     pose_matrix,
     project_to_rotation,
+    ransac_plane,
     rotation_angle_deg,
     rotation_from_wxyz,
     rotation_to_wxyz,
@@ -350,3 +351,37 @@ def test_yaw_of_shapes_and_misuse():
         assert yaw_of(np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)), rounding=rounding).shape == (3,)
     with pytest.raises(ValueError, match="rounding"):
         yaw_of((1.0, 0.0, 0.0, 0.0), rounding="zyx")  # type: ignore[arg-type]
+
+
+def _tilted_plane_with_clutter(seed: int):
+    rng = np.random.default_rng(seed)
+    normal = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
+    basis = np.linalg.svd(normal[None, :])[2][1:]
+    on_plane = rng.uniform(-1, 1, (4000, 2)) @ basis + 0.3 * normal
+    on_plane += rng.normal(0, 0.003, (4000, 1)) * normal
+    clutter = rng.uniform(-1, 1, (2500, 3))
+    return np.concatenate([on_plane, clutter]), normal, -0.3
+
+
+def test_ransac_plane_finds_the_dominant_plane_among_clutter():
+    points, normal, offset = _tilted_plane_with_clutter(0)
+    fit = ransac_plane(points, 0.01, seed=3)
+    assert fit is not None
+    sign = np.sign(fit.normal @ normal)
+    assert np.degrees(np.arccos(min(1.0, sign * fit.normal @ normal))) < 0.5
+    assert sign * fit.offset == pytest.approx(offset, abs=2e-3)
+    assert len(np.intersect1d(fit.inliers, np.arange(4000))) >= 3950
+    assert np.all(np.abs(points[fit.inliers] @ fit.normal + fit.offset) < 0.01)
+
+
+def test_ransac_plane_is_the_same_for_the_same_seed_and_refuses_degenerate_input():
+    points, _, _ = _tilted_plane_with_clutter(1)
+    a, b = ransac_plane(points, 0.01, seed=5), ransac_plane(points, 0.01, seed=5)
+    assert a is not None and b is not None
+    assert np.array_equal(a.normal, b.normal) and a.offset == b.offset
+    assert np.array_equal(a.inliers, b.inliers)
+    assert ransac_plane(points[:2], 0.01) is None
+    assert ransac_plane(np.zeros((10, 3)), 0.01) is None
+    assert ransac_plane(points, 0.0) is None
+    line = np.c_[np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)]
+    assert ransac_plane(line, 0.01) is None

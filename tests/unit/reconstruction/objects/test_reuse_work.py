@@ -17,11 +17,6 @@ from services.synthetic.object_capture import synthesize_object_capture
 pytestmark = pytest.mark.timeout(900)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known nondeterminism (session 8, not yet explained): after training in the same "
-    "process the cut/mesh can give extents ~8 % off a reuse of the same splat; see README",
-)
 def test_a_second_call_reuses_the_sfm_and_the_splat(tmp_path):
     capture = synthesize_object_capture(
         "banana", tmp_path / "capture", seed=4, duration_s=8.0
