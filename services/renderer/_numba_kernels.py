@@ -313,6 +313,33 @@ def _tile_rect(tile, tiles_x, width, height):
     return x0, y0, min(x0 + TILE, width) - 1, min(y0 + TILE, height) - 1
 
 
+@njit(inline="always", cache=True, error_model="numpy")
+def _gather(record, box, pair_gauss, first, count, step, local, local_box):
+    """Copy `count` records and boxes of a tile list into the local batch buffers, from pair
+    index `first` on, walking by `step` (+1 front to back, -1 back to front). Tile lists jump
+    around the depth-sorted records: a batch gathered first keeps many cache misses in flight
+    instead of one at a time."""
+    for m in range(count):
+        i = pair_gauss[first + step * m]
+        for f in range(RECORD_WIDTH):
+            local[m, f] = record[i, f]
+        for f in range(4):
+            local_box[m, f] = box[i, f]
+
+
+@njit(inline="always", cache=True, fastmath=FAST, error_model="numpy")
+def _row_span(u, v, ca, cb, cc, q_cut, inv_a, py, gx0, gx1):
+    """The columns (xa, xb) of row py inside a Gaussian's cut ellipse (q <= q_cut, widened by
+    MARGIN) and within [gx0, gx1]; xa > xb when the row misses it."""
+    dy = v - py
+    disc = cb * cb * dy * dy - ca * (cc * dy * dy - q_cut)
+    if disc < 0.0:
+        return 1, 0
+    mid = u + cb * dy * inv_a
+    half = math.sqrt(disc) * inv_a + MARGIN
+    return max(gx0, math.ceil(mid - half)), min(gx1, math.floor(mid + half))
+
+
 @njit(parallel=True, cache=True, fastmath=FAST, error_model="numpy")
 def blend_forward(
     tile_start, pair_gauss, record, box, width, height, tiles_x, background, table,
@@ -341,20 +368,13 @@ def blend_forward(
         n_done = 0
         start = tile_start[tile]
         end = tile_start[tile + 1]
-        # Tile lists jump around the depth-sorted records; gathering a batch into a small
-        # local buffer first keeps many cache misses in flight instead of one at a time.
         local = np.empty((GATHER, RECORD_WIDTH))
         local_box = np.empty((GATHER, 4), np.int64)
         span_alpha = np.empty(TILE)
         for k in range(start, end):
             slot = (k - start) % GATHER
             if slot == 0:
-                for m in range(min(GATHER, end - k)):
-                    i = pair_gauss[k + m]
-                    for f in range(RECORD_WIDTH):
-                        local[m, f] = record[i, f]
-                    for f in range(4):
-                        local_box[m, f] = box[i, f]
+                _gather(record, box, pair_gauss, k, min(GATHER, end - k), 1, local, local_box)
             u = local[slot, P_U]
             v = local[slot, P_V]
             ca = local[slot, P_A]
@@ -373,14 +393,10 @@ def blend_forward(
             for py in range(max(local_box[slot, 2], y0), min(local_box[slot, 3], y1) + 1):
                 if row_alive[py - y0] == 0:
                     continue
-                dy = v - py
-                disc = cb * cb * dy * dy - ca * (cc * dy * dy - q_cut)
-                if disc < 0.0:
+                xa, xb = _row_span(u, v, ca, cb, cc, q_cut, inv_a, py, gx0, gx1)
+                if xa > xb:
                     continue
-                mid = u + cb * dy * inv_a
-                half = math.sqrt(disc) * inv_a + MARGIN
-                xa = max(gx0, math.ceil(mid - half))
-                xb = min(gx1, math.floor(mid + half))
+                dy = v - py
                 row = (py - y0) * TILE - x0
                 b_dy = 2.0 * cb * dy
                 c_dy = cc * dy * dy
@@ -593,12 +609,7 @@ def blend_backward(
             k = start + kl
             slot = (max_last - kl) % GATHER
             if slot == 0:  # gather the next batch, walking the list backwards
-                for m in range(min(GATHER, kl + 1)):
-                    i = pair_gauss[k - m]
-                    for f in range(RECORD_WIDTH):
-                        local[m, f] = record[i, f]
-                    for f in range(4):
-                        local_box[m, f] = box[i, f]
+                _gather(record, box, pair_gauss, k, min(GATHER, kl + 1), -1, local, local_box)
             u = local[slot, P_U]
             v = local[slot, P_V]
             ca = local[slot, P_A]
@@ -614,14 +625,10 @@ def blend_backward(
             gx0 = max(local_box[slot, 0], x0)
             gx1 = min(local_box[slot, 1], x1)
             for py in range(max(local_box[slot, 2], y0), min(local_box[slot, 3], y1) + 1):
-                dy = v - py
-                disc = cb * cb * dy * dy - ca * (cc * dy * dy - q_cut)
-                if disc < 0.0:
+                xa, xb = _row_span(u, v, ca, cb, cc, q_cut, inv_a, py, gx0, gx1)
+                if xa > xb:
                     continue
-                mid = u + cb * dy * inv_a
-                half = math.sqrt(disc) * inv_a + MARGIN
-                xa = max(gx0, math.ceil(mid - half))
-                xb = min(gx1, math.floor(mid + half))
+                dy = v - py
                 row = (py - y0) * TILE - x0
                 b_dy = 2.0 * cb * dy
                 c_dy = cc * dy * dy
