@@ -57,8 +57,11 @@ class SfmParams:
         and poses within about 1e-4 model units (0.03 mm here). Extraction is not quite
         reproducible on two threads: 64 frames of block seed 103's object capture gave 1374
         and 1377 points in two runs, 1377 and 1377 with num_threads=1 (22.8 s against 16.3 s
-        at load 4); the object stage uses one thread. Matching and mapping are about a third
-        of the time.
+        at load 4), so every stage uses one thread by default: the same capture gives the same
+        model, splat and alignment (on two threads bench/fidelity.py's panda / textured /
+        shadows_specular case gave a no-stills scale error of 0.29 % in one run and 0.32 %
+        in the next, either side of the issue's 0.3 % bound). Matching and mapping are about
+        a third of the time.
     seed: the mapper's random seed.
     max_trajectory_jump: a registered frame whose camera centre or view direction is more
         than this many typical deviations off the trajectory through its neighbours is
@@ -78,7 +81,7 @@ class SfmParams:
     camera_model: str = "SIMPLE_RADIAL"
     refine_intrinsics: bool = False
     min_registered_images: int = 3
-    num_threads: int = 2
+    num_threads: int = 1
     deterministic: bool = True
     seed: int = 0
     max_trajectory_jump: float = 10.0

@@ -165,7 +165,7 @@ class ObjectParams:
     frames: FrameSamplingParams = field(
         default_factory=lambda: FrameSamplingParams(frame_count=64, max_side=480)
     )
-    sfm: SfmParams = field(default_factory=lambda: SfmParams(num_threads=1))
+    sfm: SfmParams = field(default_factory=SfmParams)
     splat: SplatTrainParams = field(default_factory=object_splat_preset)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     gates: ObjectGates = field(default_factory=ObjectGates)
