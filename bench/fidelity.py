@@ -337,11 +337,13 @@ def triple(error: dict | None) -> str:
 
 def markdown(cases: list[dict]) -> str:
     """The README table: per case the anchored (final with both stills), robot-appearance
-    (with the stills) and no-stills estimates (mm / deg / % scale) and their outcomes."""
+    (with the stills) and no-stills estimates (mm / deg / % scale) and their outcomes, beside
+    how far SfM's own cameras stand from the best similarity to the truth (median mm / deg:
+    no SIM(3) estimate can be closer than the model's own bending)."""
     lines = [
-        "| robot | skin | variant | seed | SfM reg. / dropped | anchored (final) | "
+        "| robot | skin | variant | seed | SfM reg. / dropped | SfM vs truth | anchored (final) | "
         "robot appearance | no stills | no-stills job | fixed + featureless wrist |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cases:
         r = c["result"]
@@ -354,11 +356,18 @@ def markdown(cases: list[dict]) -> str:
         lines.append(
             f"| {c['robot']} | {'textured' if c['textured'] else 'plain'} | {c['variant']} | "
             f"{c['seed']} | {r['sfm']['registered']}/{r['sfm']['frames']} / "
-            f"{r['sfm']['misregistered']} | {triple(a.get('final'))} ({o.get('final', '-')}) | "
+            f"{r['sfm']['misregistered']} | {self_fit(r)} | "
+            f"{triple(a.get('final'))} ({o.get('final', '-')}) | "
             f"{triple(a.get('robot_appearance'))} ({cross_check_cell(c, o)}) | "
             f"{triple(a.get('robot_appearance_no_stills'))} | {job} | {weak_cell(a, o)} |"
         )
     return "\n".join(lines)
+
+
+def self_fit(result: dict) -> str:
+    """The truth fit's inlier cameras: median position / angle error (mm / deg)."""
+    cams = (result.get("truth_fit") or {}).get("inlier_cameras")
+    return "-" if not cams else f"{cams['median_mm']:.1f} / {cams['median_deg']:.2f}"
 
 
 def cross_check_cell(case: dict, outcomes: dict) -> str:

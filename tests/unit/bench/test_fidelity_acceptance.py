@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import copy
 
-from bench.fidelity import acceptance_violations
+from bench.fidelity import acceptance_violations, markdown
 
 
 def error(mm: float, deg: float, percent: float) -> dict:
@@ -80,3 +80,15 @@ def test_a_failed_sfm_violates_it():
     failed = case(True)
     failed["result"]["sfm"] = {"success": False, "reason": "registered 3 of 48"}
     assert acceptance_violations(failed) == ["sfm failed: registered 3 of 48"]
+
+
+def test_the_readme_table_shows_how_far_sfm_itself_stands_from_the_truth():
+    bent = case(True)
+    bent["result"]["sfm"] |= {"registered": 48, "frames": 48, "misregistered": 0}
+    bent["result"]["truth_fit"] = {"inlier_cameras": {"median_mm": 3.542, "median_deg": 0.2014}}
+    unfitted = copy.deepcopy(bent)
+    del unfitted["result"]["truth_fit"]
+    rows = markdown([bent, unfitted]).splitlines()
+    assert "SfM vs truth" in rows[0]
+    assert "| 48/48 / 0 | 3.5 / 0.20 | 1.0 / 0.10 / 0.10 (within) |" in rows[2]
+    assert "| 48/48 / 0 | - | 1.0 / 0.10 / 0.10 (within) |" in rows[3]
