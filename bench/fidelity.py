@@ -192,6 +192,21 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
         "no_stills_reason": none.reason,
         "robot_appearance_no_stills": robot_no_stills,
         "robot_points": both.robot.robot_points if both.robot else None,
+        # What the no-stills gates judged: the robot estimate's points, spread and start.
+        "no_stills_robot": None
+        if none.robot is None
+        else {
+            "success": none.robot.success,
+            "initial_source": none.robot.initial_source,
+            "robot_points": none.robot.robot_points,
+            "spread": none.robot.spread,
+            "uncertainty": cross_check_uncertainty(none.robot.spread, surface.reach_m),
+            "residual_rms_mm": None
+            if none.robot.residual_rms_m is None
+            else 1000.0 * none.robot.residual_rms_m,
+            "inlier_ratio": none.robot.inlier_ratio,
+            "mask_agreement_iou": none.robot.mask_agreement_iou,
+        },
     }
     if weak is not None:
         out["alignment"]["weak_wrist"] = {
