@@ -180,17 +180,36 @@ def test_swapped_stills_fail_with_a_reason(textured: Case):
     assert result.reason
 
 
+# Gates a no-stills estimate may be refused by: its own uncertainty against the 3 mm /
+# 0.3 deg / 0.3 % a textured arm's estimate must meet (QualityGates.max_robot_spread_*), and
+# the GrabCut masks it was then refined on.
+UNCERTAIN = {"robot_spread_mm", "robot_spread_deg", "robot_spread_percent", "mask_agreement_iou"}
+
+
+def assert_found_and_judged(result, truth) -> None:
+    """A no-stills alignment of a textured arm: the pose search found the robot (the estimate
+    within ROBOT_MAX_TEXTURED) and the job either succeeded or was refused only because the
+    estimate is too uncertain to use alone."""
+    assert result.robot is not None and result.robot.robot_base_from_sfm is not None
+    assert result.robot.initial_source == "pose_search"
+    found = sim3_error(result.robot.robot_base_from_sfm, truth)
+    assert_within(found, ROBOT_MAX_TEXTURED, "no stills")
+    if result.success:
+        assert result.method == "robot_appearance" and "no stills" in result.reason
+    else:
+        assert {g.name for g in result.failed_gates} <= UNCERTAIN, result.reason
+        assert "upload both deployment-camera stills" in result.reason
+
+
 def test_without_stills_the_pose_search_finds_the_robot(textured: Case):
     result = align_scene_to_robot(textured.sfm, textured.manifest, {})
-    error = sim3_error(result.robot_base_from_sfm, textured.truth)
+    error = sim3_error(result.robot.robot_base_from_sfm, textured.truth)
     print(f"\nno stills: {result.reason}; {error.to_dict()}; {result.timings_s}")
-    assert result.success, result.reason
-    assert result.method == "robot_appearance"
-    assert result.robot.initial_source == "pose_search"
-    assert "no stills" in result.reason
-    # The robot-appearance method alone, so its limits (measured 2.8 mm / 0.56 deg / 0.18 %
-    # on this 32-frame capture; 0.7 mm / 0.05 deg / 0.06 % on 48 frames at 640x480).
-    assert_within(error, ROBOT_MAX_TEXTURED, "no stills")
+    # The robot-appearance method alone, so its limits: measured 2.7 mm / 0.56 deg / 0.18 %
+    # on this 32-frame capture (bootstrap 0.34 deg / 0.33 % of scale: refused since the
+    # spread gates ask for the textured bound), 0.7 mm / 0.05 deg / 0.06 % on 48 frames at
+    # 640x480.
+    assert_found_and_judged(result, textured.truth)
 
 
 def test_without_stills_a_plain_robot_is_either_close_or_refused(white: Case):
@@ -315,6 +334,4 @@ def test_other_robots_examples_and_seeds_align_with_and_without_stills(
     )
     assert_within(final, FINAL_MAX, "final")
     assert_within(robot_alone, ROBOT_MAX_TEXTURED, "robot appearance")
-    assert no_stills.success, no_stills.reason
-    assert no_stills.robot.initial_source == "pose_search"
-    assert_within(sim3_error(no_stills.robot_base_from_sfm, case.truth), ROBOT_MAX_TEXTURED, "")
+    assert_found_and_judged(no_stills, case.truth)

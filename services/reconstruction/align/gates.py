@@ -52,10 +52,18 @@ class QualityGates:
         that missed the robot none, or a few of clutter.
     require_cross_check: fail when only one estimate exists (else the disagreement gates
         are reported as not measured and pass).
-    max_robot_spread_mm / _deg: when the robot-appearance estimate is the answer (anchoring
-        failed), its bootstrap spread must stay below these: a textured arm measured
-        1.6-2.8 mm / 0.2-0.3 deg, a plain white one 8-10 mm / 1.1-1.4 deg with 14-32 mm of
-        actual error, too far off to plan with.
+    max_robot_spread_mm / _deg / _percent: when the robot-appearance estimate is the answer
+        (anchoring failed), its uncertainty (bootstrap spread; the scale no tighter than the
+        translation spread over the robot's reach, cross_check_uncertainty) must stay below
+        these, the bound a textured arm's estimate must meet (issue 16: 3 mm / 0.3 deg /
+        0.3 %): one whose own one-sigma uncertainty exceeds the bound cannot be trusted to
+        meet it. Measured on bench/fidelity.py's 16 textured no-stills cases (run 3, seed 0):
+        the 7 within the bound had 1.1-1.6 mm / 0.12-0.28 deg / 0.13-0.32 %, the 7 outside
+        1.0-2.9 mm / 0.14-0.42 deg / 0.18-0.54 %; these thresholds refuse 4 of the 7 outside
+        (xarm7 brick_tiles and rolling_shutter, panda phone_bitrate and rolling_shutter) and
+        1 of the 7 within (panda drift_noise_bitrate, scale 0.32 %); 5 mm / 0.5 deg before
+        refused none of them. A plain white arm measured 8-10 mm / 1.1-1.4 deg with 14-32 mm
+        of actual error.
     min_mask_agreement_iou: when the robot-appearance estimate was refined on GrabCut masks of
         the frames (no learned model), the mean IoU of those masks with the robot model
         projected under the final estimate (measured 0.95 on a plain white xArm7 against a
@@ -84,8 +92,9 @@ class QualityGates:
     few_point_uncertainty_percent: float = 1.0
     min_robot_points: int = 30
     require_cross_check: bool = False
-    max_robot_spread_mm: float = 5.0
-    max_robot_spread_deg: float = 0.5
+    max_robot_spread_mm: float = 3.0
+    max_robot_spread_deg: float = 0.3
+    max_robot_spread_percent: float = 0.3
     min_mask_agreement_iou: float = 0.85
     min_splat_psnr_db: float = 18.0
     max_background_near_robot_fraction: float = 0.01
@@ -127,6 +136,7 @@ class QualityGates:
             "few_point_uncertainty_percent",
             "max_robot_spread_mm",
             "max_robot_spread_deg",
+            "max_robot_spread_percent",
             "min_splat_psnr_db",
         ):
             if not getattr(self, name) > 0:
@@ -216,7 +226,7 @@ def check_reconstruction_gates(
     if robot is not None and robot.success:
         out.extend(_robot_fit_gates(gates, robot))
     if robot_is_final and robot is not None and robot.success and robot.spread:
-        out.extend(_robot_spread_gates(gates, robot, anchor))
+        out.extend(_robot_spread_gates(gates, robot, anchor, robot_reach_m))
     refined_on_masks = robot is not None and robot.mask_agreement_iou is not None
     if robot_is_final and robot is not None and robot.success and refined_on_masks:
         out.append(_mask_agreement_gate(gates, robot))
@@ -229,14 +239,16 @@ def check_reconstruction_gates(
     return out
 
 
-def robot_estimate_passes(gates: QualityGates, robot: RobotAlignResult) -> bool:
+def robot_estimate_passes(
+    gates: QualityGates, robot: RobotAlignResult, reach_m: float | None = None
+) -> bool:
     """Whether the robot-appearance estimate would stand alone: it succeeded and its own fit
     and spread gates pass (what decides whether refining it on image masks is worth it)."""
     if not robot.success:
         return False
     checks = _robot_fit_gates(gates, robot)
     if robot.spread:
-        checks += _robot_spread_gates(gates, robot, None)
+        checks += _robot_spread_gates(gates, robot, None, reach_m)
     return all(g.passed for g in checks)
 
 
@@ -417,10 +429,15 @@ def _robot_fit_gates(gates: QualityGates, robot: RobotAlignResult) -> list[GateR
 
 
 def _robot_spread_gates(
-    gates: QualityGates, robot: RobotAlignResult, anchor: AnchorResult | None
+    gates: QualityGates,
+    robot: RobotAlignResult,
+    anchor: AnchorResult | None,
+    reach_m: float | None = None,
 ) -> list[GateResult]:
-    """The robot-appearance estimate's bootstrap spread, when it is the answer; the hint names
-    the stills that did not register and why (their own reasons), else asks for the stills."""
+    """The robot-appearance estimate's uncertainty when it is the answer: its bootstrap spread
+    in translation and rotation, its scale no tighter than the translation spread over the
+    robot's reach (cross_check_uncertainty); the hint names the stills that did not register
+    and why (their own reasons), else asks for the stills."""
     failed = [s for s in anchor.stills if not s.success] if anchor is not None else []
     if failed:
         hint = "the robot-appearance estimate is too uncertain to use alone; " + "; ".join(
@@ -431,7 +448,7 @@ def _robot_spread_gates(
             "the robot-appearance estimate is too uncertain to use alone; upload both "
             "deployment-camera stills, or film a robot with more surface detail"
         )
-    spread = dict(robot.spread)
+    spread = cross_check_uncertainty(robot.spread, reach_m)
     what = "robot-appearance spread"
     # An estimate no registered still started (pose search, FPFH) whose points did not stand
     # alone and that was refined on GrabCut masks of the frames, on few robot points (a plain
@@ -442,7 +459,7 @@ def _robot_spread_gates(
     on_masks = robot.mask_agreement_iou is not None
     floor = few_point_floor(gates, robot) if searched and on_masks else {}
     if floor:
-        spread = {k: max(spread.get(k, 0.0), floor[k]) for k in ("translation_mm", "rotation_deg")}
+        spread = {k: max(spread.get(k, 0.0), v) for k, v in floor.items()}
         what = (
             f"robot-appearance uncertainty ({robot.robot_points} robot points, no registered "
             "still, refined on GrabCut masks)"
@@ -466,6 +483,17 @@ def _robot_spread_gates(
             "max",
             unit=" deg",
             hint=hint,
+        ),
+        _gate(
+            "robot_spread_percent",
+            f"{what} in scale",
+            spread.get("scale_percent"),
+            gates.max_robot_spread_percent,
+            "max",
+            unit=" %",
+            hint=hint,
+            missing=f"{what} in scale not measured (no scale in the bootstrap)",
+            missing_passes=True,
         ),
     ]
 

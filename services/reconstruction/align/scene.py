@@ -183,7 +183,7 @@ def align_scene_to_robot(
         and masks is None
         and start.source == "pose_search"
         and robot_result.success
-        and not robot_estimate_passes(gates, robot_result)
+        and not robot_estimate_passes(gates, robot_result, surface.reach_m)
         and params.image_masks
         and image_dir is not None
     ):

@@ -202,8 +202,8 @@ def test_a_robot_estimate_used_alone_must_be_certain_enough():
         QualityGates(), anchor=make_anchor(success=False), robot=shaky, robot_is_final=True
     )
     failed = {g.name: g for g in failed_gates(gates)}
-    assert set(failed) == {"robot_spread_mm", "robot_spread_deg"}
-    assert failed["robot_spread_mm"].message.startswith("robot-appearance spread 9.0 mm > 5.0 mm")
+    assert set(failed) == {"robot_spread_mm", "robot_spread_deg", "robot_spread_percent"}
+    assert failed["robot_spread_mm"].message.startswith("robot-appearance spread 9.0 mm > 3.0 mm")
     # Uploaded stills that did not register are named with their own reasons (issue 16
     # item 4), not a generic "upload both stills".
     message = failed["robot_spread_mm"].message
@@ -216,6 +216,34 @@ def test_a_robot_estimate_used_alone_must_be_certain_enough():
         QualityGates(), anchor=make_anchor(), robot=shaky, disagreement=Sim3Error(0.001, 0.1, 0.0)
     )
     assert failed_gates(gates) == []
+
+
+def test_a_robot_estimate_used_alone_is_judged_by_the_bound_a_textured_arm_must_meet():
+    # bench/fidelity.py run 3: textured no-stills estimates within 3 mm / 0.3 deg / 0.3 % had
+    # spreads up to 1.6 mm / 0.28 deg; xarm7 brick_tiles (4.6 mm off) had 2.9 mm / 0.31 deg.
+    within = make_robot(spread={"translation_mm": 1.2, "rotation_deg": 0.12, "scale_percent": 0.13})
+    within = dataclasses.replace(within, robot_points=900)
+    gates = check_reconstruction_gates(
+        QualityGates(), robot=within, robot_is_final=True, robot_reach_m=0.75
+    )
+    assert failed_gates(gates) == []
+    assert by_name(gates)["robot_spread_percent"].value == pytest.approx(0.16)  # 1.2 mm / 0.75 m
+    brick = make_robot(spread={"translation_mm": 2.9, "rotation_deg": 0.31, "scale_percent": 0.25})
+    brick = dataclasses.replace(brick, robot_points=991)
+    failed = {g.name for g in failed_gates(
+        check_reconstruction_gates(QualityGates(), robot=brick, robot_is_final=True,
+                                   robot_reach_m=0.75)
+    )}  # fmt: skip
+    assert failed == {"robot_spread_deg", "robot_spread_percent"}  # 2.9 / 0.75 = 0.39 %
+    # The scale alone: a tight bootstrap, but a translation spread that the reach turns into
+    # 0.34 % of scale (panda rolling_shutter-like).
+    lever = make_robot(spread={"translation_mm": 2.9, "rotation_deg": 0.1, "scale_percent": 0.05})
+    lever = dataclasses.replace(lever, robot_points=900)
+    by = by_name(check_reconstruction_gates(
+        QualityGates(), robot=lever, robot_is_final=True, robot_reach_m=0.84
+    ))  # fmt: skip
+    assert by["robot_spread_mm"].passed and not by["robot_spread_percent"].passed
+    assert by["robot_spread_percent"].message.startswith("robot-appearance spread in scale 0.35 %")
 
 
 def test_a_capture_that_missed_the_robot_fails_even_when_the_stills_anchor_it():
@@ -432,7 +460,7 @@ def test_without_stills_a_few_point_estimate_refined_on_masks_is_no_more_certain
     assert not gates["robot_spread_mm"].passed and not gates["robot_spread_deg"].passed
     assert gates["robot_spread_mm"].message.startswith(
         "robot-appearance uncertainty (400 robot points, no registered still, refined on GrabCut "
-        "masks) 10.0 mm > 5.0 mm"
+        "masks) 10.0 mm > 3.0 mm"
     )
     assert "upload both deployment-camera stills" in gates["robot_spread_mm"].message
     fpfh = dataclasses.replace(searched, initial_source="fpfh")  # no search hit: FPFH's start
