@@ -404,6 +404,13 @@ class PlaneFit:
     offset: float
     inliers: npt.NDArray[np.int64]
 
+    def facing(self, points: npt.ArrayLike) -> PlaneFit:
+        """The same plane, its normal turned so that the mean of (N, 3) points (e.g. the
+        cameras that look down on a support) lies on its positive side."""
+        if float(np.mean(np.asarray(points, dtype=np.float64) @ self.normal + self.offset)) >= 0:
+            return self
+        return PlaneFit(-self.normal, -self.offset, self.inliers)
+
 
 def _refine_plane(
     pts: Array, normal: Array, offset: float, threshold: float, rounds: int = 10
@@ -449,10 +456,10 @@ def ransac_plane(
     plane moved 0.4-0.9 deg with the seed and the iteration count at 1,485-1,595 inliers:
     counting is flat over a degree on a thick band, the band's centre is not. At most
     `iterations` triples, fewer once `confidence` that an all-inlier triple was drawn is
-    reached. The same inputs give the
-    same plane whatever the thread count (open3d's segment_plane draws its triples from
-    threads in the order they run: measured here, 2 answers in 30 calls on one cloud with 2
-    OpenMP threads). None with fewer than 3 points or none spanning a plane."""
+    reached. The same inputs give the same plane whatever the thread count (open3d's
+    segment_plane draws its triples from threads in the order they run: measured here, 2
+    answers in 30 calls on one cloud with 2 OpenMP threads). None with fewer than 3 points or
+    none spanning a plane."""
     pts = _as_points("points", points)
     if len(pts) < 3 or not threshold > 0:
         return None

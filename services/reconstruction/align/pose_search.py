@@ -169,11 +169,9 @@ def _support_plane(
     fit = ransac_plane(xyz, params.plane_threshold * extent, iterations=2000, seed=params.seed)
     if fit is None:
         return None
-    normal, offset = fit.normal, fit.offset
-    cameras = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
-    if float(np.mean(cameras @ normal + offset)) < 0:  # the cameras look down on the support
-        normal, offset = -normal, -offset
-    return normal, offset, fit.inliers
+    # The cameras look down on the support.
+    fit = fit.facing(np.array([v.sfm_from_camera[:3, 3] for v in observations.views]))
+    return fit.normal, fit.offset, fit.inliers
 
 
 def _robot_cluster(

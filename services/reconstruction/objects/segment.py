@@ -72,10 +72,8 @@ def fit_support_plane(
     fit = ransac_plane(points, threshold, iterations=iterations, seed=seed)
     if fit is None:
         return None
-    normal, offset, inliers = fit.normal, fit.offset, fit.inliers
-    if np.mean(camera_centres @ normal + offset) < 0:
-        normal, offset = -normal, -offset
-    return SupportPlane(normal, float(offset), len(inliers))
+    fit = fit.facing(camera_centres)
+    return SupportPlane(fit.normal, float(fit.offset), len(fit.inliers))
 
 
 def _clusters(points: npt.NDArray[np.float64], eps: float, min_points: int) -> npt.NDArray:

@@ -372,6 +372,9 @@ def test_ransac_plane_finds_the_dominant_plane_among_clutter():
     assert sign * fit.offset == pytest.approx(offset, abs=2e-3)
     assert len(np.intersect1d(fit.inliers, np.arange(4000))) >= 3950
     assert np.all(np.abs(points[fit.inliers] @ fit.normal + fit.offset) < 0.01)
+    above, below = fit.facing(3.0 * normal[None]), fit.facing(-3.0 * normal[None])
+    assert above.normal @ normal > 0 and below.normal @ normal < 0
+    assert np.array_equal(above.inliers, fit.inliers) and above.offset == -below.offset
 
 
 def test_ransac_plane_is_the_same_for_the_same_seed_and_refuses_degenerate_input():
