@@ -35,7 +35,7 @@ from services.reconstruction.evaluation import (
     per_frame_camera_errors,
     summarise_camera_errors,
 )
-from services.reconstruction.frames import sample_frames
+from services.reconstruction.frames import frame_times, sample_frames
 from services.reconstruction.sfm import run_sfm
 from services.synthetic.capture import synthesize_capture
 from services.synthetic.photometric import Photometric
@@ -131,7 +131,10 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
     )
     source_index = {f.file: f.source_frame_index for f in sampling.frames}
     t0 = time.perf_counter()
-    sfm = run_sfm(work / "frames", work / "sfm", intrinsics=manifest.cameras.capture.intrinsics)
+    sfm = run_sfm(
+        work / "frames", work / "sfm", intrinsics=manifest.cameras.capture.intrinsics,
+        frame_times=frame_times(sampling.frames),
+    )  # fmt: skip
     report = sfm.report
     out["sfm"] = {
         "success": sfm.success,
@@ -142,6 +145,7 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
         "misregistered_frames": report.misregistered_frames,
         "points": report.points,
         "mean_reprojection_error_px": report.mean_reprojection_error_px,
+        "rolling_shutter": report.rolling_shutter,
         "seconds": round(time.perf_counter() - t0, 2),
     }
     if not sfm.success:

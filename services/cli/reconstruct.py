@@ -74,6 +74,7 @@ def _run_stages(
     gate's reason ("" when all passed)."""
     # heavy: see the note at the top
     from services.reconstruction import run as stages
+    from services.reconstruction.frames import frame_times
     from services.reconstruction.splat import SplatTrainParams
     from services.scene.compose import compose_scene
 
@@ -81,7 +82,9 @@ def _run_stages(
     source_index = {f.file: f.source_frame_index for f in frames.report.frames}
     t = time.perf_counter()
     rec = stages.run_reconstruct(
-        stages.ReconstructInputs(out / "frames", workspace, out, stills),
+        stages.ReconstructInputs(
+            out / "frames", workspace, out, stills, frame_times=frame_times(frames.report.frames)
+        ),
         stages.ReconstructParams(SplatTrainParams.preset(splat_preset)),
     )
     timings["reconstruct"] = time.perf_counter() - t

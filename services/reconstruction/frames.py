@@ -12,7 +12,7 @@ import os
 import shutil
 import statistics
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -519,6 +519,18 @@ class FrameRecord:
     width: int
     height: int
     sha256: str
+
+
+def frame_times(frames: Sequence[FrameRecord] | Sequence[dict]) -> dict[str, float] | None:
+    """Frame file -> seconds since the stream start, for SfM's rolling-shutter refinement
+    (records as FrameRecord or as frames.json's dicts); None when a frame has no timestamp."""
+    times = {}
+    for frame in frames:
+        record = frame if isinstance(frame, dict) else dataclasses.asdict(frame)
+        if record.get("timestamp_s") is None:
+            return None
+        times[record["file"]] = float(record["timestamp_s"])
+    return times
 
 
 @dataclass(frozen=True)

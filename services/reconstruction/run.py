@@ -52,12 +52,15 @@ def _quiet(fraction: float, message: str) -> None:
 @dataclass(frozen=True)
 class ReconstructInputs:
     """frames_dir: the ingested frames; stills: the deployment stills uploaded
-    ({"fixed": path, "wrist": path}, those that exist); out_dir receives sfm/ and splat/."""
+    ({"fixed": path, "wrist": path}, those that exist); out_dir receives sfm/ and splat/;
+    frame_times: frame file -> seconds into the video (frames.frame_times), for SfM's
+    rolling-shutter refinement (None: no refinement)."""
 
     frames_dir: Path
     manifest: WorkspaceManifest
     out_dir: Path
     stills: Mapping[str, Path] = field(default_factory=dict)
+    frame_times: Mapping[str, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,12 @@ def run_reconstruct(
     intrinsics = capture_camera.intrinsics if capture_camera is not None else None
     given = "given" if intrinsics is not None else "estimated"
     progress(0.05, f"SfM on {n} frames (capture intrinsics {given})")
-    sfm = run_sfm(inputs.frames_dir, inputs.out_dir / "sfm", intrinsics=intrinsics)
+    sfm = run_sfm(
+        inputs.frames_dir,
+        inputs.out_dir / "sfm",
+        intrinsics=intrinsics,
+        frame_times=inputs.frame_times,
+    )
     if not sfm.success:
         return ReconstructResult(False, f"reconstruction failed: {sfm.reason}", sfm)
     # Mis-registration first: frames dropped for it also lower the registered fraction, and
@@ -132,7 +140,9 @@ def run_reconstruct(
     dropped = (
         f", {sfm.report.misregistered} mis-registered dropped" if sfm.report.misregistered else ""
     )
-    progress(0.25, f"SfM: {sfm.report.registered}/{sfm.report.frames} registered{dropped}")
+    shutter = sfm.report.rolling_shutter or {}
+    rolling = f", rolling shutter {shutter['readout_ms']:.0f} ms" if shutter.get("applied") else ""
+    progress(0.25, f"SfM: {sfm.report.registered}/{sfm.report.frames} registered{dropped}{rolling}")
     # run_align re-runs the same deterministic alignment and writes its artifacts.
     preflight = align_scene_to_robot(sfm, inputs.manifest, dict(inputs.stills), gates=params.gates)
     if not preflight.success:

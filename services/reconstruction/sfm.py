@@ -9,6 +9,7 @@ import json
 import logging
 import shutil
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -18,6 +19,7 @@ from PIL import Image
 
 from services.core.errors import InvalidInput
 from services.core.manifest import Intrinsics
+from services.reconstruction.rolling_shutter import RollingShutterParams, refine_model
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +73,12 @@ class SfmParams:
         deviation is the median over the frames (at least 2 % of the median step between
         frames and 0.05 degrees), so the test is scale-free.
     trajectory_neighbours: registered frames on each side the trajectory is fitted through.
+    rolling_shutter: refine the model for a rolling shutter (rolling_shutter.py) when the
+        frames' times are given: each observation seen from where the camera was at its
+        row's readout time, the readout estimated (or rolling_shutter_readout_s when known).
+        Measured on fidelity run 3's xArm7 capture with a 30 ms readout: cameras 4.6 mm /
+        0.245 deg off the best similarity -> 1.7 mm / 0.081 deg (readout estimated 27.9 ms),
+        11 s on 48 frames; a global-shutter capture estimates 2 ms and is left as it was.
     """
 
     mapper: Literal["incremental", "global"] = "incremental"
@@ -86,6 +94,8 @@ class SfmParams:
     seed: int = 0
     max_trajectory_jump: float = 10.0
     trajectory_neighbours: int = 3
+    rolling_shutter: bool = True
+    rolling_shutter_readout_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.mapper not in ("incremental", "global"):
@@ -106,6 +116,8 @@ class SfmParams:
             raise ValueError("max_trajectory_jump must be >= 0 (0: no check)")
         if not 2 <= self.trajectory_neighbours <= 20:
             raise ValueError("trajectory_neighbours must be between 2 and 20")
+        if self.rolling_shutter_readout_s is not None:
+            RollingShutterParams(readout_s=self.rolling_shutter_readout_s)
 
 
 @dataclass(frozen=True)
@@ -130,6 +142,8 @@ class SfmReport:
     params: dict[str, Any]
     misregistered: int = 0
     misregistered_frames: list[str] = field(default_factory=list)
+    # RollingShutterFit.to_dict() when the refinement ran, else None (no frame times or off).
+    rolling_shutter: dict[str, Any] | None = None
 
     @property
     def misregistered_fraction(self) -> float:
@@ -242,12 +256,15 @@ def run_sfm(
     *,
     intrinsics: Intrinsics | None = None,
     params: SfmParams | None = None,
+    frame_times: Mapping[str, float] | None = None,
 ) -> SfmResult:
     """Reconstruct the frames in frames_dir (image files, sorted by name = time order) into
     out_dir: database.db, sparse/<k>/ (COLMAP models; the largest is the result) and
     sfm_report.json. `intrinsics` (OpenCV convention, pixels, for the capture video) are used
     for every frame, rescaled to the frames' size, and kept fixed unless
     params.refine_intrinsics; without them the camera is estimated (params.camera_model).
+    frame_times (frame file -> seconds into the video, see frames.frame_times) enable the
+    rolling-shutter refinement (SfmParams.rolling_shutter).
 
     Returns a result with success False (status too_few_frames / no_model /
     too_few_registered) when the frames cannot be reconstructed. Raises InvalidInput only on
@@ -307,8 +324,22 @@ def run_sfm(
     if dropped:
         log.info("SfM: dropped %d mis-registered frame(s): %s", len(dropped), ", ".join(dropped))
         best.write(str(model_path))
+    shutter = None
+    if frame_times and params.rolling_shutter:
+        t0 = time.perf_counter()
+        fit = refine_model(
+            best, frame_times, RollingShutterParams(readout_s=params.rolling_shutter_readout_s)
+        )
+        timings["rolling_shutter_s"] = time.perf_counter() - t0
+        shutter = fit.to_dict()
+        if fit.applied:
+            log.info("SfM: rolling shutter %.1f ms, model refined", 1000.0 * fit.readout_s)
+            best.write(str(model_path))
     registered = best.num_reg_images()
-    stats = _model_stats(best, len(models)) | {"misregistered_frames": dropped}
+    stats = _model_stats(best, len(models)) | {
+        "misregistered_frames": dropped,
+        "rolling_shutter": shutter,
+    }
     if registered < params.min_registered_images:
         return fail(
             "too_few_registered",
@@ -614,6 +645,7 @@ def _report(
         params=dataclasses.asdict(params),
         misregistered=len(stats.get("misregistered_frames", [])),
         misregistered_frames=list(stats.get("misregistered_frames", [])),
+        rolling_shutter=stats.get("rolling_shutter"),
     )
 
 

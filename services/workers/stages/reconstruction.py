@@ -8,11 +8,13 @@ the threshold before any planning or rendering starts."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from services.core.errors import StageError
 from services.core.scene import SceneDescription
 from services.reconstruction import run as reconstruction
+from services.reconstruction.frames import frame_times
 from services.reconstruction.sfm import load_sfm_result
 from services.reconstruction.splat import SplatTrainParams
 from services.workers.registry import ShardContext, ShardOutcome, register_stage
@@ -27,7 +29,11 @@ def run_reconstruct(ctx: ShardContext) -> ShardOutcome:
         raise StageError("reconstruct: ingest left no frames")
     out = ctx.workdir / "out"
     inputs = reconstruction.ReconstructInputs(
-        frames, ctx.manifest, out, _download_stills(ctx, ctx.workdir / "stills")
+        frames,
+        ctx.manifest,
+        out,
+        _download_stills(ctx, ctx.workdir / "stills"),
+        frame_times=_frame_times(ctx),
     )
     params = reconstruction.ReconstructParams(
         SplatTrainParams.preset(ctx.manifest.generation.splat_preset)
@@ -90,3 +96,13 @@ def _download_stills(
             ctx.store.get_file(key, path)
             stills[kind] = path
     return stills
+
+
+def _frame_times(ctx: ShardContext) -> dict[str, float] | None:
+    """The sampled frames' times (ingest's frames.json), for SfM's rolling-shutter
+    refinement; None when ingest wrote no times."""
+    key = ctx.input_prefix("ingest") + "frames.json"
+    if not ctx.store.exists(key):
+        return None
+    report = json.loads(ctx.store.get_bytes(key))
+    return frame_times(report.get("frames", []))
