@@ -329,7 +329,11 @@ def robot_view_hint(visibility: RobotVisibility | None, anchored: bool) -> str:
     """Why the robot gave too few points, from where its projection falls: not in view (it
     projects into under half the frames, or the frames show the scene behind where it should
     stand), or in view with too few features (then: the stills, or closer filming when the
-    stills already anchor the model); without any estimate, both are named."""
+    stills already anchor the model); without any estimate, both are named. Only an anchored
+    estimate says where the robot stands: a placement found without stills (the pose search)
+    can be wrong, and then the frames show the scene behind it though the robot is in view
+    (fidelity run 4, panda plain rolling_shutter: 51 of 76 features "behind" a robot filmed
+    in every frame), so without anchoring both causes are named, with the numbers."""
     film = "film the robot too, from all sides, at its capture joints"
     if visibility is None:
         return (
@@ -339,6 +343,15 @@ def robot_view_hint(visibility: RobotVisibility | None, anchored: bool) -> str:
     where = (
         f"the robot model projects into {visibility.frames_in_view} of {visibility.frames} frames"
     )
+    missed = not visibility.in_view or visibility.seen_through_fraction >= 0.5
+    if missed and not anchored:
+        return (
+            f"the robot was not located: under the best placement found without stills {where} "
+            f"and {visibility.seen_through} of the {visibility.inside} features there lie behind "
+            "it, so either the video does not show the robot or that placement is wrong (a plain "
+            "or sparsely textured robot gives too few features to place it): upload the "
+            f"deployment-camera stills, and {film}"
+        )
     if not visibility.in_view:
         return f"the robot is not in view ({where}): {film}"
     if visibility.seen_through_fraction >= 0.5:

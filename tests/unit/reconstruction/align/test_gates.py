@@ -276,9 +276,24 @@ def test_robot_points_gate_says_out_of_view_only_when_the_projected_robot_is_not
         )["robot_points"].message
         for name, visibility in cases.items()
     }
+    # Without stills the placement itself may be wrong: both causes, with the numbers.
+    assert "the robot was not located" in messages["outside"]
+    assert "projects into 3 of 48 frames and 2 of the 10 features" in messages["outside"]
+    assert "upload the deployment-camera stills" in messages["outside"]
+    assert "not in view" not in messages["outside"]
+    # Anchored, the placement is known: out of the frames is out of view.
+    anchored_outside = by_name(
+        check_reconstruction_gates(
+            QualityGates(),
+            anchor=make_anchor(),
+            robot=robot,
+            robot_points_seen=4,
+            robot_visibility=cases["outside"],
+        )
+    )["robot_points"].message
     assert (
         "the robot is not in view (the robot model projects into 3 of 48 frames)"
-        in (messages["outside"])
+        in anchored_outside
     )
     assert "the robot is in view but gives too few features to locate it" in messages["plain"]
     assert "projects into 48 of 48 frames; 3 of the 40 features" in messages["plain"]
