@@ -12,7 +12,8 @@ that time. Poses, points and the readout time itself (unless it is given) are re
 by robust least squares. A global-shutter capture estimates a readout near zero and is left as
 it was (see RollingShutterParams.min_readout_s).
 
-`refine` works on arrays; `refine_model` applies it to a pycolmap Reconstruction in place."""
+`refine` works on arrays; `observations_from_model` reads them from a pycolmap Reconstruction
+(sfm.py writes the refined poses and points back)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 from scipy.sparse import csr_matrix
+from scipy.spatial.transform import Rotation
 
 
 @dataclass(frozen=True)
@@ -103,33 +105,7 @@ class Observations:
 
 def rodrigues(vectors: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Rotation matrices (K, 3, 3) of rotation vectors (K, 3)."""
-    theta = np.linalg.norm(vectors, axis=1)
-    small = theta < 1e-12
-    safe = np.where(small, 1.0, theta)
-    k = vectors / safe[:, None]
-    kx = np.zeros((len(vectors), 3, 3))
-    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s = np.where(small, 0.0, np.sin(theta))[:, None, None]
-    c = np.where(small, 0.0, 1.0 - np.cos(theta))[:, None, None]
-    return np.eye(3) + s * kx + c * (kx @ kx)
-
-
-def log_rotation(rotations: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Rotation vectors (K, 3) of rotation matrices (K, 3, 3) (angles below pi)."""
-    cos = np.clip((np.trace(rotations, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
-    axis = np.stack(
-        [
-            rotations[:, 2, 1] - rotations[:, 1, 2],
-            rotations[:, 0, 2] - rotations[:, 2, 0],
-            rotations[:, 1, 0] - rotations[:, 0, 1],
-        ],
-        axis=1,
-    )
-    sin = np.sin(theta)
-    scale = np.where(sin > 1e-9, theta / np.where(sin > 1e-9, 2.0 * sin, 1.0), 0.5)
-    return axis * scale[:, None]
+    return Rotation.from_rotvec(vectors).as_matrix()
 
 
 def velocities(
@@ -152,7 +128,7 @@ def velocities(
             continue
         # R_hi = exp(w dt) R_lo  ->  w = log(R_hi R_lo^T) / dt (camera frame of lo ~ of i).
         delta = rotations[hi] @ rotations[lo].T
-        omega[i] = log_rotation(delta[None])[0] / dt
+        omega[i] = Rotation.from_matrix(delta).as_rotvec() / dt
         velocity[i] = (centers[hi] - centers[lo]) / dt
     return omega, velocity
 
@@ -358,33 +334,6 @@ def refine(
                                 reason="readout below the global-shutter threshold")  # fmt: skip
         return obs, fit
     return current, RollingShutterFit(True, tau, estimate, before, after, n, m, k)
-
-
-def refine_model(
-    model, frame_times: Mapping[str, float], params: RollingShutterParams
-) -> RollingShutterFit:
-    """Rolling-shutter refinement of a pycolmap Reconstruction in place (poses and points,
-    when the fit is applied); frame_times: image name -> seconds since the video's start.
-    Images without a time keep their pose (and take no part)."""
-    obs, image_ids, point_ids = observations_from_model(model, frame_times)
-    refined, fit = refine(obs, params)
-    if not fit.applied:
-        return fit
-    pycolmap = _pycolmap()
-    for a, image_id in enumerate(image_ids):
-        rotation = refined.rotations[a]
-        translation = -rotation @ refined.centers[a]
-        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
-        model.images[image_id].frame.rig_from_world = pose
-    for b, point_id in enumerate(point_ids):
-        model.points3D[point_id].xyz = refined.points[b]
-    return fit
-
-
-def _pycolmap():
-    import pycolmap
-
-    return pycolmap
 
 
 def _no_observations() -> Observations:

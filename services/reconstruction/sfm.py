@@ -19,7 +19,12 @@ from PIL import Image
 
 from services.core.errors import InvalidInput
 from services.core.manifest import Intrinsics
-from services.reconstruction.rolling_shutter import RollingShutterParams, refine_model
+from services.reconstruction.rolling_shutter import (
+    RollingShutterFit,
+    RollingShutterParams,
+    observations_from_model,
+    refine,
+)
 
 log = logging.getLogger(__name__)
 
@@ -327,7 +332,7 @@ def run_sfm(
     shutter = None
     if frame_times and params.rolling_shutter:
         t0 = time.perf_counter()
-        fit = refine_model(
+        fit = refine_for_rolling_shutter(
             best, frame_times, RollingShutterParams(readout_s=params.rolling_shutter_readout_s)
         )
         timings["rolling_shutter_s"] = time.perf_counter() - t0
@@ -362,6 +367,26 @@ def run_sfm(
     )
     _write_report(out_dir, result)
     return result
+
+
+def refine_for_rolling_shutter(
+    model, frame_times: Mapping[str, float], params: RollingShutterParams
+) -> RollingShutterFit:
+    """rolling_shutter.refine on a pycolmap Reconstruction, in place: the refined poses and
+    points replace SfM's when the fit is applied. frame_times: image name -> seconds into the
+    video; images without one keep their pose and take no part."""
+    pycolmap = require_pycolmap()
+    obs, image_ids, point_ids = observations_from_model(model, frame_times)
+    refined, fit = refine(obs, params)
+    if not fit.applied:
+        return fit
+    for a, image_id in enumerate(image_ids):
+        rotation = refined.rotations[a]
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), -rotation @ refined.centers[a])
+        model.images[image_id].frame.rig_from_world = pose
+    for b, point_id in enumerate(point_ids):
+        model.points3D[point_id].xyz = refined.points[b]
+    return fit
 
 
 def load_sfm_result(sfm_dir: str | Path, frames_dir: str | Path) -> SfmResult:

@@ -12,7 +12,6 @@ from services.core.geometry import sim3_from_camera_pairs
 from services.reconstruction.rolling_shutter import (
     Observations,
     RollingShutterParams,
-    log_rotation,
     refine,
     rodrigues,
     velocities,
@@ -91,11 +90,6 @@ def camera_error_mm(obs: Observations, rotations, centers) -> float:
     fit = sim3_from_camera_pairs(poses(obs.rotations, obs.centers), poses(rotations, centers))
     placed = np.stack([fit.apply_to_pose(p) for p in poses(obs.rotations, obs.centers)])
     return float(1000 * np.median(np.linalg.norm(placed[:, :3, 3] - centers, axis=1)))
-
-
-def test_rodrigues_and_log_are_inverse():
-    v = np.array([[0.1, -0.2, 0.3], [0.0, 0.0, 0.0], [1.0, 2.0, -0.5]])
-    assert np.allclose(log_rotation(rodrigues(v)), v, atol=1e-9)
 
 
 def test_velocities_of_a_steady_turn():
