@@ -17,6 +17,7 @@ it was (see RollingShutterParams.min_readout_s).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -35,7 +36,13 @@ class RollingShutterParams:
     rolling shutter 28 ms). max_readout_s bounds the estimate (phone sensors read out in
     10-35 ms). loss_px: the Huber scale in pixels. max_iterations: Levenberg-Marquardt
     steps per round; outer_rounds: rounds, each re-deriving the velocities from the refined
-    poses. min_observations: fewer and the refinement is not attempted."""
+    poses. min_observations: fewer and the refinement is not attempted. min_readout_sigmas:
+    an estimated readout is applied only when it is this many standard errors (the
+    Gauss-Newton covariance with poses and points marginalised) from zero: measured, 30 / 20 /
+    10 ms captures estimate 27.9 +- 0.6 / 16.9 +- 0.6 / 9.0 +- 0.6 ms (45 / 29 / 15 sigmas),
+    a global-shutter scene 2.0 +- 0.6 ms (3), and the seed-102 peach object orbit (intrinsics
+    estimated, a global shutter) 13.1 +- 2.0 ms (6.5): the covariance is optimistic where
+    the model misfits for another reason, hence the wide margin."""
 
     readout_s: float | None = None
     min_readout_s: float = 0.005
@@ -44,6 +51,7 @@ class RollingShutterParams:
     max_iterations: int = 30
     outer_rounds: int = 2
     min_observations: int = 500
+    min_readout_sigmas: float = 10.0
 
     def __post_init__(self) -> None:
         if self.readout_s is not None and not 0.0 <= self.readout_s <= 0.1:
@@ -69,6 +77,7 @@ class RollingShutterFit:
     points: int
     observations: int
     reason: str = ""
+    readout_sigma_s: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -80,6 +89,7 @@ class RollingShutterFit:
             "images": self.images,
             "points": self.points,
             "observations": self.observations,
+            "readout_sigma_ms": round(1000.0 * self.readout_sigma_s, 2),
             "reason": self.reason,
         }
 
@@ -208,11 +218,11 @@ def _jacobian(x, obs: Observations, layout: _Layout, motion, readout, residual) 
     )
 
 
-def _schur_solve(normal, diagonal, gradient, poses: int) -> npt.NDArray[np.float64]:
-    """Solve (normal with `diagonal` on its diagonal) step = gradient by the Schur
-    complement on the points: their block is 3x3 block-diagonal (a point's observations
-    touch only that point), so it inverts point by point, leaving a dense system over the
-    poses (and the readout)."""
+def _reduce(normal, diagonal, poses: int):
+    """The Schur complement of (normal with `diagonal` on its diagonal) on the points: their
+    block is 3x3 block-diagonal (a point's observations touch only that point), so it
+    inverts point by point, leaving a dense system over the poses (and the readout).
+    Returns (reduced (P, P) dense, pose-point block, inverse point block)."""
     normal = normal.tocsr().astype(np.float64)
     normal.setdiag(diagonal)
     a = normal[:poses, :poses].toarray()
@@ -226,12 +236,45 @@ def _schur_solve(normal, diagonal, gradient, poses: int) -> npt.NDArray[np.float
     rows = np.repeat(np.arange(3 * m), 3)
     cols = (np.arange(3 * m) // 3 * 3)[:, None] + np.arange(3)
     c_inv = csr_matrix((inverse.reshape(-1), (rows, cols.reshape(-1))), shape=(3 * m, 3 * m))
-    b_c_inv = b @ c_inv
-    reduced = a - (b_c_inv @ b.T).toarray()
+    return a - (b @ c_inv @ b.T).toarray(), b, c_inv
+
+
+def _schur_solve(normal, diagonal, gradient, poses: int) -> npt.NDArray[np.float64]:
+    """Solve (normal with `diagonal` on its diagonal) step = gradient (see _reduce)."""
+    reduced, b, c_inv = _reduce(normal, diagonal, poses)
     g_pose, g_point = gradient[:poses], gradient[poses:]
-    step_pose = np.linalg.solve(reduced, g_pose - b_c_inv @ g_point)
+    step_pose = np.linalg.solve(reduced, g_pose - b @ (c_inv @ g_point))
     step_point = c_inv @ (g_point - b.T @ step_pose)
     return np.concatenate([step_pose, step_point])
+
+
+def _normal_equations(x, obs: Observations, layout: _Layout, motion, readout, params):
+    """(normal matrix J^T W J, gradient J^T W r, residual (K, 2), weights (2K,)) at x, with
+    the Huber loss's IRLS weights; the pose prior is added by the caller."""
+    residual = _reprojection(x, obs, layout, motion, readout)
+    norm = np.linalg.norm(residual, axis=1)
+    s = params.loss_px
+    weight = np.repeat(np.where(norm <= s, 1.0, s / np.maximum(norm, 1e-12)), 2)
+    jac = _jacobian(x, obs, layout, motion, readout, residual)
+    jtw = jac.T.multiply(weight).tocsr()
+    return jtw @ jac, jtw @ residual.ravel(), residual, weight
+
+
+def _readout_sigma(
+    obs: Observations, layout: _Layout, motion, tau: float, params, prior_weight
+) -> float:
+    """The readout's standard error (s) at the solution: the Gauss-Newton covariance of the
+    readout with poses and points marginalised (inverse Schur complement), scaled by the
+    weighted residual variance."""
+    x = layout.pack(obs, tau)
+    normal, _, residual, weight = _normal_equations(x, obs, layout, motion, None, params)
+    prior = np.zeros(layout.size)
+    prior[: 6 * layout.n] = prior_weight**2
+    reduced, _, _ = _reduce(normal, normal.diagonal() + prior, layout.poses)
+    dof = max(residual.size - layout.size, 1)
+    variance = float((weight * residual.ravel() ** 2).sum()) / dof
+    covariance = np.linalg.pinv(reduced)
+    return float(np.sqrt(max(covariance[6 * layout.n, 6 * layout.n], 0.0) * variance))
 
 
 def _solve(x0, obs: Observations, layout: _Layout, motion, readout, params, prior_weight):
@@ -253,12 +296,8 @@ def _solve(x0, obs: Observations, layout: _Layout, motion, readout, params, prio
     current = cost(x, residual)
     damping = 1e-4
     for _ in range(params.max_iterations):
-        norm = np.linalg.norm(residual, axis=1)
-        weight = np.repeat(np.where(norm <= s, 1.0, s / np.maximum(norm, 1e-12)), 2)
-        jac = _jacobian(x, obs, layout, motion, readout, residual)
-        jtw = jac.T.multiply(weight).tocsr()
-        normal = jtw @ jac
-        gradient = jtw @ residual.ravel() + prior * (x - anchor)
+        normal, gradient, _, _ = _normal_equations(x, obs, layout, motion, readout, params)
+        gradient = gradient + prior * (x - anchor)
         base = normal.diagonal() + prior
         relative = 0.0
         for _ in range(10):
@@ -329,11 +368,19 @@ def refine(
         current = _with(current, layout, x)
     motion = velocities(current.rotations, current.centers, current.times)
     after = _rms(_reprojection(fixed.pack(current, 0.0), current, fixed, motion, tau))
+    sigma = _readout_sigma(current, layout, motion, tau, params, prior_weight) if estimate else 0.0
+    fit = RollingShutterFit(True, tau, estimate, before, after, n, m, k, readout_sigma_s=sigma)
     if tau < params.min_readout_s:
-        fit = RollingShutterFit(False, tau, estimate, before, after, n, m, k,
-                                reason="readout below the global-shutter threshold")  # fmt: skip
-        return obs, fit
-    return current, RollingShutterFit(True, tau, estimate, before, after, n, m, k)
+        reason = "readout below the global-shutter threshold"
+        return obs, dataclasses.replace(fit, applied=False, reason=reason)
+    if estimate and tau < params.min_readout_sigmas * sigma:
+        reason = (
+            f"readout {1000 * tau:.1f} ms not significant (standard error {1000 * sigma:.1f} ms, "
+            f"need {params.min_readout_sigmas:g} of them): the camera moved too little between "
+            "frames to measure it"
+        )
+        return obs, dataclasses.replace(fit, applied=False, reason=reason)
+    return current, fit
 
 
 def _no_observations() -> Observations:

@@ -30,15 +30,19 @@ def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.stack([right, down, forward])
 
 
-def pose_at(t: float) -> tuple[np.ndarray, np.ndarray]:
-    """A hand-held orbit: ~57 deg/s around the scene with a wobble in height and aim."""
+def pose_at(t: float, speed: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A hand-held orbit: ~57 deg/s around the scene (times `speed`) with a wobble in height
+    and aim."""
+    t = speed * t
     angle = 1.0 * t
     center = np.array([np.cos(angle), np.sin(angle), 0.5 + 0.05 * np.sin(7 * t)])
     target = np.array([0.05 * np.sin(5 * t), 0.05 * np.cos(3 * t), 0.0])
     return look_at(center, target), center
 
 
-def synthetic(readout_s: float, seed: int = 0) -> tuple[Observations, np.ndarray, np.ndarray]:
+def synthetic(
+    readout_s: float, seed: int = 0, speed: float = 1.0
+) -> tuple[Observations, np.ndarray, np.ndarray]:
     """Observations of 300 points from 24 frames at 10 frames/s (each observation made from
     the camera at its row's time), starting from the true mid-row poses; with the true
     rotations and centres."""
@@ -50,7 +54,7 @@ def synthetic(readout_s: float, seed: int = 0) -> tuple[Observations, np.ndarray
         for j, x in enumerate(points):
             u = 0.0
             for _ in range(6):
-                rotation, center = pose_at(t + u * readout_s)
+                rotation, center = pose_at(t + u * readout_s, speed)
                 cam = rotation @ (x - center)
                 px = FOCAL * cam[:2] / cam[2] + [WIDTH / 2, HEIGHT / 2]
                 u = px[1] / HEIGHT - 0.5
@@ -61,7 +65,7 @@ def synthetic(readout_s: float, seed: int = 0) -> tuple[Observations, np.ndarray
             point.append(j)
             normalized.append((px - [WIDTH / 2, HEIGHT / 2]) / FOCAL)
             rows.append(px[1] / HEIGHT - 0.5)
-    truth = [pose_at(t) for t in times]
+    truth = [pose_at(t, speed) for t in times]
     rotations = np.stack([r for r, _ in truth])
     centers = np.stack([c for _, c in truth])
     obs = Observations(
@@ -109,6 +113,7 @@ def test_readout_is_recovered_and_the_bend_removed():
     refined, fit = refine(bent, RollingShutterParams())
     assert fit.applied and fit.estimated
     assert fit.readout_s == pytest.approx(0.03, rel=0.15)
+    assert fit.readout_s > RollingShutterParams().min_readout_sigmas * fit.readout_sigma_s > 0
     assert fit.rms_after_px < gs.rms_after_px
     assert camera_error_mm(refined, rotations, centers) < 0.5 * camera_error_mm(
         bent, rotations, centers
@@ -123,6 +128,15 @@ def test_a_global_shutter_capture_is_left_as_it_was():
     assert fit.readout_s < RollingShutterParams().min_readout_s
     assert out is gs
     assert "global-shutter" in fit.reason
+
+
+def test_a_readout_the_motion_cannot_reveal_is_not_applied():
+    # The camera barely moves between frames (a fiftieth of the orbit's speed): whatever
+    # readout the fit lands on, its standard error dwarfs it.
+    obs, _, _ = synthetic(readout_s=0.0, seed=3, speed=0.02)
+    out, fit = refine(obs, RollingShutterParams(min_readout_s=0.0))
+    assert not fit.applied and out is obs
+    assert "not significant" in fit.reason, fit.reason
 
 
 def test_a_given_readout_is_used_not_estimated():
