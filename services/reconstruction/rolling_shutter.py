@@ -366,6 +366,10 @@ def refine(
                    None if estimate else tau, params, prior_weight)  # fmt: skip
         tau = layout.tau(x, tau)
         current = _with(current, layout, x)
+        if estimate and tau < 0.5 * params.min_readout_s:
+            # A global shutter: another round (velocities from the refined poses) would not
+            # lift the readout over the threshold, and costs as much again.
+            break
     motion = velocities(current.rotations, current.centers, current.times)
     after = _rms(_reprojection(fixed.pack(current, 0.0), current, fixed, motion, tau))
     sigma = _readout_sigma(current, layout, motion, tau, params, prior_weight) if estimate else 0.0
