@@ -328,7 +328,6 @@ def run_sfm(
     dropped = drop_misregistered_frames(best, names, params)
     if dropped:
         log.info("SfM: dropped %d mis-registered frame(s): %s", len(dropped), ", ".join(dropped))
-        best.write(str(model_path))
     shutter = None
     if frame_times and params.rolling_shutter:
         t0 = time.perf_counter()
@@ -339,7 +338,8 @@ def run_sfm(
         shutter = fit.to_dict()
         if fit.applied:
             log.info("SfM: rolling shutter %.1f ms, model refined", 1000.0 * fit.readout_s)
-            best.write(str(model_path))
+    if dropped or (shutter or {}).get("applied"):
+        best.write(str(model_path))  # once, with every change to SfM's model
     registered = best.num_reg_images()
     stats = _model_stats(best, len(models)) | {
         "misregistered_frames": dropped,
