@@ -17,7 +17,7 @@ from PIL import Image
 
 from services.core.errors import StageError
 from services.reconstruction.align.gates import GateResult, failure_message
-from services.reconstruction.frames import run_ingest
+from services.reconstruction.frames import frame_times, run_ingest
 from services.reconstruction.objects.collision import collision_pieces
 from services.reconstruction.objects.frame import ObjectFrame, extent_ratio_error, object_frame
 from services.reconstruction.objects.mesh import (
@@ -385,7 +385,14 @@ def reconstruct_object(
     if reuse:
         sfm = load_sfm_result(work / "sfm", frames_dir)
     else:
-        sfm = run_sfm(frames_dir, work / "sfm", params=params.sfm)
+        # Frame times let SfM estimate a phone's rolling-shutter readout (applied only when it
+        # is significant: a global-shutter orbit estimates ~0 ms and is left as it was).
+        sfm = run_sfm(
+            frames_dir,
+            work / "sfm",
+            params=params.sfm,
+            frame_times=frame_times(ingest.report.frames),
+        )
     timings["sfm_s"] = time.perf_counter() - t
     registered = sfm.report.registered if sfm.success else 0
     gates.append(registered_gate(params.gates, registered, n_frames))

@@ -37,6 +37,10 @@ def test_a_second_call_reuses_the_sfm_and_the_splat(tmp_path):
     assert first.visual_mesh is not None, first.reason
     trained = json.loads(first.report_path.read_text())
     assert "reused" not in trained["splat"]
+    # The orbit's frame times reach SfM: its rolling-shutter refinement ran (a global-shutter
+    # render, so nothing significant is found and nothing applied).
+    shutter = trained["sfm"]["rolling_shutter"]
+    assert shutter["estimated"] and not shutter["applied"], shutter
     splat_file = out / "work" / "scene_splat.ply"
     stamp = splat_file.stat().st_mtime_ns
 
