@@ -248,10 +248,14 @@ def _schur_solve(normal, diagonal, gradient, poses: int) -> npt.NDArray[np.float
     return np.concatenate([step_pose, step_point])
 
 
-def _normal_equations(x, obs: Observations, layout: _Layout, motion, readout, params):
+def _normal_equations(
+    x, obs: Observations, layout: _Layout, motion, readout, params, residual=None
+):
     """(normal matrix J^T W J, gradient J^T W r, residual (K, 2), weights (2K,)) at x, with
-    the Huber loss's IRLS weights; the pose prior is added by the caller."""
-    residual = _reprojection(x, obs, layout, motion, readout)
+    the Huber loss's IRLS weights; the pose prior is added by the caller. `residual`: the
+    reprojection residual at x when the caller already has it."""
+    if residual is None:
+        residual = _reprojection(x, obs, layout, motion, readout)
     norm = np.linalg.norm(residual, axis=1)
     s = params.loss_px
     weight = np.repeat(np.where(norm <= s, 1.0, s / np.maximum(norm, 1e-12)), 2)
@@ -296,7 +300,9 @@ def _solve(x0, obs: Observations, layout: _Layout, motion, readout, params, prio
     current = cost(x, residual)
     damping = 1e-4
     for _ in range(params.max_iterations):
-        normal, gradient, _, _ = _normal_equations(x, obs, layout, motion, readout, params)
+        normal, gradient, _, _ = _normal_equations(
+            x, obs, layout, motion, readout, params, residual
+        )
         gradient = gradient + prior * (x - anchor)
         base = normal.diagonal() + prior
         relative = 0.0
