@@ -1,14 +1,16 @@
 """The robot found in a reconstruction with no stills and no masks: analysis by synthesis.
 
-The SfM model's dominant plane is the support the robot stands on (its height in the robot
-base frame comes from the manifest's objects resting on it), which fixes two rotations and
-the height; the tallest cluster of points above it is the robot. What is left -- yaw about
-the plane's normal, scale and the in-plane offset -- is searched: every (yaw, scale)
-hypothesis places the posed robot model over the cluster, is scored by how many cluster
-points then lie on the model's surface, and the best few run scaled ICP and are re-scored by
-free-space consistency (points on the surface minus observations that would see their point
-through the posed robot). The winner starts the robot-appearance method's mask-vote-ICP
-rounds (appearance.align_by_robot_appearance)."""
+The SfM model's dominant level plane is the support the robot stands on (its height in the
+robot base frame comes from the manifest's objects resting on it), which fixes two rotations
+and the height; "level": the cameras filming it are held upright above it (a wall or a
+cupboard front, the biggest plane when the table itself is textureless, is passed over). The
+tallest cluster of points above it is the robot. What is left -- yaw about the plane's
+normal, scale and the in-plane offset -- is searched: every (yaw, scale) hypothesis places
+the posed robot model over the cluster, is scored by how many cluster points then lie on the
+model's surface, and the best few run scaled ICP and are re-scored by free-space consistency
+(points on the surface minus observations that would see their point through the posed
+robot). The winner starts the robot-appearance method's mask-vote-ICP rounds
+(appearance.align_by_robot_appearance)."""
 
 from __future__ import annotations
 
@@ -47,6 +49,12 @@ class PoseSearchParams:
     shortlist: yaws (each at its best-scoring scale) refined by ICP (icp_iterations per
         phase) and scored by free-space consistency.
     max_points: the cluster is subsampled (seeded) to this many points for the search.
+    min_upright: a plane is taken for the support only when the cameras' mean up direction
+        makes at least this cosine with its normal (measured: 0.89 for the table of a
+        hand-held orbit, -0.05 for the wall behind it); support_candidates planes are tried,
+        biggest first (each next one among the points the earlier ones left), a later one
+        only while it holds at least min_support_share of the biggest one's points (not a
+        flat face of the robot or of a box).
     seed: RANSAC and subsampling.
     """
 
@@ -61,6 +69,9 @@ class PoseSearchParams:
     shortlist: int = 36
     icp_iterations: int = 30
     max_points: int = 1500
+    min_upright: float = 0.5
+    support_candidates: int = 3
+    min_support_share: float = 0.25
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -73,6 +84,8 @@ class PoseSearchParams:
             raise ValueError("scale_factors must be positive")
         if self.max_points < 100 or self.icp_iterations < 1:
             raise ValueError("max_points must be >= 100 and icp_iterations >= 1")
+        if not -1.0 <= self.min_upright <= 1.0 or self.support_candidates < 1:
+            raise ValueError("min_upright must be a cosine and support_candidates >= 1")
 
 
 def support_height(manifest: WorkspaceManifest) -> float:
@@ -118,9 +131,8 @@ def search_robot_pose(
         return None, info
     centre = np.median(xyz, axis=0)
     extent = float(np.median(np.linalg.norm(xyz - centre, axis=1)))
-    plane = _support_plane(observations, params, extent)
+    plane = _support_plane(observations, params, extent, info)
     if plane is None:
-        info["reason"] = "the reconstructed points span no plane: no support to search on"
         return None, info
     normal, offset, inliers = plane
     heights = xyz @ normal + offset
@@ -160,18 +172,51 @@ def search_robot_pose(
 
 
 def _support_plane(
-    observations: ModelObservations, params: PoseSearchParams, extent: float
+    observations: ModelObservations, params: PoseSearchParams, extent: float, info: dict
 ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.int64]] | None:
-    """The model's dominant plane (`ransac_plane`, seeded) as (unit normal pointing towards
-    the cameras, offset, inlier indices): normal . x + offset is a point's height over it;
-    None when the points span no plane."""
+    """The support: of the model's biggest planes (`ransac_plane`, seeded; each next one fitted
+    to the points the earlier ones left), the first the cameras are held upright above, as
+    (unit normal pointing towards the cameras, offset, inlier indices): normal . x + offset is
+    a point's height over it. None, info["reason"] saying why, when no plane is level."""
     xyz = observations.xyz
-    fit = ransac_plane(xyz, params.plane_threshold * extent, iterations=2000, seed=params.seed)
-    if fit is None:
+    centres = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
+    ups = np.array([-v.sfm_from_camera[:3, 1] for v in observations.views])  # OpenCV y is down
+    remaining = np.arange(len(xyz))
+    seen = []
+    for _ in range(params.support_candidates):
+        if len(remaining) < 3:
+            break
+        fit = ransac_plane(
+            xyz[remaining], params.plane_threshold * extent, iterations=2000, seed=params.seed
+        )
+        if fit is None:
+            break
+        # The cameras look down on the support.
+        fit = fit.facing(centres)
+        upright = float(np.mean(ups @ fit.normal))
+        inliers = remaining[fit.inliers]
+        if seen and len(inliers) < params.min_support_share * seen[0]["points"]:
+            break
+        seen.append({"points": len(inliers), "upright": round(upright, 3)})
+        if upright >= params.min_upright:
+            info["support_candidates"] = seen
+            return fit.normal, float(fit.offset), inliers
+        remaining = np.setdiff1d(remaining, inliers)
+    info["support_candidates"] = seen
+    if not seen:
+        info["reason"] = "the reconstructed points span no plane: no support to search on"
         return None
-    # The cameras look down on the support.
-    fit = fit.facing(np.array([v.sfm_from_camera[:3, 3] for v in observations.views]))
-    return fit.normal, fit.offset, fit.inliers
+    planes = ", ".join(
+        f"{c['points']} points at {math.degrees(math.acos(max(-1.0, min(1.0, c['upright'])))):.0f}"
+        " deg from level" for c in seen
+    )
+    info["reason"] = (
+        f"no level support among the reconstructed planes ({planes}; of {len(xyz)} points): "
+        "the table the robot stands on gave too few features to find it (a plain, "
+        "textureless table?): lay a textured mat or cloth on it, or upload the "
+        "deployment-camera stills"
+    )
+    return None
 
 
 def _robot_cluster(

@@ -417,7 +417,7 @@ def _robot_estimate(
             rounds=({start.source: start.info}, *robot_result.rounds),
         )
     if start.estimate is None and start.source == "pose_search":
-        why = f"no pose hypothesis found the robot: {start.info['reason']}"
+        why = f"the pose search (no stills) found no robot pose: {start.info['reason']}"
         return dataclasses.replace(robot_result, reason=why)
     return robot_result
 

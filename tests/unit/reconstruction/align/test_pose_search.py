@@ -54,3 +54,34 @@ def test_the_pose_search_says_why_when_nothing_stands_on_the_support():
     assert "out of view" in info["reason"]
     with pytest.raises(ValueError):
         PoseSearchParams(yaw_steps=2)
+
+
+def test_a_plane_the_cameras_are_not_held_upright_above_is_not_taken_for_the_support():
+    # A textureless table leaves the wall behind it the biggest plane: here the whole scene is
+    # turned a quarter turn about a horizontal axis under the same cameras, so its floor stands
+    # like a wall to them. The search refuses, naming the planes it saw and what to film.
+    rng = np.random.default_rng(7)
+    surface = make_robot_surface()
+    observations, _ = make_observations(surface, rng)
+    centre = observations.xyz.mean(axis=0)
+    ups = np.array([-v.sfm_from_camera[:3, 1] for v in observations.views]).mean(axis=0)
+    axis = np.cross(ups, [1.0, 0.0, 0.0] if abs(ups[0]) < 0.9 else [0.0, 1.0, 0.0])
+    axis /= np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    quarter = np.eye(3) + k + k @ k  # Rodrigues at 90 degrees
+    turned = ModelObservations(
+        views=observations.views,
+        point_ids=observations.point_ids,
+        xyz=(observations.xyz - centre) @ quarter.T + centre,
+        obs_point=observations.obs_point,
+        obs_view=observations.obs_view,
+        obs_xy=observations.obs_xy,
+    )
+    found, info = search_robot_pose(turned, surface, support_z_m=0.0)
+    assert found is None, info["support_candidates"]
+    assert "no level support" in info["reason"], info
+    assert "textured mat" in info["reason"] and "stills" in info["reason"]
+    assert all(c["upright"] < 0.5 for c in info["support_candidates"])
+    # The same scene upright: its floor is level to the cameras and taken for the support.
+    _, upright = search_robot_pose(observations, surface, support_z_m=0.0)
+    assert upright["support_candidates"][0]["upright"] >= 0.5
