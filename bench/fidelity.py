@@ -466,8 +466,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", default="0")
     parser.add_argument("--frames", type=int, default=120, help="video frames (30 fps)")
     parser.add_argument("--sampled", type=int, default=48, help="frames ingest keeps")
-    parser.add_argument("--width", type=int, default=480)
-    parser.add_argument("--height", type=int, default=360)
+    # The held-out captures were 640x480 (ingest keeps up to 1600 px). At 480x360 the
+    # robot gives ~900 SfM points instead of ~1,500 and their depth noise alone leaves a
+    # robot-appearance fit 0.25-0.48 % off in scale even from the true cameras (README,
+    # "Twin fidelity sweep", run 5).
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
     parser.add_argument(
         "--weak-wrist",
         action="store_true",

@@ -3,7 +3,7 @@
 generator, ingest sampling, pycolmap SfM, alignment with both stills and with none), judged by
 the bench's acceptance_violations: anchored estimate within 5 mm / 0.5 deg / 0.5 %, a textured
 arm's robot-appearance estimate within 3 mm / 0.3 deg / 0.3 %, a plain arm without stills
-within 5 mm / 0.5 deg / 0.5 % or refused by a named gate. 6-11 min per case on 2 cores: slow."""
+within 5 mm / 0.5 deg / 0.5 % or refused by a named gate. 2-8 min per case on 2 cores (640x480): slow."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ CASES = [
 def test_a_swept_case_meets_the_acceptance(
     variant: str, robot: str, skin: str, seed: int, tmp_path: Path
 ):
-    # The bench's defaults: block_into_bowl, 48 of 120 frames at 480x360, no --weak-wrist.
+    # The bench's defaults: block_into_bowl, 48 of 120 frames at 640x480, no --weak-wrist.
     case = swept_case(robot, skin, variant, seed, build_parser().parse_args([]), tmp_path)
     result = case["result"]
     print(f"\n{variant} {robot} {skin} s{seed}: outcomes {result.get('outcomes')}; "
