@@ -182,7 +182,8 @@ def _support_plane(
     centres = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
     ups = np.array([-v.sfm_from_camera[:3, 1] for v in observations.views])  # OpenCV y is down
     remaining = np.arange(len(xyz))
-    seen = []
+    seen: list[dict[str, Any]] = []
+    info["support_candidates"] = seen
     for _ in range(params.support_candidates):
         if len(remaining) < 3:
             break
@@ -199,10 +200,8 @@ def _support_plane(
             break
         seen.append({"points": len(inliers), "upright": round(upright, 3)})
         if upright >= params.min_upright:
-            info["support_candidates"] = seen
             return fit.normal, float(fit.offset), inliers
         remaining = np.setdiff1d(remaining, inliers)
-    info["support_candidates"] = seen
     if not seen:
         info["reason"] = "the reconstructed points span no plane: no support to search on"
         return None
