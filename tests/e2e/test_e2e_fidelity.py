@@ -3,8 +3,9 @@ filmed with shadows and glossy highlights (the capture generator's photometric o
 deployment-camera stills, through ingest sampling, pycolmap SfM and align_scene_to_robot
 (pose search, GrabCut masks, the silhouette term). The job either succeeds within the issue's
 bound for a plain arm without stills (5 mm / 0.5 deg / 0.5 % against the robust truth fit) or
-is refused with a reason that names the real cause; it never succeeds outside the bound.
-32 frames at 480x360 keep it to one capture."""
+is refused with a reason that names the real cause; it never succeeds outside the bound
+(32 frames at 480x360). And a textured Panda on a plain, textureless table without stills,
+found on the cameras' level (no support plane), within a textured arm's bound (640x480)."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from services.core.geometry import sim3_error
 from services.core.manifest import FrameSamplingParams, Intrinsics, parse_manifest
 from services.reconstruction.align import align_scene_to_robot
 from services.reconstruction.evaluation import camera_pairs, fit_truth_robustly
-from services.reconstruction.frames import sample_frames
+from services.reconstruction.frames import frame_times, sample_frames
 from services.reconstruction.sfm import run_sfm
 from services.synthetic.capture import synthesize_capture
 from services.synthetic.photometric import Photometric
@@ -87,3 +88,49 @@ def test_a_plain_arm_without_stills_is_within_the_bound_or_refused(tmp_path: Pat
         assert {g.name for g in result.failed_gates} & REFUSING_GATES, result.reason
         # The robot is in every frame: a refusal must not blame its absence (issue 16 item 5).
         assert "not in view" not in result.reason, result.reason
+
+
+# The issue's acceptance for a textured arm's robot-appearance estimate (mm, deg, % scale).
+TEXTURED_MAX = (3.0, 0.3, 0.3)
+
+
+def test_a_textured_arm_on_a_plain_table_is_found_on_the_cameras_level(tmp_path: Path):
+    # A textureless table gives no support plane (the biggest planes are walls and a patch of
+    # the Panda's base 36 deg off level): the pose search stands the robot on the level the
+    # cameras were held to, and the estimate is within the textured bound (measured 0.9 mm /
+    # 0.10 deg / 0.08 %; refused before). The bench's case: 48 of 120 frames at 640x480.
+    capture = synthesize_capture(
+        EXAMPLE,
+        tmp_path / "capture",
+        seed=0,
+        robot="panda",
+        frames=120,
+        size=(640, 480),
+        textured_robot=True,
+        photometric=Photometric(table_material="plain"),
+    )
+    ground_truth = json.loads(capture.ground_truth.read_text())
+    manifest = parse_manifest(json.loads(capture.manifest.read_text()))
+    sampling = sample_frames(
+        capture.video, tmp_path / "frames", FrameSamplingParams(frame_count=48)
+    )
+    sfm = run_sfm(
+        tmp_path / "frames",
+        tmp_path / "sfm",
+        intrinsics=manifest.cameras.capture.intrinsics,
+        frame_times=frame_times(sampling.frames),
+    )
+    assert sfm.success, sfm.reason
+    pairs = camera_pairs(sfm, ground_truth, {f.file: f.source_frame_index for f in sampling.frames})
+    truth = fit_truth_robustly(pairs).robot_base_from_sfm
+
+    result = align_scene_to_robot(sfm, manifest, {})
+    assert result.success, result.reason
+    assert result.method == "robot_appearance" and result.robot.initial_source == "pose_search"
+    assert "level the cameras were held to" in result.reason, result.reason
+    searched = result.robot.rounds[0]["pose_search"]
+    assert searched["support"] == "cameras", searched
+    error = sim3_error(result.robot_base_from_sfm, truth)
+    mm, deg, percent = TEXTURED_MAX
+    assert error.translation_mm <= mm and error.rotation_deg <= deg, error.to_dict()
+    assert error.scale_error_percent <= percent, error.to_dict()

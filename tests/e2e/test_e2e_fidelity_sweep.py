@@ -3,7 +3,8 @@
 generator, ingest sampling, pycolmap SfM, alignment with both stills and with none), judged by
 the bench's acceptance_violations: anchored estimate within 5 mm / 0.5 deg / 0.5 %, a textured
 arm's robot-appearance estimate within 3 mm / 0.3 deg / 0.3 %, a plain arm without stills
-within 5 mm / 0.5 deg / 0.5 % or refused by a named gate. 2-8 min per case on 2 cores (640x480): slow."""
+within 5 mm / 0.5 deg / 0.5 % or refused by a named gate. 2-8 min per case on 2 cores
+(640x480): slow."""
 
 from __future__ import annotations
 

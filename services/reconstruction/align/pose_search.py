@@ -2,12 +2,14 @@
 
 The SfM model's dominant level plane is the support the robot stands on (its height in the
 robot base frame comes from the manifest's objects resting on it), which fixes two rotations
-and the height; "level": the cameras filming it are held upright above it (a wall or a
-cupboard front, the biggest plane when the table itself is textureless, is passed over). The
-tallest cluster of points above it is the robot. What is left -- yaw about the plane's
-normal, scale and the in-plane offset -- is searched: every (yaw, scale) hypothesis places
-the posed robot model over the cluster, is scored by how many cluster points then lie on the
-model's surface, and the best few run scaled ICP and are re-scored by free-space consistency
+and the height; "level": within a few degrees of the level the cameras were held to (their x
+axes stay level in a hand-held video), so a wall or a cupboard front, the biggest plane when
+the table itself is textureless, is passed over. The tallest cluster of points above it is
+the robot. With no level plane (a plain table), the cameras' level and the bottom of the
+biggest cluster of points stand in for it. What is left -- yaw about the level, scale and
+the in-plane offset -- is searched: every (yaw, scale) hypothesis places the posed robot
+model over the cluster, is scored by how many cluster points then lie on the model's
+surface, and the best few run scaled ICP and are re-scored by free-space consistency
 (points on the surface minus observations that would see their point through the posed
 robot). The winner starts the robot-appearance method's mask-vote-ICP rounds
 (appearance.align_by_robot_appearance)."""
@@ -49,12 +51,17 @@ class PoseSearchParams:
     shortlist: yaws (each at its best-scoring scale) refined by ICP (icp_iterations per
         phase) and scored by free-space consistency.
     max_points: the cluster is subsampled (seeded) to this many points for the search.
-    min_upright: a plane is taken for the support only when the cameras' mean up direction
-        makes at least this cosine with its normal (measured: 0.89 for the table of a
-        hand-held orbit, -0.05 for the wall behind it); support_candidates planes are tried,
-        biggest first (each next one among the points the earlier ones left), a later one
-        only while it holds at least min_support_share of the biggest one's points (not a
-        flat face of the robot or of a box).
+    max_support_tilt_deg: a plane is taken for the support only when its normal is this
+        close to the level the cameras were held to (camera_level; measured: 1-2 deg for the
+        table of a hand-held orbit, 90 deg for the wall behind it, 36 deg for a 64-point patch
+        of a Panda's base); support_candidates planes are tried, biggest first (each next one
+        among the points the earlier ones left), a later one only while it holds at least
+        min_support_share of the biggest one's points (not a flat face of the robot or of a
+        box). The cameras' level is determined only when their x axes turn by at least
+        min_camera_turn_deg (rms; an orbit, not a pan from one place); otherwise a plane is
+        passed over only when it is more than 60 deg off their mean up (a wall). With no
+        level plane the search stands the robot on the cameras' level (_level_from_cameras)
+        when it is determined and their rms roll is at most max_camera_roll_deg.
     seed: RANSAC and subsampling.
     """
 
@@ -69,9 +76,11 @@ class PoseSearchParams:
     shortlist: int = 36
     icp_iterations: int = 30
     max_points: int = 1500
-    min_upright: float = 0.5
+    max_support_tilt_deg: float = 15.0
     support_candidates: int = 3
     min_support_share: float = 0.25
+    max_camera_roll_deg: float = 5.0
+    min_camera_turn_deg: float = 10.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -84,8 +93,8 @@ class PoseSearchParams:
             raise ValueError("scale_factors must be positive")
         if self.max_points < 100 or self.icp_iterations < 1:
             raise ValueError("max_points must be >= 100 and icp_iterations >= 1")
-        if not -1.0 <= self.min_upright <= 1.0 or self.support_candidates < 1:
-            raise ValueError("min_upright must be a cosine and support_candidates >= 1")
+        if not 0.0 < self.max_support_tilt_deg < 90.0 or self.support_candidates < 1:
+            raise ValueError("max_support_tilt_deg in (0, 90) and support_candidates >= 1")
 
 
 def support_height(manifest: WorkspaceManifest) -> float:
@@ -132,12 +141,19 @@ def search_robot_pose(
     centre = np.median(xyz, axis=0)
     extent = float(np.median(np.linalg.norm(xyz - centre, axis=1)))
     plane = _support_plane(observations, params, extent, info)
-    if plane is None:
-        return None, info
-    normal, offset, inliers = plane
-    heights = xyz @ normal + offset
-    info["plane_inlier_fraction"] = len(inliers) / len(xyz)
-    cluster = _robot_cluster(xyz, heights, normal, inliers, params, robot_params, extent, info)
+    if plane is not None:
+        normal, offset, inliers = plane
+        heights = xyz @ normal + offset
+        info["support"] = "plane"
+        info["plane_inlier_fraction"] = len(inliers) / len(xyz)
+        cluster = _robot_cluster(xyz, heights, normal, inliers, params, robot_params, extent, info)
+    else:
+        level = _level_from_cameras(observations, params, robot_params, extent, info)
+        if level is None:
+            return None, info
+        normal, offset, cluster = level
+        heights = xyz @ normal + offset
+        info["support"] = "cameras"
     if cluster is None:
         return None, info
     rng = np.random.default_rng(params.seed)
@@ -171,6 +187,41 @@ def search_robot_pose(
     return best, info
 
 
+@dataclass(frozen=True)
+class CameraLevel:
+    """The up direction the cameras were held level to (camera_level): `up` (unit, SfM
+    frame), their rms roll off it and how far their x axes turn (rms, degrees); with too
+    little turn (a straight pan) the level is not determined about the common x axis, and
+    `up` is the cameras' mean up (tilted by their pitch)."""
+
+    up: npt.NDArray[np.float64]
+    roll_deg: float
+    turn_deg: float
+    determined: bool
+
+
+def camera_level(observations: ModelObservations, min_turn_deg: float = 10.0) -> CameraLevel:
+    """A camera held upright keeps its x axis level, so up is the direction the cameras' x
+    axes are all closest to perpendicular to, turned towards their mean up (-y in OpenCV).
+    Measured on hand-held orbits: 1.4 deg from the truth, where the mean camera up is 7 deg
+    off (tilted towards where the cameras look). Determined only when the x axes turn by at
+    least min_turn_deg (rms) about it."""
+    rights = np.array([v.sfm_from_camera[:3, 0] for v in observations.views])
+    ups = np.array([-v.sfm_from_camera[:3, 1] for v in observations.views])
+    eigenvalues, eigenvectors = np.linalg.eigh(rights.T @ rights)
+
+    def spread(value: float) -> float:
+        return math.degrees(math.asin(min(1.0, math.sqrt(max(value, 0.0) / len(rights)))))
+
+    roll, turn = spread(eigenvalues[0]), spread(eigenvalues[1])
+    if turn < min_turn_deg:
+        mean_up = ups.mean(axis=0)
+        return CameraLevel(mean_up / np.linalg.norm(mean_up), roll, turn, False)
+    up = eigenvectors[:, 0]
+    up = up if float(np.mean(ups @ up)) >= 0 else -up
+    return CameraLevel(up, roll, turn, True)
+
+
 def _support_plane(
     observations: ModelObservations, params: PoseSearchParams, extent: float, info: dict
 ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.int64]] | None:
@@ -180,7 +231,14 @@ def _support_plane(
     a point's height over it. None, info["reason"] saying why, when no plane is level."""
     xyz = observations.xyz
     centres = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
-    ups = np.array([-v.sfm_from_camera[:3, 1] for v in observations.views])  # OpenCV y is down
+    level = camera_level(observations, params.min_camera_turn_deg)
+    info["camera_level"] = {
+        "roll_deg": round(level.roll_deg, 2),
+        "turn_deg": round(level.turn_deg, 1),
+        "determined": level.determined,
+    }
+    # Against the cameras' mean up (tilted by their pitch) only the wall test is possible.
+    tilt_deg = params.max_support_tilt_deg if level.determined else 60.0
     remaining = np.arange(len(xyz))
     seen: list[dict[str, Any]] = []
     info["support_candidates"] = seen
@@ -194,12 +252,12 @@ def _support_plane(
             break
         # The cameras look down on the support.
         fit = fit.facing(centres)
-        upright = float(np.mean(ups @ fit.normal))
+        upright = float(level.up @ fit.normal)
         inliers = remaining[fit.inliers]
         if seen and len(inliers) < params.min_support_share * seen[0]["points"]:
             break
         seen.append({"points": len(inliers), "upright": round(upright, 3)})
-        if upright >= params.min_upright:
+        if upright >= math.cos(math.radians(tilt_deg)):
             return fit.normal, float(fit.offset), inliers
         remaining = np.setdiff1d(remaining, inliers)
     if not seen:
@@ -216,6 +274,59 @@ def _support_plane(
         "deployment-camera stills"
     )
     return None
+
+
+def _level_from_cameras(
+    observations: ModelObservations,
+    params: PoseSearchParams,
+    robot_params: RobotAlignParams,
+    extent: float,
+    info: dict[str, Any],
+) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.int64]] | None:
+    """Level and the robot without a support plane (a textureless table gives too few points
+    for one): a camera held upright keeps its x axis level, so the up direction is the one
+    the cameras' x axes are all closest to perpendicular to (measured on a hand-held orbit:
+    1.4 deg from the truth; the mean camera up is 7 deg off, tilted towards where they look);
+    the robot is the biggest cluster of points and stands where its lowest points are. As
+    (unit up, offset putting the cluster's 1st-percentile height at 0, cluster indices), or
+    None with info["reason"] (the plane search's reason, then this one's)."""
+    xyz = observations.xyz
+    level = camera_level(observations, params.min_camera_turn_deg)
+    up = level.up
+    plane_reason = info.pop("reason", "no support plane")
+    if not level.determined:
+        info["reason"] = (
+            f"{plane_reason}; nor do the cameras give a level: their x axes turn only "
+            f"{level.turn_deg:.1f} deg (rms; need {params.min_camera_turn_deg:g}): film "
+            "walking around the robot, not panning from one place"
+        )
+        return None
+    if level.roll_deg > params.max_camera_roll_deg:
+        info["reason"] = (
+            f"{plane_reason}; nor do the cameras give a level: their x axes lean "
+            f"{level.roll_deg:.1f} deg (rms) off any common level plane (more than "
+            f"{params.max_camera_roll_deg:g}: the camera was rolled while filming)"
+        )
+        return None
+    labels = np.asarray(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)).cluster_dbscan(
+            params.cluster_eps * extent, params.cluster_min_points
+        )
+    )
+    if labels.max() < 0:
+        info["reason"] = f"{plane_reason}; and the points form no cluster to take for the robot"
+        return None
+    cluster = np.flatnonzero(labels == np.bincount(labels[labels >= 0]).argmax())
+    info["cluster_points"] = len(cluster)
+    if len(cluster) < robot_params.min_robot_points:
+        info["reason"] = (
+            f"{plane_reason}; and the biggest cluster of points has {len(cluster)}, need "
+            f"{robot_params.min_robot_points}: the robot is out of view, or in view but gives "
+            "too few features to find it (upload the deployment-camera stills)"
+        )
+        return None
+    offset = -float(np.quantile(xyz[cluster] @ up, 0.01))
+    return up, offset, cluster
 
 
 def _robot_cluster(

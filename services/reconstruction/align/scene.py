@@ -356,7 +356,8 @@ def choose_start(
     """Where the robot-appearance method starts: the anchored estimate when anchoring
     succeeded; when only one still registered (and no backend masks), that still's pose with
     the scale found by initial_from_one_still; with no stills and no masks, the pose search
-    over the support plane; else nothing (FPFH + RANSAC with backend masks, or infeasible).
+    over the support plane (or the cameras' level); else nothing (FPFH + RANSAC with backend
+    masks, or infeasible).
     Records each search's seconds in `timings`."""
     initial = anchor.robot_base_from_sfm if anchor is not None and anchor.success else None
     if initial is not None:
@@ -472,7 +473,12 @@ def alignment_status(
         if anchor is not None:
             reason += "".join(f" ({s.reason})" for s in anchor.stills if not s.success)
     if robot_result.initial_source == "pose_search":
-        reason += ", found with no stills by the pose search over the support plane"
+        over = (
+            "the level the cameras were held to (no level support plane reconstructed)"
+            if start.info.get("support") == "cameras"
+            else "the support plane"
+        )
+        reason += f", found with no stills by the pose search over {over}"
         if robot_result.mask_agreement_iou is not None:
             reason += ", refined on GrabCut masks of the frames"
     disagreement = check.disagreement
