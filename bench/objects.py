@@ -81,6 +81,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--objects", nargs="+", default=list(OBJECTS))
     parser.add_argument("--duration-s", type=float, default=15.0)
+    parser.add_argument(
+        "--seed-offset", type=int, default=0,
+        help="added to every object's held-out seed (banana 101, peach 102, block 103): other "
+        "captures of the same objects, to check a setting tuned on the default ones",
+    )  # fmt: skip
     parser.add_argument("--work", type=Path, default=ROOT / "build" / "bench" / "objects_work")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench" / "objects.json")
     parser.add_argument(
@@ -93,7 +98,8 @@ def main() -> None:
     machine = machine_info()
     rows = []
     for name in args.objects:
-        row = run_one(name, SEEDS[name], args.work, args.duration_s, args.reuse_work)
+        seed = SEEDS[name] + args.seed_offset
+        row = run_one(name, seed, args.work, args.duration_s, args.reuse_work)
         print(json.dumps(row, default=str), flush=True)
         rows.append(row)
     machine["load_average_at_end"] = os.getloadavg()

@@ -460,7 +460,9 @@ def reconstruct_object(
             [object_camera(cam, frame) for cam in cameras],
             _carving_bounds(frame.apply(means[seg.kept])),
             resolution=params.mesh_resolution,
+            width=params.carve_width,
             min_free_views=params.carve_min_free_views,
+            alpha=params.carve_alpha,
             depth_views=params.carve_depth_views,
             fill_holes=True,
         )
