@@ -308,22 +308,13 @@ def _level_from_cameras(
             f"{params.max_camera_roll_deg:g}: the camera was rolled while filming)"
         )
         return None
-    labels = np.asarray(
-        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)).cluster_dbscan(
-            params.cluster_eps * extent, params.cluster_min_points
-        )
-    )
+    labels = _dbscan(xyz, params, extent)
     if labels.max() < 0:
         info["reason"] = f"{plane_reason}; and the points form no cluster to take for the robot"
         return None
     cluster = np.flatnonzero(labels == np.bincount(labels[labels >= 0]).argmax())
-    info["cluster_points"] = len(cluster)
-    if len(cluster) < robot_params.min_robot_points:
-        info["reason"] = (
-            f"{plane_reason}; and the biggest cluster of points has {len(cluster)}, need "
-            f"{robot_params.min_robot_points}: the robot is out of view, or in view but gives "
-            "too few features to find it (upload the deployment-camera stills)"
-        )
+    what = f"{plane_reason}; and the biggest cluster of points"
+    if not _robot_sized(cluster, what, robot_params, info):
         return None
     offset = -float(np.quantile(xyz[cluster] @ up, 0.01))
     return up, offset, cluster
@@ -350,11 +341,7 @@ def _robot_cluster(
             "(upload the deployment-camera stills)"
         )
         return None
-    labels = np.asarray(
-        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[candidates])).cluster_dbscan(
-            params.cluster_eps * extent, params.cluster_min_points
-        )
-    )
+    labels = _dbscan(xyz[candidates], params, extent)
     # The robot stands on the support: of the clusters above the plane, the one with most
     # points over it (walls and furniture around the support are above the plane too, but
     # beside it); "over": the point's foot within support_radius of a support point's.
@@ -368,15 +355,33 @@ def _robot_cluster(
         info["reason"] = "no cluster of reconstructed points stands on the support plane"
         return None
     cluster = candidates[labels == over.argmax()]
-    info["cluster_points"] = len(cluster)
-    if len(cluster) < robot_params.min_robot_points:
-        info["reason"] = (
-            f"the biggest cluster on the support has {len(cluster)} points, need "
-            f"{robot_params.min_robot_points}: the robot is out of view, or in view but gives "
-            "too few features to find it (upload the deployment-camera stills)"
-        )
+    if not _robot_sized(cluster, "the biggest cluster on the support", robot_params, info):
         return None
     return cluster
+
+
+def _dbscan(
+    xyz: npt.NDArray[np.float64], params: PoseSearchParams, extent: float
+) -> npt.NDArray[np.int64]:
+    """open3d's DBSCAN labels of the points (-1: noise) at the search's radius."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    return np.asarray(cloud.cluster_dbscan(params.cluster_eps * extent, params.cluster_min_points))
+
+
+def _robot_sized(
+    cluster: npt.NDArray[np.int64], what: str, robot_params: RobotAlignParams, info: dict
+) -> bool:
+    """Whether the cluster taken for the robot has enough points (recorded in info, with the
+    reason when it has not; `what` names the cluster in it)."""
+    info["cluster_points"] = len(cluster)
+    if len(cluster) >= robot_params.min_robot_points:
+        return True
+    info["reason"] = (
+        f"{what} has {len(cluster)} points, need {robot_params.min_robot_points}: the robot is "
+        "out of view, or in view but gives too few features to find it (upload the "
+        "deployment-camera stills)"
+    )
+    return False
 
 
 def _placement_hypotheses(
