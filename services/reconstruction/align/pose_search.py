@@ -140,7 +140,13 @@ def search_robot_pose(
         return None, info
     centre = np.median(xyz, axis=0)
     extent = float(np.median(np.linalg.norm(xyz - centre, axis=1)))
-    plane = _support_plane(observations, params, extent, info)
+    level = camera_level(observations, params.min_camera_turn_deg)
+    info["camera_level"] = {
+        "roll_deg": round(level.roll_deg, 2),
+        "turn_deg": round(level.turn_deg, 1),
+        "determined": level.determined,
+    }
+    plane = _support_plane(observations, level, params, extent, info)
     if plane is not None:
         normal, offset, inliers = plane
         heights = xyz @ normal + offset
@@ -148,10 +154,10 @@ def search_robot_pose(
         info["plane_inlier_fraction"] = len(inliers) / len(xyz)
         cluster = _robot_cluster(xyz, heights, normal, inliers, params, robot_params, extent, info)
     else:
-        level = _level_from_cameras(observations, params, robot_params, extent, info)
-        if level is None:
+        stood = _level_from_cameras(observations, level, params, robot_params, extent, info)
+        if stood is None:
             return None, info
-        normal, offset, cluster = level
+        normal, offset, cluster = stood
         heights = xyz @ normal + offset
         info["support"] = "cameras"
     if cluster is None:
@@ -223,7 +229,11 @@ def camera_level(observations: ModelObservations, min_turn_deg: float = 10.0) ->
 
 
 def _support_plane(
-    observations: ModelObservations, params: PoseSearchParams, extent: float, info: dict
+    observations: ModelObservations,
+    level: CameraLevel,
+    params: PoseSearchParams,
+    extent: float,
+    info: dict,
 ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.int64]] | None:
     """The support: of the model's biggest planes (`ransac_plane`, seeded; each next one fitted
     to the points the earlier ones left), the first the cameras are held upright above, as
@@ -231,12 +241,6 @@ def _support_plane(
     a point's height over it. None, info["reason"] saying why, when no plane is level."""
     xyz = observations.xyz
     centres = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
-    level = camera_level(observations, params.min_camera_turn_deg)
-    info["camera_level"] = {
-        "roll_deg": round(level.roll_deg, 2),
-        "turn_deg": round(level.turn_deg, 1),
-        "determined": level.determined,
-    }
     # Against the cameras' mean up (tilted by their pitch) only the wall test is possible.
     tilt_deg = params.max_support_tilt_deg if level.determined else 60.0
     remaining = np.arange(len(xyz))
@@ -278,20 +282,18 @@ def _support_plane(
 
 def _level_from_cameras(
     observations: ModelObservations,
+    level: CameraLevel,
     params: PoseSearchParams,
     robot_params: RobotAlignParams,
     extent: float,
     info: dict[str, Any],
 ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.int64]] | None:
     """Level and the robot without a support plane (a textureless table gives too few points
-    for one): a camera held upright keeps its x axis level, so the up direction is the one
-    the cameras' x axes are all closest to perpendicular to (measured on a hand-held orbit:
-    1.4 deg from the truth; the mean camera up is 7 deg off, tilted towards where they look);
-    the robot is the biggest cluster of points and stands where its lowest points are. As
-    (unit up, offset putting the cluster's 1st-percentile height at 0, cluster indices), or
-    None with info["reason"] (the plane search's reason, then this one's)."""
+    for one): up is the cameras' level (camera_level), the robot the biggest cluster of
+    points, standing where its lowest points are. As (unit up, offset putting the cluster's
+    1st-percentile height at 0, cluster indices), or None with info["reason"] (the plane
+    search's reason, then this one's)."""
     xyz = observations.xyz
-    level = camera_level(observations, params.min_camera_turn_deg)
     up = level.up
     plane_reason = info.pop("reason", "no support plane")
     if not level.determined:
