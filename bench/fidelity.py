@@ -36,7 +36,7 @@ from services.reconstruction.evaluation import (
     summarise_camera_errors,
 )
 from services.reconstruction.frames import frame_times, sample_frames
-from services.reconstruction.sfm import run_sfm
+from services.reconstruction.sfm import SfmParams, run_sfm
 from services.synthetic.capture import synthesize_capture
 from services.synthetic.photometric import Photometric
 
@@ -134,6 +134,7 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
     sfm = run_sfm(
         work / "frames", work / "sfm", intrinsics=manifest.cameras.capture.intrinsics,
         frame_times=frame_times(sampling.frames),
+        params=SfmParams(retry_peak_threshold=args.sfm_retry_peak_threshold),
     )  # fmt: skip
     report = sfm.report
     out["sfm"] = {
@@ -146,6 +147,7 @@ def run_case(example, robot, textured, variant, seed, args, work: Path) -> dict:
         "points": report.points,
         "mean_reprojection_error_px": report.mean_reprojection_error_px,
         "rolling_shutter": report.rolling_shutter,
+        "retry": report.retry,
         "seconds": round(time.perf_counter() - t0, 2),
     }
     if not sfm.success:
@@ -477,6 +479,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also align with the fixed still and a featureless (blurred) wrist still",
     )
+    parser.add_argument(
+        "--sfm-retry-peak-threshold", type=float, default=None,
+        help="SfmParams.retry_peak_threshold: frames left unregistered send SfM over the "
+        "frames again with SIFT at this peak threshold (more features)",
+    )  # fmt: skip
     parser.add_argument(
         "--merge", nargs="+", type=Path, help="combine these shards' JSON into --out instead"
     )

@@ -54,6 +54,17 @@ class SfmParams:
     loop_detection: also match by vocabulary-tree retrieval (needs a vocabulary tree file).
     max_image_size: frames are downscaled to this longest side (pixels) for extraction.
     max_num_features: SIFT features kept per frame.
+    sift_peak_threshold: SIFT's difference-of-Gaussians peak threshold (None: COLMAP's
+        0.0067); lower finds more features in weak texture. Measured on block seed 203's
+        64-frame object orbit (480 px, 100-400 features a frame): 53 of 64 frames registered
+        at the default (the 11 last, 100-150 features each, lost), 64 at 0.004 (1,889 points
+        against 953, extraction 6.2 -> 6.8 s); exhaustive matching instead registered 54.
+    retry_peak_threshold: when frames stay unregistered (or no model is built), run SfM
+        again with SIFT at this peak threshold and keep the result with more registered
+        frames (None: no retry); the report's `retry` says what happened. Not a lower
+        threshold for every capture: on a well-textured one it changes the model for no
+        gain (object orbit banana seed 101, 64 of 64 frames either way: its carved mesh's
+        volume 1.095x -> 1.131x, silhouette IoU 0.902 -> 0.885).
     camera_model: COLMAP model estimated when no intrinsics are given.
     refine_intrinsics: also refine given intrinsics in bundle adjustment (default: fixed).
     min_registered_images: fewer registered frames than this is infeasible.
@@ -91,6 +102,8 @@ class SfmParams:
     loop_detection: bool = False
     max_image_size: int = 1600
     max_num_features: int = 8192
+    sift_peak_threshold: float | None = None
+    retry_peak_threshold: float | None = None
     camera_model: str = "SIMPLE_RADIAL"
     refine_intrinsics: bool = False
     min_registered_images: int = 3
@@ -111,6 +124,10 @@ class SfmParams:
             raise ValueError("max_image_size must be between 64 and 8192")
         if not 64 <= self.max_num_features <= 65536:
             raise ValueError("max_num_features must be between 64 and 65536")
+        for name in ("sift_peak_threshold", "retry_peak_threshold"):
+            value = getattr(self, name)
+            if value is not None and not 0 < value < 0.1:
+                raise ValueError(f"{name} must be in (0, 0.1) or None")
         if self.min_registered_images < 2:
             raise ValueError("min_registered_images must be at least 2")
         if self.num_threads < 1:
@@ -149,6 +166,9 @@ class SfmReport:
     misregistered_frames: list[str] = field(default_factory=list)
     # RollingShutterFit.to_dict() when the refinement ran, else None (no frame times or off).
     rolling_shutter: dict[str, Any] | None = None
+    # SfmParams.retry_peak_threshold's retry when it ran: peak_threshold, registered_first,
+    # registered_retry, kept ("first" / "retry"); else None.
+    retry: dict[str, Any] | None = None
 
     @property
     def misregistered_fraction(self) -> float:
@@ -273,10 +293,56 @@ def run_sfm(
 
     Returns a result with success False (status too_few_frames / no_model /
     too_few_registered) when the frames cannot be reconstructed. Raises InvalidInput only on
-    misuse: no such folder, or intrinsics that do not fit the frames."""
-    pycolmap = require_pycolmap()
+    misuse: no such folder, or intrinsics that do not fit the frames. With
+    params.retry_peak_threshold, frames left unregistered send SfM over the frames again with
+    more SIFT features (in out_dir/retry) and the result with more registered frames is the
+    one left in out_dir."""
     params = params or SfmParams()
     frames_dir, out_dir = Path(frames_dir), Path(out_dir)
+    first = _run_sfm_once(frames_dir, out_dir, intrinsics, params, frame_times)
+    registered = first.report.registered if first.success else 0
+    if params.retry_peak_threshold is None or registered >= first.report.frames:
+        return first
+    retry_dir = out_dir / "retry"
+    shutil.rmtree(retry_dir, ignore_errors=True)
+    more_features = dataclasses.replace(
+        params, sift_peak_threshold=params.retry_peak_threshold, retry_peak_threshold=None
+    )
+    retry = _run_sfm_once(frames_dir, retry_dir, intrinsics, more_features, frame_times)
+    more = retry.report.registered if retry.success else 0
+    kept = "retry" if more > registered else "first"
+    log.info("SfM: %d of %d frames registered, %d with more features: kept the %s",
+             registered, first.report.frames, more, kept)  # fmt: skip
+    info = {
+        "peak_threshold": params.retry_peak_threshold,
+        "registered_first": registered,
+        "registered_retry": more,
+        "kept": kept,
+    }
+    if kept == "retry":
+        for name in ("database.db", "sparse"):
+            target = out_dir / name
+            shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+            (retry_dir / name).rename(target)
+        model = None if retry.model_path is None else out_dir / "sparse" / retry.model_path.name
+        first = dataclasses.replace(
+            retry, out_dir=out_dir, database_path=out_dir / "database.db", model_path=model
+        )
+    shutil.rmtree(retry_dir, ignore_errors=True)
+    result = dataclasses.replace(first, report=dataclasses.replace(first.report, retry=info))
+    _write_report(out_dir, result)
+    return result
+
+
+def _run_sfm_once(
+    frames_dir: Path,
+    out_dir: Path,
+    intrinsics: Intrinsics | None,
+    params: SfmParams,
+    frame_times: Mapping[str, float] | None,
+) -> SfmResult:
+    """One pass of run_sfm (extraction, matching, mapping, checks) into out_dir."""
+    pycolmap = require_pycolmap()
     if not frames_dir.is_dir():
         raise InvalidInput(f"no frames folder at {frames_dir}")
     names = list_frames(frames_dir)
@@ -443,6 +509,8 @@ def _extract_and_match(
     extraction.use_gpu = False
     extraction.max_image_size = params.max_image_size
     extraction.sift.max_num_features = params.max_num_features
+    if params.sift_peak_threshold is not None:
+        extraction.sift.peak_threshold = params.sift_peak_threshold
     t0 = time.perf_counter()
     pycolmap.extract_features(
         database,

@@ -55,6 +55,9 @@ class AnchorParams:
         closed form from the two camera poses is the answer).
     refine_loss_scale_px: Huber scale of that refinement (pixels).
     max_image_size / max_num_features: SIFT extraction of the stills.
+    sift_peak_threshold: SIFT's peak threshold for the stills (None: COLMAP's); the scene
+        aligner passes the one the model's frames were extracted with (SfmParams'
+        retry_peak_threshold lowers it for weakly textured captures).
     guided_rounds / guided_radius_px / guided_min_inliers: a still whose pose has too few
         inliers, but at least guided_min_inliers, is matched again that many times, each
         feature only against the points its pose projects within that many pixels of it
@@ -70,6 +73,7 @@ class AnchorParams:
     refine_loss_scale_px: float = 1.0
     max_image_size: int = 1600
     max_num_features: int = 8192
+    sift_peak_threshold: float | None = None
     num_threads: int = 2
     # Off by default: on bench/fidelity.py's brick_tiles xArm7 it registered the fixed still
     # (18 -> 231 inliers, 2.5 px rms) but that still's pose alone left the job 2.6 mm /
@@ -93,6 +97,8 @@ class AnchorParams:
             raise ValueError("guided_rounds must be >= 0 and guided_radius_px positive")
         if self.guided_min_inliers < 6:
             raise ValueError("guided_min_inliers must be at least 6")
+        if self.sift_peak_threshold is not None and not 0 < self.sift_peak_threshold < 0.1:
+            raise ValueError("sift_peak_threshold must be in (0, 0.1) or None")
 
 
 @dataclass(frozen=True)
@@ -392,6 +398,8 @@ def extract_still_features(
     options.num_threads = params.num_threads
     options.max_image_size = params.max_image_size
     options.sift.max_num_features = params.max_num_features
+    if params.sift_peak_threshold is not None:
+        options.sift.peak_threshold = params.sift_peak_threshold
     extractor = pycolmap.FeatureExtractor.create(options, device=pycolmap.Device.cpu)
     keypoints, descriptors = extractor.extract_from_uint8_array(np.ascontiguousarray(image))
     xy = np.array([[k.x, k.y] for k in keypoints], dtype=np.float64).reshape(-1, 2)

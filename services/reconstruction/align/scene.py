@@ -165,9 +165,12 @@ def align_scene_to_robot(
     anchor = None
     if still_list:
         t0 = time.perf_counter()
+        # The stills' features are extracted as the model's frames were.
+        peak = (sfm_result.report.params or {}).get("sift_peak_threshold")
         anchor = anchor_to_deployment_cameras(
-            model, sfm_result.database_path, still_list, anchor_params or AnchorParams()
-        )
+            model, sfm_result.database_path, still_list,
+            anchor_params or AnchorParams(sift_peak_threshold=peak),
+        )  # fmt: skip
         timings["anchor_s"] = time.perf_counter() - t0
     anchored = anchor.robot_base_from_sfm if anchor is not None and anchor.success else None
     start = choose_start(

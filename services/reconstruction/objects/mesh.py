@@ -105,6 +105,23 @@ def _close_and_decimate(mesh, max_faces: int) -> ObjectMesh:
     return ObjectMesh(np.asarray(best.vertices), np.asarray(best.faces), watertight, volume)
 
 
+def _small_holes(mask: npt.NDArray[np.bool_], max_fraction: float) -> npt.NDArray[np.bool_]:
+    """The pixels of the holes in a silhouette `mask` (H, W) that are each smaller than
+    max_fraction of its area (none when 0)."""
+    if max_fraction <= 0:
+        return np.zeros_like(mask)
+    from scipy import ndimage
+
+    holes = ndimage.binary_fill_holes(mask) & ~mask
+    labels, count = ndimage.label(holes)
+    if count == 0:
+        return holes
+    sizes = np.bincount(labels.ravel())
+    small = sizes <= max_fraction * mask.sum()
+    small[0] = False
+    return small[labels]
+
+
 def carve_occupancy(
     splat,
     cameras,
@@ -116,6 +133,7 @@ def carve_occupancy(
     alpha: float = 0.8,
     depth_views: int = 1,
     fill_holes: bool = False,
+    max_hole_fraction: float = 0.0,
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64], float]:
     """Space carving of the object splat (object frame, meters, support at z = 0) by what the
     cameras (object frame) see of it: a voxel of the cube grid over bounds_m (lo, hi) is free
@@ -125,6 +143,10 @@ def carve_occupancy(
     piece of the near surface, the depth there is the far side's and carves the inside
     away; a uniformly coloured block or peach). Voxels never seen free stay solid: the
     unseen underside and inside close the volume; fill_holes also fills enclosed voids.
+    max_hole_fraction: a hole in a view's silhouette smaller than this fraction of the
+    silhouette's area is a gap in the splat, not in the object: it counts as solid, with no
+    depth vote (0 = holes carve; a through-hole in one face's splat, seen from neighbouring
+    views, otherwise carves a tunnel through the object).
     Returns (occupancy (R, R, R) bool, x/y/z index order; grid origin (3,); voxel size m)."""
     import torch
 
@@ -156,8 +178,10 @@ def carve_occupancy(
                 v = np.rint(small.fy * local[:, 1] / z + small.cy)
             inside = (z > 0) & (u >= 0) & (u < small.width) & (v >= 0) & (v < small.height)
             ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
-            solid = a[vi, ui] >= alpha
-            ahead = z[inside] < d[vi, ui] - 2 * voxel
+            mask = a >= alpha
+            gaps = _small_holes(mask, max_hole_fraction)
+            solid = (mask | gaps)[vi, ui]
+            ahead = (z[inside] < d[vi, ui] - 2 * voxel) & ~gaps[vi, ui]
             free[np.flatnonzero(inside)] += ~solid
             ahead_votes[np.flatnonzero(inside)] += solid & ahead
     carved = free >= min_free_views

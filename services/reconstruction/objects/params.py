@@ -148,6 +148,11 @@ class ObjectParams:
     sfm: one thread, so the same capture gives the same model and the same splat (on two
     threads SIFT extraction is not reproducible: one point of 1377 differed between two runs
     and the splats trained from them drifted apart, silhouette IoU 0.937 vs 0.889 on block).
+    SfM retries with more SIFT features when frames stay unregistered
+    (SfmParams.retry_peak_threshold 0.004): block seed 203 registered 53 of 64 frames at
+    COLMAP's peak threshold 0.0067 (the 11 last, 100-150 features each, lost; its hull
+    bulged where their views should have carved), 64 at 0.004; block 103 at 0.004 for every
+    frame: Chamfer 1.30 %, volume 1.000x, peach 102 unchanged, banana 101 worse (SfmParams).
     frames: 64 sampled frames (block seed 103, 480 px, 160-430 SIFT features a frame: 40 split
     SfM into two models, 24 of 40 registered; 64 register all in one model).
     carve_min_free_views / carve_depth_views: carving frees a voxel outside the silhouette
@@ -171,12 +176,17 @@ class ObjectParams:
         either way: its scale comes from Gaussian centres ~1.7 mm inside its skin, and the
         unseen skirt under it stays solid). 0.8 at 480 px carves banana and block too thin
         (volume 0.89 / 0.85), 0.65 leaves block 103 at 3.7 %.
+    carve_hole_fraction: a hole in a view's silhouette smaller than this fraction of its
+        area is a gap in the splat (a translucent patch of a uniform face), not in the
+        object: it stays solid (mesh.carve_occupancy). At 0 the block seed 103 splat's gaps,
+        seen from neighbouring views, carved a tunnel through it; at 0.02 Chamfer 2.57 ->
+        1.31 %, volume 0.968 -> 0.983, IoU 0.919 -> 0.927, banana 101 / peach 102 unchanged.
     Saved into report.json for provenance."""
 
     frames: FrameSamplingParams = field(
         default_factory=lambda: FrameSamplingParams(frame_count=64, max_side=480)
     )
-    sfm: SfmParams = field(default_factory=SfmParams)
+    sfm: SfmParams = field(default_factory=lambda: SfmParams(retry_peak_threshold=0.004))
     splat: SplatTrainParams = field(default_factory=object_splat_preset)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     gates: ObjectGates = field(default_factory=ObjectGates)
@@ -192,6 +202,7 @@ class ObjectParams:
     carve_depth_views: int = 48
     carve_width: int = 480
     carve_alpha: float = 0.5
+    carve_hole_fraction: float = 0.02
     mesh_depth: int = 7
     mesh_max_faces: int = 2000
     collision_timeout_s: float = 300.0
@@ -205,6 +216,8 @@ class ObjectParams:
             raise ValueError("carve_min_free_views must be >= 1 and carve_depth_views >= 0")
         if not 32 <= self.carve_width <= 1600 or not 0 < self.carve_alpha < 1:
             raise ValueError("carve_width must be in [32, 1600] and carve_alpha in (0, 1)")
+        if not 0 <= self.carve_hole_fraction < 1:
+            raise ValueError("ObjectParams.carve_hole_fraction must be in [0, 1)")
         if not 4 <= self.mesh_depth <= 10:
             raise ValueError("ObjectParams.mesh_depth must be in [4, 10]")
         if not 0 <= self.max_scale_fraction <= 1:

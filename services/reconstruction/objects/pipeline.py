@@ -463,6 +463,7 @@ def reconstruct_object(
             width=params.carve_width,
             min_free_views=params.carve_min_free_views,
             alpha=params.carve_alpha,
+            max_hole_fraction=params.carve_hole_fraction,
             depth_views=params.carve_depth_views,
             fill_holes=True,
         )

@@ -33,6 +33,29 @@ def test_params_are_validated():
         SfmParams(sequential_overlap=0)
     with pytest.raises(ValueError, match="min_registered_images"):
         SfmParams(min_registered_images=1)
+    with pytest.raises(ValueError, match="sift_peak_threshold"):
+        SfmParams(sift_peak_threshold=0.0)
+
+
+def test_a_lower_peak_threshold_finds_more_features_in_weak_texture(tmp_path: Path):
+    import sqlite3
+
+    from scipy import ndimage
+
+    rng = np.random.default_rng(1)
+    # Low-contrast blotches: a plain table's weak texture.
+    base = ndimage.gaussian_filter(rng.normal(size=(120, 160)), 2.0)
+    image = np.clip(128 + 40 * base / base.std() * 0.15, 0, 255).astype(np.uint8)
+    folder = write_frames(tmp_path / "frames", [np.stack([image] * 3, -1)] * 3)
+
+    def keypoints(threshold):
+        out = tmp_path / f"sfm_{threshold}"
+        run_sfm(folder, out, params=SfmParams(sift_peak_threshold=threshold, rolling_shutter=False))
+        with sqlite3.connect(out / "database.db") as db:
+            return sum(rows for (rows,) in db.execute("select rows from keypoints"))
+
+    default, lower = keypoints(None), keypoints(0.002)
+    assert lower > 1.5 * max(default, 1), (default, lower)
 
 
 def test_intrinsics_move_to_colmaps_pixel_convention_and_scale_with_the_frames():

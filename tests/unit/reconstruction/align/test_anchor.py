@@ -127,3 +127,21 @@ def test_wrist_camera_pose_matches_the_captures_pybullet_fk(robot, joints):
     hand_eye = manifest.cameras.wrist.hand_eye
     expected = base_from_link @ pose_matrix(hand_eye.position, hand_eye.orientation_wxyz)
     np.testing.assert_allclose(wrist_camera_pose(manifest), expected, atol=1e-6)
+
+
+def test_a_lower_peak_threshold_finds_more_still_features_in_weak_texture():
+    pytest.importorskip("pycolmap")
+    from scipy import ndimage
+
+    from services.reconstruction.align.anchor import extract_still_features
+
+    rng = np.random.default_rng(1)
+    base = ndimage.gaussian_filter(rng.normal(size=(120, 160)), 2.0)
+    still = np.clip(128 + 6 * base / base.std(), 0, 255).astype(np.uint8)
+    default, _ = extract_still_features(still, AnchorParams(num_threads=1))
+    lower, descriptors = extract_still_features(
+        still, AnchorParams(num_threads=1, sift_peak_threshold=0.002)
+    )
+    assert len(lower) > 1.5 * max(len(default), 1) and descriptors.shape == (len(lower), 128)
+    with pytest.raises(ValueError, match="sift_peak_threshold"):
+        AnchorParams(sift_peak_threshold=0.0)

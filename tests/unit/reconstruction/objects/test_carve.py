@@ -24,7 +24,7 @@ from services.reconstruction.objects.pipeline import (
     support_like,
 )
 from services.reconstruction.objects.segment import SupportPlane
-from services.renderer import Camera, GaussianSet, mesh_to_gaussians
+from services.renderer import Camera, GaussianSet, mesh_to_gaussians, subset
 from tests.unit.reconstruction.objects.conftest import make_ring_cameras
 
 SIZE = (0.12, 0.06, 0.05)
@@ -61,6 +61,30 @@ def test_a_camera_looking_away_carves_nothing(box_splat_and_cameras):
     assert occupied.all()
     occupied, _, voxel = carve_occupancy(splat, cams, BOUNDS, resolution=16, min_free_views=1)
     assert occupied.sum() * voxel**3 == pytest.approx(np.prod(SIZE), rel=0.6)
+
+
+def test_a_small_gap_in_the_splat_is_not_carved_into_a_tunnel(box_splat_and_cameras):
+    # The splat misses a 16-mm patch of both end faces on one line of sight: a camera on that
+    # line sees the background through the box (a hole in its silhouette). Carving takes it
+    # for empty space unless small silhouette holes count as solid.
+    splat, cams = box_splat_and_cameras
+    means = splat.means.numpy()
+    gap = (np.abs(means[:, 0]) > SIZE[0] / 2 - 0.005) & (
+        np.hypot(means[:, 1], means[:, 2] - SIZE[2] / 2) < 0.008
+    )
+    holed = subset(splat, torch.as_tensor(np.flatnonzero(~gap)))
+    side = [
+        Camera(180.0, 180.0, 79.5, 59.5, 160, 120, look_at(eye, (0.0, 0.0, SIZE[2] / 2)))
+        for eye in ([0.4, 0.0, SIZE[2] / 2], [0.4, 0.004, SIZE[2] / 2])
+    ]
+    centre = np.array([[0.0, 0.0, SIZE[2] / 2]])
+    for fraction, solid in ((0.0, False), (0.02, True)):
+        occupied, origin, voxel = carve_occupancy(
+            holed, cams + side, BOUNDS, resolution=48, min_free_views=2, width=160,
+            alpha=0.5, max_hole_fraction=fraction,
+        )  # fmt: skip
+        assert inside_occupancy(centre, occupied, origin, voxel, dilation=0)[0] == solid
+        assert occupied.sum() * voxel**3 == pytest.approx(np.prod(SIZE), rel=0.3)
 
 
 def test_flat_low_gaussians_are_the_support_and_standing_ones_the_object():
