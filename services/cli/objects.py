@@ -99,6 +99,38 @@ def write_truth_metrics(out_dir: Path, truth: dict) -> dict:
     )
     report_path = out_dir / "report.json"
     report = json.loads(report_path.read_text())
+    ratio = _scale_ratio(out_dir / "work", truth, report.get("scale"))
+    if ratio is not None:
+        metrics["scale_ratio_to_truth"] = ratio
+        metrics["volume_ratio_at_true_scale"] = metrics["volume_ratio"] / ratio**3
     report["ground_truth"] = {"asset": truth.get("asset"), "seed": truth.get("seed"), **metrics}
     report_path.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return metrics
+
+
+def _scale_ratio(work: Path, truth: dict, scale: float | None) -> float | None:
+    """scale_ratio_to_truth from the SfM model the reconstruction left in work/ (its frames
+    mapped to the capture's by work/frames.json); None without a model or a scale."""
+    import numpy as np
+
+    from services.reconstruction.objects.metrics import scale_ratio_to_truth
+    from services.reconstruction.sfm import load_sfm_result
+
+    if scale is None or not (work / "sfm" / "sfm_report.json").exists():
+        return None
+    sfm = load_sfm_result(work / "sfm", work / "frames")
+    if not sfm.success:
+        return None
+    sampled = json.loads((work / "frames.json").read_text())["frames"]
+    source = {f["file"]: f["source_frame_index"] for f in sampled}
+    true_frames = {f["index"]: f for f in truth["frames"]}
+    pairs = []
+    for image in sfm.load_model().images.values():
+        frame = true_frames.get(source.get(image.name, -1))
+        if frame is not None:
+            centre = image.cam_from_world().inverse().translation
+            pairs.append((np.asarray(centre), np.asarray(frame["table_from_camera"])[:3, 3]))
+    if len(pairs) < 3:
+        return None
+    a, b = (np.array(v) for v in zip(*pairs, strict=True))
+    return scale_ratio_to_truth(a, b, float(scale))

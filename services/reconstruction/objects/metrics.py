@@ -120,6 +120,25 @@ def silhouette_iou(
     return out
 
 
+def scale_ratio_to_truth(
+    sfm_centres: npt.NDArray[np.float64], true_centres: npt.NDArray[np.float64], scale: float
+) -> float:
+    """The fitted metric scale (SfM units -> meters) over the truth's: the ratio of the
+    same frames' camera centres' spread about their means, true (meters, (N, 3)) over SfM
+    ((N, 3), SfM units), the least-squares scale of a similarity between the two clouds.
+    Above 1 the reconstruction is too big by that factor in every axis, whatever its shape
+    (its volume by the cube), so the volume ratio splits into the scale's part and the
+    shape's."""
+    a = np.asarray(sfm_centres, dtype=np.float64)
+    b = np.asarray(true_centres, dtype=np.float64)
+    if len(a) != len(b) or len(a) < 3:
+        raise ValueError("need the same three or more frames' centres from both")
+    spread_a = float(((a - a.mean(0)) ** 2).sum())
+    if spread_a <= 0:
+        raise ValueError("the SfM camera centres do not spread")
+    return float(scale / np.sqrt(((b - b.mean(0)) ** 2).sum() / spread_a))
+
+
 def compare_to_truth(
     mesh_vertices,
     mesh_faces,

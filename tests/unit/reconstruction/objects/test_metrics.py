@@ -66,3 +66,18 @@ def test_compare_to_truth_scores_a_good_and_a_wrong_reconstruction():
     bad = compare_to_truth(fat_v, fat_f, splat, v, f, samples=4000)
     assert bad["volume_ratio"] > 2.0
     assert bad["chamfer_fraction"] > 0.05
+
+
+def test_the_scale_against_the_truth_cameras_is_the_ratio_of_their_spreads():
+    from scipy.spatial.transform import Rotation
+
+    from services.reconstruction.objects.metrics import scale_ratio_to_truth
+
+    rng = np.random.default_rng(3)
+    sfm = rng.normal(size=(40, 3))
+    # The truth: the same cameras 0.05 m per SfM unit, turned and moved.
+    true = 0.05 * sfm @ Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix().T + [1.0, 2.0, 0.5]
+    assert scale_ratio_to_truth(sfm, true, 0.0535) == pytest.approx(1.07)
+    assert scale_ratio_to_truth(sfm, true, 0.05) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="three or more"):
+        scale_ratio_to_truth(sfm[:2], true[:2], 0.05)

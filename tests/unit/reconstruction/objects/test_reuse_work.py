@@ -54,3 +54,14 @@ def test_a_second_call_reuses_the_sfm_and_the_splat(tmp_path):
     assert report["params"]["max_scale_fraction"] == 0.0
     assert again.timings_s["splat_s"] < 0.2 * first.timings_s["splat_s"]
     assert again.extent_m == pytest.approx(first.extent_m, rel=0.02)
+    # Against the capture's truth: the metrics, and the scale measured on the SfM cameras
+    # (the volume split into the scale's part and the shape's). 200 steps leave part of the
+    # banana out of the cut, its extents short and the scale from them ~1.46x the truth's.
+    from services.cli.objects import write_truth_metrics
+
+    metrics = write_truth_metrics(out, json.loads(capture.ground_truth.read_text()))
+    assert 1.0 < metrics["scale_ratio_to_truth"] < 2.0, metrics
+    assert metrics["volume_ratio_at_true_scale"] == pytest.approx(
+        metrics["volume_ratio"] / metrics["scale_ratio_to_truth"] ** 3
+    )
+    assert json.loads(again.report_path.read_text())["ground_truth"]["scale_ratio_to_truth"]
