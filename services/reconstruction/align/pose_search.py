@@ -59,7 +59,7 @@ class PoseSearchParams:
         min_support_share of the biggest one's points (not a flat face of the robot or of a
         box). The cameras' level is determined only when their x axes turn by at least
         min_camera_turn_deg (rms; an orbit, not a pan from one place); otherwise a plane is
-        passed over only when it is more than 60 deg off their mean up (a wall). With no
+        passed over only when it is more than wall_tilt_deg off their mean up (a wall). With no
         level plane the search stands the robot on the cameras' level (_level_from_cameras)
         when it is determined and their rms roll is at most max_camera_roll_deg.
     seed: RANSAC and subsampling.
@@ -81,6 +81,7 @@ class PoseSearchParams:
     min_support_share: float = 0.25
     max_camera_roll_deg: float = 5.0
     min_camera_turn_deg: float = 10.0
+    wall_tilt_deg: float = 60.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -95,6 +96,10 @@ class PoseSearchParams:
             raise ValueError("max_points must be >= 100 and icp_iterations >= 1")
         if not 0.0 < self.max_support_tilt_deg < 90.0 or self.support_candidates < 1:
             raise ValueError("max_support_tilt_deg in (0, 90) and support_candidates >= 1")
+        if not 0.0 < self.wall_tilt_deg < 90.0:
+            raise ValueError("wall_tilt_deg must be in (0, 90)")
+        if not 0.0 < self.max_camera_roll_deg < 90.0 or not 0.0 < self.min_camera_turn_deg < 90.0:
+            raise ValueError("max_camera_roll_deg and min_camera_turn_deg must be in (0, 90)")
 
 
 def support_height(manifest: WorkspaceManifest) -> float:
@@ -242,7 +247,7 @@ def _support_plane(
     xyz = observations.xyz
     centres = np.array([v.sfm_from_camera[:3, 3] for v in observations.views])
     # Against the cameras' mean up (tilted by their pitch) only the wall test is possible.
-    tilt_deg = params.max_support_tilt_deg if level.determined else 60.0
+    tilt_deg = params.max_support_tilt_deg if level.determined else params.wall_tilt_deg
     remaining = np.arange(len(xyz))
     seen: list[dict[str, Any]] = []
     info["support_candidates"] = seen
