@@ -135,12 +135,24 @@ class ObjectParams:
     0.937, on a second run of the same captures (its SfM one point off, the splat trained
     from it different) 0.892 / 0.913 / 0.889 where capping all at 0.04 gave 0.893 / 0.912 /
     0.876.
-    extent_reach_sigmas: the measured extents (hence the scale) reach this many standard
-    deviations of each Gaussian beyond its centre (objects.frame.object_frame; 0 = centres,
-    the default): volume ratio at 0 -> 1 on the first splats banana 1.056 -> 0.964, peach
-    1.160 -> 1.109, block 0.982 -> 0.954; on the second run banana 0.955 -> 0.884,
-    peach 1.148 -> 1.093, block 0.904 -> 0.860: it helps the peach (whose surface Gaussians
-    sit ~1.7 mm inside its skin) and hurts the others, so it is off.
+    extent_reach_sigmas / extent_without_support: the measured extents (hence the scale)
+    reach this many standard deviations of each Gaussian beyond its centre (a splat's
+    surface Gaussians sit inside the surface they draw: peach seed 102's median 1.7 mm
+    inside its skin, its extents 5-9 % short on centres), and leave out the support-like
+    Gaussians (support_like: the table's texture and shadow grown into the cluster, which
+    the object splat drops; on block 203 a skirt 7 % wide on one side). Measured on the six
+    held-out captures (banana / peach / block 101-103 and 201-203, re-meshed) with the
+    scale against the truth's cameras (metrics.scale_ratio_to_truth): on centres with the
+    skirt (session 12's defaults) 1.053 / 1.069 / 0.984 and 1.055 / 1.056 / 0.961, volume
+    1.096 / 1.161 / 0.983 and 1.070 / 1.159 / 0.983, peach 202's IoU 0.889; at 1.25 without
+    the support 1.032 / 1.044 / 0.973 and 1.027 / 1.030 / 0.954, volume 1.031 / 1.082 /
+    0.951 and 0.990 / 1.077 / 0.963, IoU 0.906-0.947, Chamfer 0.48-1.64 %: every bound met on
+    all six. At 1.0 peach 202's volume is 1.1003, at 1.5 block 103's IoU 0.896. On captures
+    held out from this choice (301-303, trained afresh): scale 1.025 / 1.025 / 0.961 (on
+    centres with the skirt 1.032 / 1.052 / 0.986), banana 301 IoU 0.891 either way (0.890),
+    peach 302 volume 1.075x (was 1.162x), block 303 IoU 0.884 (was 0.929): the scale is
+    nearer the truth on average (mean error over the nine 3.3 % against 4.3 %), the block's
+    IoU pays for it once.
     train_crop_radius: the splat trains on each frame cropped to a sphere of this many median
     camera distances around the orbit centre (the object and the support next to it; 0 = full
     frames): on banana seed 101, 0.3 keeps 36 % of the pixels, 1200 iterations 0.46 -> 0.22 s
@@ -194,7 +206,8 @@ class ObjectParams:
     seed_max_std: float = 0.07
     max_scale_fraction: float = 0.03
     train_crop_radius: float = 0.3
-    extent_reach_sigmas: float = 0.0
+    extent_reach_sigmas: float = 1.25
+    extent_without_support: bool = True
     cap_rim_only: bool = True
     mesh_method: MeshMethod = "carve"
     mesh_resolution: int = 96

@@ -301,6 +301,41 @@ def _carving_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array([lo[0] - margin, lo[1] - margin, 0.0]), hi + margin
 
 
+def _measured_frame(
+    splat: GaussianSet,
+    means: np.ndarray,
+    seg: Segmentation,
+    size: tuple[float, ...],
+    params: ObjectParams,
+) -> ObjectFrame:
+    """The object frame and scale from the segmented Gaussians: each reaching
+    params.extent_reach_sigmas of its standard deviation beyond its centre, and with
+    params.extent_without_support the support-like ones (support_like: the table's texture
+    and shadow grown into the cluster, which object_splat drops) left out of the extents."""
+    kept = np.asarray(seg.kept)
+
+    def frame_of(index: np.ndarray) -> ObjectFrame:
+        cov = None
+        if params.extent_reach_sigmas > 0:
+            cov = covariances(subset(splat, torch.as_tensor(index)))
+        return object_frame(
+            means[index], seg.plane, size, covariances=cov, reach_sigmas=params.extent_reach_sigmas
+        )
+
+    frame = frame_of(kept)
+    if not params.extent_without_support:
+        return frame
+    matrix = frame.object_from_sfm.copy()
+    matrix[:3, 3] *= frame.scale
+    moved = transform_gaussians(subset(splat, torch.as_tensor(kept)), matrix, frame.scale)
+    lying = support_like(
+        moved, frame.extent_m[2],
+        max_height=params.segmentation.support_flat_height,
+        min_cos=params.segmentation.support_flat_cos,
+    )  # fmt: skip
+    return frame_of(kept[~lying]) if (~lying).sum() >= 3 else frame
+
+
 def _write_report(out_dir: Path, body: dict[str, Any]) -> Path:
     path = out_dir / "report.json"
     path.write_text(json.dumps(body, indent=2, default=str) + "\n", encoding="utf-8")
@@ -437,15 +472,7 @@ def reconstruct_object(
             gates[-1].message if seg.plane else f"{NO_OBJECT}: no support plane found: {FILM_HINT}",
         )
         raise StageError(result.reason)
-    frame = object_frame(
-        means[seg.kept], seg.plane, size,
-        covariances=(
-            covariances(subset(splat, torch.as_tensor(seg.kept)))
-            if params.extent_reach_sigmas > 0
-            else None
-        ),
-        reach_sigmas=params.extent_reach_sigmas,
-    )  # fmt: skip
+    frame = _measured_frame(splat, means, seg, size, params)
     gates.append(extent_gate(params.gates, frame.extent_m, size))
     obj_splat = object_splat(
         splat, seg, frame,

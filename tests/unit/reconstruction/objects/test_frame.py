@@ -62,3 +62,37 @@ def test_a_banana_measured_as_a_cube_is_off_in_proportion():
     assert extent_ratio_error((0.181, 0.049, 0.031), banana) < 0.1
     assert extent_ratio_error((0.18, 0.17, 0.16), banana) > 1.0
     assert extent_ratio_error((0.18, 0.17, 0.16), (0.18,)) is None
+
+
+def test_the_scale_leaves_out_the_skirt_and_reaches_past_the_centres():
+    # A 4 cm cube of round Gaussians (sigma 1 mm, centred 1 mm inside its faces) with a flat
+    # skirt of the table grown into its cluster on one side: measured on the centres with
+    # the skirt it comes out too small in scale; leaving out the support-like discs and
+    # reaching 1 sigma past the centres it is metric.
+    import torch
+
+    from services.reconstruction.objects.params import ObjectParams
+    from services.reconstruction.objects.pipeline import _measured_frame
+    from services.reconstruction.objects.segment import Segmentation
+    from services.renderer import GaussianSet
+
+    rng = np.random.default_rng(8)
+    cube = box_surface_points((0.038, 0.038, 0.039), rng, 3000) + np.array([0.0, 0.0, 0.0005])
+    skirt = np.c_[rng.uniform(0.02, 0.03, 300), rng.uniform(-0.02, 0.02, 300), np.full(300, 1e-4)]
+    means = np.concatenate([cube, skirt])
+    scales = np.concatenate([np.full((3000, 3), 0.001), np.tile([0.003, 0.003, 1e-5], (300, 1))])
+    splat = GaussianSet(
+        means=torch.tensor(means, dtype=torch.float32),
+        log_scales=torch.log(torch.tensor(scales, dtype=torch.float32)),
+        rotations=torch.tensor([[1.0, 0.0, 0.0, 0.0]] * len(means)),
+        opacity_logits=torch.zeros(len(means)),
+        sh=torch.zeros(len(means), 1, 3),
+    )
+    plane = SupportPlane(np.array([0.0, 0.0, 1.0]), 0.0, 0)
+    seg = Segmentation(plane, 1.0, np.zeros(3), np.arange(len(means)), np.arange(len(means)),
+                       np.zeros(len(means), dtype=np.int64))  # fmt: skip
+    size = (0.04, 0.04, 0.04)
+    plain = ObjectParams(extent_reach_sigmas=0.0, extent_without_support=False)
+    measured = ObjectParams(extent_reach_sigmas=1.0, extent_without_support=True)
+    assert _measured_frame(splat, means, seg, size, plain).scale < 0.95
+    assert _measured_frame(splat, means, seg, size, measured).scale == pytest.approx(1.0, abs=0.02)
