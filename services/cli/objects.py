@@ -111,8 +111,7 @@ def write_truth_metrics(out_dir: Path, truth: dict) -> dict:
 def _scale_ratio(work: Path, truth: dict, scale: float | None) -> float | None:
     """scale_ratio_to_truth from the SfM model the reconstruction left in work/ (its frames
     mapped to the capture's by work/frames.json); None without a model or a scale."""
-    import numpy as np
-
+    from services.reconstruction.evaluation import camera_pairs
     from services.reconstruction.objects.metrics import scale_ratio_to_truth
     from services.reconstruction.sfm import load_sfm_result
 
@@ -123,14 +122,11 @@ def _scale_ratio(work: Path, truth: dict, scale: float | None) -> float | None:
         return None
     sampled = json.loads((work / "frames.json").read_text())["frames"]
     source = {f["file"]: f["source_frame_index"] for f in sampled}
-    true_frames = {f["index"]: f for f in truth["frames"]}
-    pairs = []
-    for image in sfm.load_model().images.values():
-        frame = true_frames.get(source.get(image.name, -1))
-        if frame is not None:
-            centre = image.cam_from_world().inverse().translation
-            pairs.append((np.asarray(centre), np.asarray(frame["table_from_camera"])[:3, 3]))
-    if len(pairs) < 3:
+    try:
+        pairs = camera_pairs(sfm, truth, source, pose_key="table_from_camera")
+    except ValueError:  # fewer than 2 registered frames with a true pose
         return None
-    a, b = (np.array(v) for v in zip(*pairs, strict=True))
-    return scale_ratio_to_truth(a, b, float(scale))
+    centres_sfm, centres_true = pairs.in_sfm[:, :3, 3], pairs.in_robot[:, :3, 3]
+    if len(centres_sfm) < 3:
+        return None
+    return scale_ratio_to_truth(centres_sfm, centres_true, float(scale))

@@ -59,9 +59,12 @@ class TruthFit:
         }
 
 
-def camera_pairs(sfm, ground_truth: dict, source_index: dict[str, int]) -> CameraPairs:
+def camera_pairs(
+    sfm, ground_truth: dict, source_index: dict[str, int], pose_key: str = "robot_base_from_camera"
+) -> CameraPairs:
     """Every registered frame's SfM pose beside its true pose (ground_truth.json of `dream
-    capture synth`; source_index: frame file -> video frame)."""
+    capture synth`, or of `dream capture synth-object` with pose_key "table_from_camera";
+    source_index: frame file -> video frame)."""
     model = sfm.load_model()
     names, in_sfm, in_robot = [], [], []
     for image in sorted(model.images.values(), key=lambda img: img.name):
@@ -71,7 +74,7 @@ def camera_pairs(sfm, ground_truth: dict, source_index: dict[str, int]) -> Camer
             names.append(image.name)
             in_sfm.append(invert_rigid(cam_from_sfm))
             frame = ground_truth["frames"][source_index[image.name]]
-            in_robot.append(np.array(frame["robot_base_from_camera"], dtype=np.float64))
+            in_robot.append(np.array(frame[pose_key], dtype=np.float64))
     if len(names) < 2:
         raise ValueError(f"need at least 2 registered frames with a true pose, got {len(names)}")
     return CameraPairs(tuple(names), np.stack(in_sfm), np.stack(in_robot))

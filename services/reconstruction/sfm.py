@@ -322,7 +322,10 @@ def run_sfm(
     if kept == "retry":
         for name in ("database.db", "sparse"):
             target = out_dir / name
-            shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+            if target.is_dir():
+                shutil.rmtree(target)
+            else:
+                target.unlink(missing_ok=True)
             (retry_dir / name).rename(target)
         model = None if retry.model_path is None else out_dir / "sparse" / retry.model_path.name
         first = dataclasses.replace(

@@ -217,13 +217,21 @@ def object_splat(
 ):
     """The object's Gaussians in the object frame (meters): the segmentation's kept ones (the
     cluster less floaters) less the support_like ones (max_height, min_cos)."""
-    part = subset(splat, torch.as_tensor(seg.kept))
+    moved, lying = _kept_in_frame(splat, seg.kept, frame, max_height=max_height, min_cos=min_cos)
+    return subset(moved, torch.as_tensor(np.flatnonzero(~lying)))
+
+
+def _kept_in_frame(
+    splat: GaussianSet, kept: np.ndarray, frame: ObjectFrame, *, max_height: float, min_cos: float
+) -> tuple[GaussianSet, np.ndarray]:
+    """The `kept` Gaussians moved into the object frame (meters) and which of them are
+    support_like (max_height, min_cos)."""
+    part = subset(splat, torch.as_tensor(kept))
     # ObjectFrame scales after the translation, transform_gaussians before it.
     matrix = frame.object_from_sfm.copy()
     matrix[:3, 3] *= frame.scale
     moved = transform_gaussians(part, matrix, frame.scale)
-    lying = support_like(moved, frame.extent_m[2], max_height=max_height, min_cos=min_cos)
-    return subset(moved, torch.as_tensor(np.flatnonzero(~lying)))
+    return moved, support_like(moved, frame.extent_m[2], max_height=max_height, min_cos=min_cos)
 
 
 def support_like(
@@ -325,11 +333,8 @@ def _measured_frame(
     frame = frame_of(kept)
     if not params.extent_without_support:
         return frame
-    matrix = frame.object_from_sfm.copy()
-    matrix[:3, 3] *= frame.scale
-    moved = transform_gaussians(subset(splat, torch.as_tensor(kept)), matrix, frame.scale)
-    lying = support_like(
-        moved, frame.extent_m[2],
+    _, lying = _kept_in_frame(
+        splat, kept, frame,
         max_height=params.segmentation.support_flat_height,
         min_cos=params.segmentation.support_flat_cos,
     )  # fmt: skip
