@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import time
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
@@ -11,7 +10,7 @@ from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, OperationalErr
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from services.api.dashboard import mount_dashboard
-from services.api.metrics import HTTP_LATENCY, HTTP_REQUESTS
+from services.api.hot_reads import HotStatusReads, RequestMetrics
 from services.api.problems import unavailable_reason
 from services.api.routers import (
     batches,
@@ -109,15 +108,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.error("integrity error %s: %s", code, type(exc.orig).__name__)
         return JSONResponse({"detail": "internal error"}, status_code=500)
 
-    @app.middleware("http")
-    async def _measure(request: Request, call_next):
-        start = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        HTTP_REQUESTS.labels(request.method, path, str(response.status_code)).inc()
-        HTTP_LATENCY.labels(request.method, path).observe(time.perf_counter() - start)
-        return response
-
+    # Plain ASGI layers (no BaseHTTPMiddleware task per request): the metrics outermost, then the
+    # status reads' fast lane, which answers cached GET /v1/jobs[/{id}] before routing.
+    app.add_middleware(HotStatusReads, settings=settings)
+    app.add_middleware(RequestMetrics)
     return app
 

@@ -38,13 +38,18 @@ def get_tenant(request: Request, settings: SettingsDep) -> Tenant:
             "missing API key (Authorization: Bearer KEY)",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    with session_scope(settings.database_url) as session:
-        tenant = repo.tenant_for_api_key(session, key=key.strip())
+    tenant = tenant_for_key_hash(repo.hash_api_key(key.strip()), settings)
     if tenant is None:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED, "invalid API key", headers={"WWW-Authenticate": "Bearer"}
         )
     return tenant
+
+
+def tenant_for_key_hash(key_hash: str, settings: Settings) -> Tenant | None:
+    """The tenant of the unrevoked key with this hash, read in a short session of its own."""
+    with session_scope(settings.database_url) as session:
+        return repo.tenant_for_key_hash(session, key_hash=key_hash)
 
 
 TenantDep = Annotated[Tenant, Depends(get_tenant)]

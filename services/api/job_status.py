@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import logging
 from collections.abc import AsyncIterator, Callable, Hashable
 from dataclasses import dataclass
 from typing import Any
@@ -16,10 +17,13 @@ from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from services.api.dashboard.cache import JobWatch, Snapshot, TtlCache
-from services.api.deps import RuntimeDep, get_tenant
+from services.api.deps import RuntimeDep, get_tenant, tenant_for_key_hash
 from services.core.dag import TERMINAL_JOB_STATES
+from services.settings import Settings
 from services.store.models import Tenant
 from services.store.repo import hash_api_key
+
+log = logging.getLogger(__name__)
 
 # The bounded staleness of GET /v1/jobs/{id} and GET /v1/jobs: a response is at most this old
 # (seconds). Changes made through this process (submit, cancel, retry) are seen at once.
@@ -60,19 +64,104 @@ _KEYS: TtlCache[str, Tenant] = TtlCache(KEY_TTL_S, max_entries=4096)
 _BODIES: TtlCache[tuple, Encoded] = TtlCache(STATUS_TTL_S, max_entries=4096)
 
 
+@dataclass(frozen=True)
+class Served:
+    """A request the routes answered: its body's key in _BODIES and how to compute it again."""
+
+    key: tuple
+    compute: Callable[[], Encoded]
+
+
+# (tenant id, path, raw query string) of a request the routes answered -> Served: how hot_reads
+# finds a cached body without routing or validating the request, and reads it again.
+REQUEST_MEMORY_S = 30.0
+_REQUESTS: TtlCache[tuple, Served] = TtlCache(REQUEST_MEMORY_S, max_entries=4096)
+# A key or body that hot_reads serves after this fraction of its TTL is read again in the
+# background (once at a time per entry): under steady polling nothing expires, so no burst of
+# requests queues behind a recompute, and what is served is still never older than its TTL.
+REFRESH_AFTER = 0.5
+_refreshing: set[Hashable] = set()
+_tasks: set[asyncio.Task] = set()
+# Bumped by forget_job: a background read that started before a change is not stored after it.
+_generation = 0
+
+
+def _key_digest(authorization: str | None) -> str | None:
+    """The digest _KEYS is keyed by, of an `Authorization: Bearer KEY` header; None: no key."""
+    scheme, _, key = (authorization or "").partition(" ")
+    if scheme.lower() != "bearer" or not key.strip():
+        return None
+    return hash_api_key(key.strip())
+
+
 async def cached_tenant(request: Request, rt: RuntimeDep) -> Tenant:
     """get_tenant, with each key's answer kept for KEY_TTL_S; a hit stays on the event loop.
     Refusals (401) are not cached."""
-    scheme, _, key = request.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not key.strip():
+    digest = _key_digest(request.headers.get("authorization"))
+    if digest is None:
         return get_tenant(request, rt.settings)  # raises the 401 without touching the database
-    digest = hash_api_key(key.strip())
     hit, tenant = _KEYS.peek(digest)
     if hit:
         return tenant
     return await run_in_threadpool(
         _KEYS.get_or_compute, digest, lambda: get_tenant(request, rt.settings)
     )
+
+
+def _refresh_soon(cache: TtlCache, key: Hashable, expires_at: float, read) -> None:
+    """Starts one background read of `key` when its entry is past REFRESH_AFTER of its TTL.
+    read() -> the new value, or None: drop the entry (a revoked key)."""
+    if (expires_at - cache.now()) > cache.ttl_s * (1 - REFRESH_AFTER) or key in _refreshing:
+        return
+    _refreshing.add(key)
+
+    def run() -> None:
+        generation, read_at = _generation, cache.now()
+        value = read()
+        if generation != _generation:
+            return
+        if value is None:
+            cache.invalidate(key)
+        else:
+            cache.put(key, value, read_at)
+
+    async def refresh() -> None:
+        try:
+            await run_in_threadpool(run)
+        except Exception as exc:  # the entry expires; the route then answers (503, ...)
+            log.warning("background status read failed: %s", type(exc).__name__)
+        finally:
+            _refreshing.discard(key)
+
+    task = asyncio.get_running_loop().create_task(refresh())
+    _tasks.add(task)
+    task.add_done_callback(_tasks.discard)
+
+
+def cached_key_tenant(authorization: str | None, settings: Settings) -> Tenant | None:
+    """The tenant of a key that was accepted less than KEY_TTL_S ago; None otherwise (no key, a
+    refused or revoked key, or one not seen lately). Never waits for the database; a key in
+    steady use is looked up again in the background (called on the event loop)."""
+    digest = _key_digest(authorization)
+    entry = _KEYS.peek_expiry(digest) if digest is not None else None
+    if entry is None:
+        return None
+    tenant, expires_at = entry
+    _refresh_soon(_KEYS, digest, expires_at, lambda: tenant_for_key_hash(digest, settings))
+    return tenant
+
+
+def cached_body_for(tenant_id: str, path: str, query_string: bytes) -> Encoded | None:
+    """The body cached_response encoded less than STATUS_TTL_S ago for this tenant's request of
+    `path?query_string` (the same bytes), or None; a body in steady demand is computed again in
+    the background (called on the event loop)."""
+    served = _REQUESTS.peek((tenant_id, path, query_string))[1]
+    entry = _BODIES.peek_expiry(served.key) if served is not None else None
+    if entry is None:
+        return None
+    encoded, expires_at = entry
+    _refresh_soon(_BODIES, served.key, expires_at, served.compute)
+    return encoded
 
 
 def job_key(tenant_id: str, job_id: str, *page: Hashable) -> tuple:
@@ -86,6 +175,8 @@ def list_key(tenant_id: str, *params: Hashable) -> tuple:
 def forget_job(tenant_id: str, job_id: str) -> None:
     """After a change made through this process: the job's reports and the tenant's list pages
     are computed afresh by the next request."""
+    global _generation
+    _generation += 1
     _BODIES.invalidate_matching(
         lambda k: k[0] == tenant_id and (k[1] == "list" or (k[1] == "job" and k[2] == job_id))
     )
@@ -99,6 +190,10 @@ async def cached_response(
     hit, encoded = _BODIES.peek(key)
     if not hit:
         encoded = await run_in_threadpool(_BODIES.get_or_compute, key, lambda: encode(compute()))
+    # key[0] is the tenant (job_key, list_key): the same request of the same tenant maps here.
+    scope = request.scope
+    served = (key[0], scope["path"], scope["query_string"])
+    _REQUESTS.get_or_compute(served, lambda: Served(key, lambda: encode(compute())))
     headers = {"ETag": encoded.etag, "Cache-Control": "private, no-cache"}
     if etag_matches(request.headers.get("if-none-match"), encoded.etag):
         return Response(status_code=304, headers=headers)

@@ -136,10 +136,15 @@ def create_api_key(session: Session, *, tenant_id: str, label: str = "") -> tupl
 
 
 def tenant_for_api_key(session: Session, *, key: str) -> Tenant | None:
+    return tenant_for_key_hash(session, key_hash=hash_api_key(key))
+
+
+def tenant_for_key_hash(session: Session, *, key_hash: str) -> Tenant | None:
+    """The tenant of the unrevoked key whose hash_api_key is `key_hash`, or None."""
     row = session.execute(
         select(Tenant)
         .join(ApiKey, ApiKey.tenant_id == Tenant.id)
-        .where(ApiKey.key_hash == hash_api_key(key), ApiKey.revoked_at.is_(None))
+        .where(ApiKey.key_hash == key_hash, ApiKey.revoked_at.is_(None))
     ).first()
     return row[0] if row else None
 

@@ -47,18 +47,31 @@ class TtlCache(Generic[K, V]):
                 return hit[1]
             started = self._clock()  # a value is never served later than ttl_s after its read
             value = compute()
-            with self._guard:
-                self._values[key] = (started + self.ttl_s, value)
-                self._values.move_to_end(key)
-                while len(self._values) > self._max:
-                    old, _ = self._values.popitem(last=False)
-                    self._locks.pop(old, None)
+            self.put(key, value, started)
             return value
 
     def peek(self, key: K) -> tuple[bool, V | None]:
         """(True, value) while a fresh value is cached, else (False, None); never computes."""
         hit = self._fresh(key)
         return (True, hit[1]) if hit is not None else (False, None)
+
+    def peek_expiry(self, key: K) -> tuple[V, float] | None:
+        """(value, the clock time it expires) while fresh, else None; never computes."""
+        hit = self._fresh(key)
+        return (hit[1], hit[0]) if hit is not None else None
+
+    def put(self, key: K, value: V, read_at: float) -> None:
+        """Stores a value computed from a read that started at `read_at` (this cache's clock):
+        it expires ttl_s after that read, as a computed one does."""
+        with self._guard:
+            self._values[key] = (read_at + self.ttl_s, value)
+            self._values.move_to_end(key)
+            while len(self._values) > self._max:
+                old, _ = self._values.popitem(last=False)
+                self._locks.pop(old, None)
+
+    def now(self) -> float:
+        return self._clock()
 
     def invalidate(self, key: K) -> None:
         with self._guard:
