@@ -171,6 +171,12 @@ class SfmReport:
     retry: dict[str, Any] | None = None
 
     @property
+    def sift_peak_threshold(self) -> float | None:
+        """The SIFT peak threshold the model's features were extracted with (None: COLMAP's):
+        other images matched against the model (the deployment stills) are extracted alike."""
+        return (self.params or {}).get("sift_peak_threshold")
+
+    @property
     def misregistered_fraction(self) -> float:
         """Dropped frames over the frames SfM registered (kept + dropped)."""
         total = self.registered + self.misregistered

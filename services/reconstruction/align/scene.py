@@ -166,7 +166,7 @@ def align_scene_to_robot(
     if still_list:
         t0 = time.perf_counter()
         # The stills' features are extracted as the model's frames were.
-        peak = (sfm_result.report.params or {}).get("sift_peak_threshold")
+        peak = sfm_result.report.sift_peak_threshold
         anchor = anchor_to_deployment_cameras(
             model, sfm_result.database_path, still_list,
             anchor_params or AnchorParams(sift_peak_threshold=peak),
