@@ -47,10 +47,38 @@ REFUSING_GATES = {
 }
 
 
+def _reconstructed(tmp_path: Path, sampling: FrameSamplingParams, *, truth_intrinsics: bool,
+                   rolling_times: bool, **capture_options):
+    """A synthetic capture of the example through ingest sampling and SfM: (the SfM result, the
+    manifest, the robust truth fit of robot_base_from_sfm). truth_intrinsics: SfM gets the
+    renderer's own intrinsics instead of the manifest's; rolling_times: the frames' times
+    (SfM's rolling-shutter refinement)."""
+    capture = synthesize_capture(EXAMPLE, tmp_path / "capture", **capture_options)
+    ground_truth = json.loads(capture.ground_truth.read_text())
+    manifest = parse_manifest(json.loads(capture.manifest.read_text()))
+    sampled = sample_frames(capture.video, tmp_path / "frames", sampling)
+    intrinsics = (
+        Intrinsics(**ground_truth["frames"][0]["intrinsics"])
+        if truth_intrinsics
+        else manifest.cameras.capture.intrinsics
+    )
+    sfm = run_sfm(
+        tmp_path / "frames",
+        tmp_path / "sfm",
+        intrinsics=intrinsics,
+        frame_times=frame_times(sampled.frames) if rolling_times else None,
+    )
+    assert sfm.success, sfm.reason
+    pairs = camera_pairs(sfm, ground_truth, {f.file: f.source_frame_index for f in sampled.frames})
+    return sfm, manifest, fit_truth_robustly(pairs).robot_base_from_sfm
+
+
 def test_a_plain_arm_without_stills_is_within_the_bound_or_refused(tmp_path: Path):
-    capture = synthesize_capture(
-        EXAMPLE,
-        tmp_path / "capture",
+    sfm, manifest, truth = _reconstructed(
+        tmp_path,
+        FrameSamplingParams(frame_count=FRAMES, blur_ratio=0.0),
+        truth_intrinsics=True,
+        rolling_times=False,
         seed=SEED,
         robot="xarm7",
         frames=FRAMES,
@@ -58,16 +86,6 @@ def test_a_plain_arm_without_stills_is_within_the_bound_or_refused(tmp_path: Pat
         textured_robot=False,
         photometric=Photometric(shadows=True, specular=0.8),
     )
-    ground_truth = json.loads(capture.ground_truth.read_text())
-    manifest = parse_manifest(json.loads(capture.manifest.read_text()))
-    sampling = sample_frames(
-        capture.video, tmp_path / "frames", FrameSamplingParams(frame_count=FRAMES, blur_ratio=0.0)
-    )
-    intrinsics = Intrinsics(**ground_truth["frames"][0]["intrinsics"])
-    sfm = run_sfm(tmp_path / "frames", tmp_path / "sfm", intrinsics=intrinsics)
-    assert sfm.success, sfm.reason
-    pairs = camera_pairs(sfm, ground_truth, {f.file: f.source_frame_index for f in sampling.frames})
-    truth = fit_truth_robustly(pairs).robot_base_from_sfm
 
     result = align_scene_to_robot(sfm, manifest, {})
     error = (
@@ -99,9 +117,11 @@ def test_a_textured_arm_on_a_plain_table_is_found_on_the_cameras_level(tmp_path:
     # the Panda's base 36 deg off level): the pose search stands the robot on the level the
     # cameras were held to, and the estimate is within the textured bound (measured 0.9 mm /
     # 0.10 deg / 0.08 %; refused before). The bench's case: 48 of 120 frames at 640x480.
-    capture = synthesize_capture(
-        EXAMPLE,
-        tmp_path / "capture",
+    sfm, manifest, truth = _reconstructed(
+        tmp_path,
+        FrameSamplingParams(frame_count=48),
+        truth_intrinsics=False,
+        rolling_times=True,
         seed=0,
         robot="panda",
         frames=120,
@@ -109,20 +129,6 @@ def test_a_textured_arm_on_a_plain_table_is_found_on_the_cameras_level(tmp_path:
         textured_robot=True,
         photometric=Photometric(table_material="plain"),
     )
-    ground_truth = json.loads(capture.ground_truth.read_text())
-    manifest = parse_manifest(json.loads(capture.manifest.read_text()))
-    sampling = sample_frames(
-        capture.video, tmp_path / "frames", FrameSamplingParams(frame_count=48)
-    )
-    sfm = run_sfm(
-        tmp_path / "frames",
-        tmp_path / "sfm",
-        intrinsics=manifest.cameras.capture.intrinsics,
-        frame_times=frame_times(sampling.frames),
-    )
-    assert sfm.success, sfm.reason
-    pairs = camera_pairs(sfm, ground_truth, {f.file: f.source_frame_index for f in sampling.frames})
-    truth = fit_truth_robustly(pairs).robot_base_from_sfm
 
     result = align_scene_to_robot(sfm, manifest, {})
     assert result.success, result.reason
