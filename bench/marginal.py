@@ -95,6 +95,11 @@ def break_even(fixed: dict, marginal_s: float) -> dict:
     return out
 
 
+# lerobot's save_episode / finalize: paid once per episode however many of its frames were
+# rendered, so not scaled by the frame stride (folded into dataset_writing afterwards).
+EPISODE_WRITING = "episode_writing"
+
+
 class Clock:
     """CPU seconds by part on the calling thread (thread_time), nested calls not counted
     twice (the innermost part keeps its time, the outer one loses it)."""
@@ -124,6 +129,7 @@ def instrument(clock: Clock, encoder_cpu: list):
     (FrameComposer's rendering methods, less rasterisation), and the CPU of lerobot's
     per-camera encoder threads."""
     from lerobot.datasets import video_utils
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from services.renderer import _numba_raster
     from services.renderer import compose as comp
@@ -165,6 +171,16 @@ def instrument(clock: Clock, encoder_cpu: list):
     for name in ("render_frame", "render_frames", "render_episode"):
         patch(comp.FrameComposer, name, composing)
     patch(video_utils._CameraEncoderThread, "run", encoder_run)
+
+    def per_episode(fn):
+        def wrapped(self, *a, **k):
+            with clock.part(EPISODE_WRITING):
+                return fn(self, *a, **k)
+
+        return wrapped
+
+    for name in ("save_episode", "finalize"):
+        patch(LeRobotDataset, name, per_episode)
     try:
         yield
     finally:
@@ -312,7 +328,9 @@ def measure_render(task, splats, robot, cameras, trial_paths, size, codec, work,
     merge_shard_datasets([out / "shard"], "bench/marginal", out / "assembled")
     assemble_cpu = time.process_time() - c0
     n = len(demos)
+    per_episode = clock.parts.pop(EPISODE_WRITING, 0.0) / n
     parts = {k: scale * v / n for k, v in clock.parts.items()}
+    parts["dataset_writing"] = parts.get("dataset_writing", 0.0) + per_episode
     # dataset_writing so far = the main thread's time outside composition/rasterisation;
     # CPU on other threads that is not the encoders' (lerobot's writers) goes there too.
     other_threads = total_cpu - main_cpu - encode_cpu
@@ -325,8 +343,10 @@ def measure_render(task, splats, robot, cameras, trial_paths, size, codec, work,
         "frames": frames,
         "frames_per_demo": frames / n,
         "frame_stride": stride,
-        "render_stage_cpu_s_per_demo": scale * total_cpu / n,
+        # the per-episode writing counted once, the rest scaled to every frame
+        "render_stage_cpu_s_per_demo": scale * (total_cpu / n - per_episode) + per_episode,
         "render_stage_wall_s_per_demo": scale * wall / n,
+        "episode_writing_s_per_demo": per_episode,
         "parts_s": parts,
     }
 
@@ -455,7 +475,9 @@ def main() -> None:
         "compose: FrameComposer's per-frame work less rasterisation; rasterise_*: the numba "
         "rasterizer per camera; video_encoding: lerobot's per-camera encoder threads' CPU; "
         "dataset_writing: the rest of run_render (lerobot's add_frame/save_episode/finalize, "
-        "state rows, metadata); assemble: merge_shard_datasets per demo (no replay gate).",
+        "state rows, metadata; with --stride k the per-frame parts are scaled by k, "
+        "save_episode/finalize are not: paid once per episode, episode_writing_s_per_demo); "
+        "assemble: merge_shard_datasets per demo (no replay gate).",
         "Break-even: n* = ceil(fixed / (teleop - marginal / workers)); fixed = 30 s capture + "
         "reconstruction + 50 TAMP source demos (TAMP measured with 2 workers, 1 worker = 2x).",
     ]
