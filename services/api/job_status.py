@@ -82,8 +82,6 @@ _REQUESTS: TtlCache[tuple, Served] = TtlCache(REQUEST_MEMORY_S, max_entries=4096
 REFRESH_AFTER = 0.5
 _refreshing: set[Hashable] = set()
 _tasks: set[asyncio.Task] = set()
-# Bumped by forget_job: a background read that started before a change is not stored after it.
-_generation = 0
 
 
 def _key_digest(authorization: str | None) -> str | None:
@@ -116,10 +114,8 @@ def _refresh_soon(cache: TtlCache, key: Hashable, expires_at: float, read) -> No
     _refreshing.add(key)
 
     def run() -> None:
-        generation, read_at = _generation, cache.now()
+        read_at = cache.now()  # put() drops the value if the entry was invalidated meanwhile
         value = read()
-        if generation != _generation:
-            return
         if value is None:
             cache.invalidate(key)
         else:
@@ -175,8 +171,6 @@ def list_key(tenant_id: str, *params: Hashable) -> tuple:
 def forget_job(tenant_id: str, job_id: str) -> None:
     """After a change made through this process: the job's reports and the tenant's list pages
     are computed afresh by the next request."""
-    global _generation
-    _generation += 1
     _BODIES.invalidate_matching(
         lambda k: k[0] == tenant_id and (k[1] == "list" or (k[1] == "job" and k[2] == job_id))
     )
@@ -187,13 +181,16 @@ async def cached_response(
 ) -> Response:
     """The encoded body under `key` (computed once per STATUS_TTL_S in a worker thread however
     many requests ask), or 304 when the caller's If-None-Match names its ETag."""
+    def read() -> Encoded:
+        return encode(compute())
+
     hit, encoded = _BODIES.peek(key)
     if not hit:
-        encoded = await run_in_threadpool(_BODIES.get_or_compute, key, lambda: encode(compute()))
+        encoded = await run_in_threadpool(_BODIES.get_or_compute, key, read)
     # key[0] is the tenant (job_key, list_key): the same request of the same tenant maps here.
     scope = request.scope
     served = (key[0], scope["path"], scope["query_string"])
-    _REQUESTS.get_or_compute(served, lambda: Served(key, lambda: encode(compute())))
+    _REQUESTS.get_or_compute(served, lambda: Served(key, read))
     headers = {"ETag": encoded.etag, "Cache-Control": "private, no-cache"}
     if etag_matches(request.headers.get("if-none-match"), encoded.etag):
         return Response(status_code=304, headers=headers)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import threading
 import time
 from collections import OrderedDict
@@ -34,6 +35,9 @@ class TtlCache(Generic[K, V]):
         self._values: OrderedDict[K, tuple[float, V]] = OrderedDict()
         self._locks: dict[K, threading.Lock] = {}
         self._guard = threading.Lock()
+        # When an entry was last invalidated: a value read before then is not stored (a change
+        # made meanwhile must not be hidden by a read that began before it).
+        self._invalidated_at = -math.inf
 
     def get_or_compute(self, key: K, compute: Callable[[], V]) -> V:
         hit = self._fresh(key)
@@ -62,8 +66,11 @@ class TtlCache(Generic[K, V]):
 
     def put(self, key: K, value: V, read_at: float) -> None:
         """Stores a value computed from a read that started at `read_at` (this cache's clock):
-        it expires ttl_s after that read, as a computed one does."""
+        it expires ttl_s after that read, as a computed one does. Not stored when an
+        invalidation came at or after the read's start."""
         with self._guard:
+            if read_at <= self._invalidated_at:
+                return
             self._values[key] = (read_at + self.ttl_s, value)
             self._values.move_to_end(key)
             while len(self._values) > self._max:
@@ -76,12 +83,14 @@ class TtlCache(Generic[K, V]):
     def invalidate(self, key: K) -> None:
         with self._guard:
             self._values.pop(key, None)
+            self._invalidated_at = self._clock()
 
     def invalidate_matching(self, predicate: Callable[[K], bool]) -> None:
         """Drops every cached key for which `predicate` is true (O(entries))."""
         with self._guard:
             for key in [k for k in self._values if predicate(k)]:
                 del self._values[key]
+            self._invalidated_at = self._clock()
 
     def _fresh(self, key: K) -> tuple[float, V] | None:
         with self._guard:
